@@ -1,0 +1,89 @@
+"""Physics beyond the seed paper's model, as named terms of the statics (SPEC §7 names).
+
+Effects that are only other values of SPEC §1 parameters (`gravity`,
+`cable_stiffness`, `pretension`, `hole_radius`) live in `RobotParams`; the rest
+are held here:
+
+- `joint_stiffness` κ (N·m/rad): a restoring moment -κ·θ_i on every joint.
+- `cable_friction` μ: capstan friction at the holes.  Span i of cable j carries
+  T_ij = T_j · exp(-μ·s_j·β_i), with T_j the actuator-side tension of the spring law,
+  β_i = Σ_{m<i}|θ_m| + |θ_i|/2 the wrap angle from the base to span i, and
+  s_j = +1 while cable j is hauled in, -1 while paid out, 0 while it sticks.
+- `force_bias` b (N): the force sensor reads F + b, so the model uses F_read - b.
+- `time_delay` τ (s): measurements lag the commands by τ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+#: |θ| is smoothed as √(θ² + ε²) so the friction term has a continuous Jacobian (rad).
+WRAP_SMOOTHING = 1e-4
+
+
+@dataclass(frozen=True)
+class Effects:
+    """Parameters of the effects that are not SPEC §1 keys; zeros are the nominal model."""
+
+    joint_stiffness: float = 0.0
+    cable_friction: float = 0.0
+    force_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    time_delay: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("joint_stiffness", "cable_friction", "time_delay"):
+            v = float(getattr(self, name))
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be finite and non-negative, got {v}")
+            object.__setattr__(self, name, v)
+        bias = tuple(float(b) for b in self.force_bias)
+        if len(bias) != 3 or not all(np.isfinite(bias)):
+            raise ValueError(f"force_bias must be 3 finite numbers, got {self.force_bias!r}")
+        object.__setattr__(self, "force_bias", bias)
+
+    @property
+    def is_nominal(self) -> bool:
+        """True when no effect is switched on."""
+        return self == Effects()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Non-zero effects as a mapping (for TOML and status)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if (any(v) if isinstance(v, tuple) else v):
+                out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Effects:
+        """Effects from a mapping of the names above; unknown names are an error."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown effect(s): {', '.join(unknown)}")
+        return cls(**data)
+
+
+NOMINAL = Effects()
+
+
+def smooth_abs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """√(θ² + ε²) - ε and its derivative: |θ| with a continuous slope (rad, -)."""
+    root = np.sqrt(theta * theta + WRAP_SMOOTHING**2)
+    return root - WRAP_SMOOTHING, theta / root
+
+
+def friction_factors(
+    theta: np.ndarray, mu: float, slide: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Capstan factors exp(-μ s_j β_i) (n,4), the wrap angles β (n,) and ∂β_i/∂θ_m (n,n)."""
+    a, da = smooth_abs(theta)
+    beta = np.cumsum(a) - a / 2
+    n = theta.shape[0]
+    dbeta = np.tril(np.broadcast_to(da, (n, n)), -1) + np.diag(da / 2)
+    factors = np.exp(-mu * np.outer(beta, slide))
+    return factors, beta, dbeta
