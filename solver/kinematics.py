@@ -14,6 +14,7 @@ joint i is ω_i × (p - c_i) per unit θ̇_i.  Everything here is vectorised ove
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -25,26 +26,57 @@ def is_pan(n: int) -> np.ndarray:
     return np.arange(n) % 2 == 0
 
 
-def axis_rotations(pan: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rot_i(angle_i) for each joint: about x where `pan`, else about y; shape (n, 3, 3)."""
-    c, s = np.cos(angle), np.sin(angle)
-    n = angle.shape[0]
-    R = np.zeros((n, 3, 3))
-    # about x: [[1,0,0],[0,c,-s],[0,s,c]]; about y: [[c,0,s],[0,1,0],[-s,0,c]]
-    R[:, 0, 0] = np.where(pan, 1.0, c)
-    R[:, 1, 1] = np.where(pan, c, 1.0)
-    R[:, 2, 2] = c
-    R[:, 1, 2] = np.where(pan, -s, 0.0)
-    R[:, 2, 1] = np.where(pan, s, 0.0)
-    R[:, 0, 2] = np.where(pan, 0.0, s)
-    R[:, 2, 0] = np.where(pan, 0.0, -s)
-    return R
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product a × b of (..., 3) arrays (a faster np.cross for small arrays)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
-def _rotate_z(pan: np.ndarray, angle: np.ndarray, length: float) -> np.ndarray:
-    """Rot_i(angle_i) · (0, 0, length) for each joint, shape (n, 3)."""
-    s, c = length * np.sin(angle), length * np.cos(angle)
-    return np.stack([np.where(pan, 0.0, s), np.where(pan, -s, 0.0), c], axis=1)
+def skew(w: np.ndarray) -> np.ndarray:
+    """Skew-symmetric matrices [w]× of a stack of vectors (n, 3) -> (n, 3, 3)."""
+    S = np.zeros((*w.shape[:-1], 3, 3))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return S
+
+
+@lru_cache(maxsize=32)
+def _transform_coefficients(n: int) -> np.ndarray:
+    """Constant coefficients of the joint transforms: (5, n, 16) for 1, cos θ, sin θ, t_x, t_z.
+
+    Rot_x(θ) = [[1,0,0],[0,c,-s],[0,s,c]] with offset (0, -t_x, t_z);
+    Rot_y(θ) = [[c,0,s],[0,1,0],[-s,0,c]] with offset (t_x, 0, t_z).
+    """
+    coef = np.zeros((5, n, 4, 4))
+    pan = is_pan(n)
+    coef[0, :, 3, 3] = 1.0
+    coef[1, :, 2, 2] = 1.0
+    coef[4, :, 2, 3] = 1.0
+    coef[0, pan, 0, 0], coef[1, pan, 1, 1], coef[2, pan, 1, 2], coef[2, pan, 2, 1] = 1, 1, -1, 1
+    coef[3, pan, 1, 3] = -1.0
+    tilt = ~pan
+    coef[1, tilt, 0, 0], coef[0, tilt, 1, 1], coef[2, tilt, 0, 2], coef[2, tilt, 2, 0] = 1, 1, 1, -1
+    coef[3, tilt, 0, 3] = 1.0
+    coef = coef.reshape(5, n, 16)
+    coef.setflags(write=False)
+    return coef
+
+
+def _joint_transforms(theta: np.ndarray, r: float, d: float) -> np.ndarray:
+    """Relative transforms U_{i-1} -> U_i, stacked after an identity: shape (n+1, 4, 4).
+
+    Rotation Rot_i(θ_i); translation Rot_i(θ_i/2)·(0,0,2r) - Rot_i(θ_i)·(0,0,d), whose
+    in-plane part is t_x = 2r·sin(θ/2) - d·sin θ and axial part t_z = 2r·cos(θ/2) - d·cos θ.
+    """
+    n = theta.shape[0]
+    c, s = np.cos(theta), np.sin(theta)
+    values = np.stack([np.ones(n), c, s, 2 * r * np.sin(theta / 2) - d * s,
+                       2 * r * np.cos(theta / 2) - d * c])
+    T = np.empty((n + 1, 16))
+    T[0] = np.eye(4).ravel()
+    T[1:] = np.einsum("kn,knj->nj", values, _transform_coefficients(n))
+    return T.reshape(n + 1, 4, 4)
 
 
 def _prefix_products(T: np.ndarray) -> np.ndarray:
@@ -93,18 +125,14 @@ def forward_kinematics(p: RobotParams, theta: np.ndarray) -> Frames:
         raise ValueError(f"joint angles must have shape ({n},), got {theta.shape}")
     r, d = p.rolling_radius, p.d
     pan = is_pan(n)
-    R = axis_rotations(pan, theta)
-    # relative transform U_{i-1} -> U_i: rotation Rot(θ), translation Rot(θ/2)(0,0,2r) - Rot(θ)(0,0,d)
-    rel = np.zeros((n + 1, 4, 4))
-    rel[0] = np.eye(4)
-    rel[1:, :3, :3] = R
-    rel[1:, :3, 3] = _rotate_z(pan, theta / 2, 2 * r) - _rotate_z(pan, theta, d)
-    rel[1:, 3, 3] = 1.0
-    T_up = _prefix_products(rel)
+    T_up = _prefix_products(_joint_transforms(theta, r, d))
     R_up, o_up = T_up[:, :3, :3], T_up[:, :3, 3]
     R_prev = R_up[:-1]
     axes = np.where(pan[:, None], R_prev[:, :, 0], R_prev[:, :, 1])
-    contacts = o_up[:-1] + np.einsum("nij,nj->ni", R_prev, _rotate_z(pan, theta / 2, r))
+    # c_i = o_i + R_{i-1}·Rot_i(θ_i/2)·(0,0,r): the half-angle tilt of the local z axis
+    sh, ch = r * np.sin(theta / 2), r * np.cos(theta / 2)
+    bent = np.where(pan[:, None], -R_prev[:, :, 1], R_prev[:, :, 0])
+    contacts = o_up[:-1] + bent * sh[:, None] + R_prev[:, :, 2] * ch[:, None]
     z_dist = R_up[1:, :, 2]
     markers = o_up[1:] + z_dist * (d - r)
     com = o_up[1:] + z_dist * (d + p.segment_height / 2 - r)
@@ -114,7 +142,7 @@ def forward_kinematics(p: RobotParams, theta: np.ndarray) -> Frames:
 
 def point_jacobian(fk: Frames, point: np.ndarray, segment: int) -> np.ndarray:
     """∂point/∂θ (3, n) of a point fixed to `segment` (1..n): columns ω_b × (p - c_b), b ≤ segment."""
-    J = np.cross(fk.axes, point - fk.contacts).T
+    J = cross(fk.axes, point - fk.contacts).T
     J[:, segment:] = 0.0
     return J
 

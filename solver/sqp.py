@@ -1,0 +1,291 @@
+"""Equilibrium by a warm-started sequential QP on the linearised moment balance (OSQP).
+
+Each SQP iteration linearises M(θ + δ) ≈ M + K·δ and solves, with OSQP,
+
+    min_δ  ½ δᵀ H δ - Mᵀ δ     s.t.  max(-θ_max - θ, -Δ) <= δ <= min(θ_max - θ, Δ)
+
+with H = -½(K + Kᵀ) (the Hessian of the potential energy U) shifted to be positive
+definite, so every step descends U and the iteration settles on a stable
+equilibrium.  Joint limits are bounds, Δ a trust region; slack cables enter through
+their zero tension and stiffness.  OSQP is set up once per robot and afterwards only
+updated (values, never the sparsity) and warm-started from its previous primal and
+dual solution.
+
+`Estimator.update` is one control tick (a bounded number of iterations from the
+previous estimate); `solve_equilibrium` iterates to max |M| < 1e-9 N·m.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .cables import cable_lengths
+from .effects import NOMINAL, Effects
+from .kinematics import kinematic_angles, tip_quaternion
+from .params import RobotParams
+from .statics import StaticsTerms, check_frame, check_vector, moments_and_stiffness
+
+#: max |M| (N·m) below which `solve_equilibrium` stops.
+EQUILIBRIUM_TOLERANCE = 1e-9
+#: max |M| (N·m) below which a real-time tick reports status "ok".
+TICK_TOLERANCE = 1e-6
+#: a joint closer than this to its limit counts as resting on it (rad).
+LIMIT_SLACK = 1e-9
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """An equilibrium estimate: angles (rad), tip (m), markers (m), tensions (N), residual (N·m)."""
+
+    joint_angles: np.ndarray
+    tip: np.ndarray
+    tip_rotation: np.ndarray
+    markers: np.ndarray
+    tensions: np.ndarray
+    moments: np.ndarray
+    moment_residual: float
+    iterations: int
+    status: str
+    solve_time: float
+
+    @property
+    def tip_quaternion(self) -> np.ndarray:
+        """Tip orientation as a unit quaternion (x, y, z, w)."""
+        return tip_quaternion(self.tip_rotation)
+
+    @property
+    def converged(self) -> bool:
+        """True when the residual met the tolerance the estimate was solved to."""
+        return self.status == "ok"
+
+
+def moment_residual(moments: np.ndarray, theta: np.ndarray, limit: float) -> float:
+    """max |M_i| over joints, where a moment pushing a joint into its stop counts as zero."""
+    at_upper = theta >= limit - LIMIT_SLACK
+    at_lower = theta <= -limit + LIMIT_SLACK
+    m = np.where(at_upper, np.minimum(moments, 0.0), moments)
+    m = np.where(at_lower, np.maximum(m, 0.0), m)
+    return float(np.max(np.abs(m)))
+
+
+def kinematic_guess(p: RobotParams, L: np.ndarray) -> np.ndarray:
+    """Equal-angle configuration whose cable length differences match command L (rad).
+
+    Solves l_1 - l_3 = L_1 - L_3 and l_2 - l_0 = L_2 - L_0 for the paper's kinematic
+    model by a few 2-D Newton steps: the continuation start when nothing better is known.
+    """
+    bend = np.zeros(2)
+    target = np.array([L[1] - L[3], L[2] - L[0]])
+    h = 1e-6
+    for _ in range(6):
+        def diff(b: np.ndarray) -> np.ndarray:
+            lj = cable_lengths(p, kinematic_angles(p, b[0], b[1]))
+            return np.array([lj[1] - lj[3], lj[2] - lj[0]])
+        r = diff(bend) - target
+        J = np.column_stack([(diff(bend + h * e) - diff(bend - h * e)) / (2 * h) for e in np.eye(2)])
+        bend = bend - np.linalg.solve(J, r)
+    theta = kinematic_angles(p, bend[0], bend[1])
+    return np.clip(theta, -p.joint_limit, p.joint_limit)
+
+
+@dataclass
+class _QP:
+    """One OSQP instance of fixed sparsity: dense upper-triangular P, A = I."""
+
+    n: int
+    solver: osqp.OSQP = field(init=False)
+    rows: np.ndarray = field(init=False)
+    cols: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        n = self.n
+        P = sp.csc_matrix(np.triu(np.ones((n, n))))
+        self.rows, self.cols = P.indices.copy(), np.repeat(np.arange(n), np.diff(P.indptr))
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            P, np.zeros(n), sp.identity(n, format="csc"), -np.ones(n), np.ones(n),
+            verbose=False, warm_starting=True, polishing=False, eps_abs=1e-12, eps_rel=1e-7,
+            max_iter=400, check_termination=5, adaptive_rho=True, scaling=10,
+        )
+
+    def solve(self, H: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+        """argmin ½xᵀHx + qᵀx on the box [lo, hi]; None if OSQP did not solve it."""
+        self.solver.update(Px=H[self.rows, self.cols], q=q, l=lo, u=hi)
+        res = self.solver.solve(raise_error=False)
+        ok = res.info.status_val in (
+            osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+        )
+        x = res.x
+        if not ok or x is None or not np.all(np.isfinite(x)):
+            return None
+        return np.clip(x, lo, hi)
+
+
+def convexified_hessian(K: np.ndarray, floor: float) -> np.ndarray:
+    """H = -sym(K) shifted by the smallest multiple of I that makes it ≥ `floor`·I."""
+    H = -0.5 * (K + K.T)
+    try:
+        np.linalg.cholesky(H - floor * np.eye(H.shape[0]))
+        return H
+    except np.linalg.LinAlgError:
+        lam = np.linalg.eigvalsh(H)[0]
+        return H + (floor - lam) * np.eye(H.shape[0])
+
+
+class Estimator:
+    """Real-time equilibrium tracker: warm-started SQP with a per-tick iteration budget.
+
+    State is the previous estimate θ (the warm start), the trust radius, the OSQP
+    workspace and, with friction on, each cable's last sliding direction.
+    """
+
+    def __init__(
+        self,
+        params: RobotParams,
+        effects: Effects = NOMINAL,
+        theta0: np.ndarray | None = None,
+        max_iterations: int = 2,
+        tolerance: float = EQUILIBRIUM_TOLERANCE,
+        ok_tolerance: float = TICK_TOLERANCE,
+        trust_radius: float = 0.15,
+    ) -> None:
+        if max_iterations < 1:
+            raise ValueError("max_iterations must be >= 1")
+        self.params = params
+        self.effects = effects
+        self.max_iterations = int(max_iterations)
+        self.tolerance = float(tolerance)
+        self.ok_tolerance = float(ok_tolerance)
+        self.trust_radius = float(trust_radius)
+        self._qp = _QP(params.n_joints)
+        self._theta: np.ndarray | None = None
+        self._last_L: np.ndarray | None = None
+        self._slide = np.zeros(4)
+        self.reset(theta0)
+
+    @property
+    def joint_angles(self) -> np.ndarray | None:
+        """Current warm start θ (rad), None before the first update after a reset."""
+        return None if self._theta is None else self._theta.copy()
+
+    def reset(self, theta0: np.ndarray | None = None) -> None:
+        """Forget the warm start; the next update starts from `theta0` or the kinematic guess."""
+        if theta0 is not None:
+            theta0 = check_vector("theta0", theta0, self.params.n_joints)
+            lim = self.params.joint_limit
+            theta0 = np.clip(theta0, -lim, lim)
+        self._theta = theta0
+        self._last_L = None
+        self._slide = np.zeros(4)
+
+    def _update_slide(self, L: np.ndarray) -> np.ndarray:
+        """Sliding direction per cable from the command change: +1 hauled in, -1 paid out."""
+        if self._last_L is not None:
+            dL = self._last_L - L
+            moving = np.abs(dL) > 1e-9
+            self._slide = np.where(moving, np.sign(dL), self._slide)
+        self._last_L = L.copy()
+        return self._slide
+
+    def terms(self, theta: np.ndarray, L: np.ndarray, F: np.ndarray, frame: str) -> StaticsTerms:
+        """Statics of the model this estimator runs, at θ."""
+        return moments_and_stiffness(
+            self.params, theta, L, F, frame, self.effects, self._slide
+        )
+
+    def update(
+        self,
+        L: np.ndarray,
+        F: np.ndarray | None = None,
+        frame: str = "base",
+        max_iterations: int | None = None,
+        tolerance: float | None = None,
+    ) -> Estimate:
+        """One tick: at most `max_iterations` SQP steps from the previous estimate.
+
+        L: cable commands (4,) m; F: tip force (3,) N in `frame`.  Returns the best
+        estimate reached; on a numerical failure the last good state is kept and the
+        status says "degraded".  Invalid input raises ValueError and changes nothing.
+        """
+        t0 = time.perf_counter()
+        p = self.params
+        L = check_vector("cable lengths", L, 4)
+        F = np.zeros(3) if F is None else check_vector("tip force", F, 3)
+        check_frame(frame)
+        if any(self.effects.force_bias):
+            F = F - np.asarray(self.effects.force_bias)
+        budget = self.max_iterations if max_iterations is None else int(max_iterations)
+        tol = self.tolerance if tolerance is None else float(tolerance)
+        prev_slide = self._slide.copy()
+        prev_L = None if self._last_L is None else self._last_L.copy()
+        if self.effects.cable_friction > 0:
+            self._update_slide(L)
+        theta = kinematic_guess(p, L) if self._theta is None else self._theta
+        try:
+            theta, terms, res, it, degraded = self._iterate(theta, L, F, frame, budget, tol)
+        except ValueError:
+            self._slide, self._last_L = prev_slide, prev_L
+            raise
+        self._theta = theta
+        status = "degraded" if degraded else ("ok" if res <= self.ok_tolerance else "not_converged")
+        fk = terms.frames
+        return Estimate(
+            theta.copy(), fk.tip.copy(), fk.tip_rotation.copy(), fk.markers.copy(),
+            terms.tensions, terms.moments, res, it, status, time.perf_counter() - t0,
+        )
+
+    def _iterate(
+        self, theta: np.ndarray, L: np.ndarray, F: np.ndarray, frame: str, budget: int, tol: float
+    ) -> tuple[np.ndarray, StaticsTerms, float, int, bool]:
+        p = self.params
+        lim = p.joint_limit
+        terms = self.terms(theta, L, F, frame)
+        res = moment_residual(terms.moments, theta, lim)
+        if not np.isfinite(res):
+            raise ValueError("the model is not finite at the warm start")
+        it, degraded = 0, False
+        while it < budget and res > tol:
+            it += 1
+            scale = max(-float(np.trace(terms.stiffness)) / p.n_joints, 1e-9)
+            H = convexified_hessian(terms.stiffness, 1e-6 * scale)
+            lo = np.maximum(-lim - theta, -self.trust_radius)
+            hi = np.minimum(lim - theta, self.trust_radius)
+            step = self._qp.solve(H / scale, -terms.moments / scale, lo, hi)
+            if step is None:
+                degraded = True
+                break
+            trial = theta + step
+            trial_terms = self.terms(trial, L, F, frame)
+            trial_res = moment_residual(trial_terms.moments, trial, lim)
+            if not np.isfinite(trial_res):
+                degraded = True
+                break
+            theta, terms, res = trial, trial_terms, trial_res
+        return theta, terms, res, it, degraded
+
+
+def solve_equilibrium(
+    p: RobotParams,
+    L: np.ndarray,
+    F: np.ndarray | None = None,
+    theta0: np.ndarray | None = None,
+    frame: str = "base",
+    effects: Effects = NOMINAL,
+    tolerance: float = EQUILIBRIUM_TOLERANCE,
+    max_iterations: int = 200,
+    slide: np.ndarray | None = None,
+) -> Estimate:
+    """The stable equilibrium reached from `theta0` (default: the kinematic guess).
+
+    Iterates the SQP until max |M| < `tolerance` N·m; status "ok", else
+    "not_converged" (or "degraded" on a numerical failure).
+    """
+    est = Estimator(p, effects, theta0, max_iterations, tolerance, tolerance)
+    if slide is not None:
+        est._slide = check_vector("slide", slide, 4)
+    return est.update(L, F, frame)
