@@ -21,9 +21,12 @@ import numpy as np
 from .params import RobotParams
 
 
+@lru_cache(maxsize=32)
 def is_pan(n: int) -> np.ndarray:
-    """Boolean mask of the pan joints (1-based odd joints, 0-based even indices)."""
-    return np.arange(n) % 2 == 0
+    """Boolean mask of the pan joints (1-based odd joints, 0-based even indices); read-only."""
+    mask = np.arange(n) % 2 == 0
+    mask.setflags(write=False)
+    return mask
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -42,25 +45,30 @@ def skew(w: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=32)
-def _transform_coefficients(n: int) -> np.ndarray:
-    """Constant coefficients of the joint transforms: (5, n, 16) for 1, cos θ, sin θ, t_x, t_z.
+def _joint_layout(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Constants of an n-joint chain: transform coefficients for (1, cos θ, sin θ, t_x, t_z)
+    of a pan (5, 16) and a tilt (5, 16) joint, and per joint the column of R_{i-1} that is
+    the joint axis and the signed column that the half-angle tilts the z axis towards.
 
     Rot_x(θ) = [[1,0,0],[0,c,-s],[0,s,c]] with offset (0, -t_x, t_z);
     Rot_y(θ) = [[c,0,s],[0,1,0],[-s,0,c]] with offset (t_x, 0, t_z).
     """
-    coef = np.zeros((5, n, 4, 4))
-    pan = is_pan(n)
-    coef[0, :, 3, 3] = 1.0
-    coef[1, :, 2, 2] = 1.0
-    coef[4, :, 2, 3] = 1.0
-    coef[0, pan, 0, 0], coef[1, pan, 1, 1], coef[2, pan, 1, 2], coef[2, pan, 2, 1] = 1, 1, -1, 1
-    coef[3, pan, 1, 3] = -1.0
-    tilt = ~pan
-    coef[1, tilt, 0, 0], coef[0, tilt, 1, 1], coef[2, tilt, 0, 2], coef[2, tilt, 2, 0] = 1, 1, 1, -1
-    coef[3, tilt, 0, 3] = 1.0
-    coef = coef.reshape(5, n, 16)
-    coef.setflags(write=False)
-    return coef
+    pan = np.zeros((5, 4, 4))
+    tilt = np.zeros((5, 4, 4))
+    for C in (pan, tilt):
+        C[0, 3, 3] = C[1, 2, 2] = C[4, 2, 3] = 1.0
+    pan[0, 0, 0] = pan[1, 1, 1] = pan[2, 2, 1] = 1.0
+    pan[2, 1, 2] = pan[3, 1, 3] = -1.0
+    tilt[1, 0, 0] = tilt[0, 1, 1] = tilt[2, 0, 2] = tilt[3, 0, 3] = 1.0
+    tilt[2, 2, 0] = -1.0
+    mask = is_pan(n)
+    axis_col = np.where(mask, 0, 1)
+    bend_col = np.where(mask, 1, 0)
+    bend_sign = np.where(mask, -1.0, 1.0)[:, None]
+    out = (pan.reshape(5, 16), tilt.reshape(5, 16), np.stack([axis_col, bend_col]), bend_sign)
+    for arr in out:
+        arr.setflags(write=False)
+    return out
 
 
 def _joint_transforms(theta: np.ndarray, r: float, d: float) -> np.ndarray:
@@ -71,11 +79,13 @@ def _joint_transforms(theta: np.ndarray, r: float, d: float) -> np.ndarray:
     """
     n = theta.shape[0]
     c, s = np.cos(theta), np.sin(theta)
-    values = np.stack([np.ones(n), c, s, 2 * r * np.sin(theta / 2) - d * s,
-                       2 * r * np.cos(theta / 2) - d * c])
+    half = theta / 2
+    values = np.stack([np.ones(n), c, s, 2 * r * np.sin(half) - d * s, 2 * r * np.cos(half) - d * c], axis=1)
+    pan, tilt, _, _ = _joint_layout(n)
     T = np.empty((n + 1, 16))
     T[0] = np.eye(4).ravel()
-    T[1:] = np.einsum("kn,knj->nj", values, _transform_coefficients(n))
+    T[1::2] = values[0::2] @ pan
+    T[2::2] = values[1::2] @ tilt
     return T.reshape(n + 1, 4, 4)
 
 
@@ -124,15 +134,17 @@ def forward_kinematics(p: RobotParams, theta: np.ndarray) -> Frames:
     if theta.shape != (n,):
         raise ValueError(f"joint angles must have shape ({n},), got {theta.shape}")
     r, d = p.rolling_radius, p.d
-    pan = is_pan(n)
     T_up = _prefix_products(_joint_transforms(theta, r, d))
     R_up, o_up = T_up[:, :3, :3], T_up[:, :3, 3]
     R_prev = R_up[:-1]
-    axes = np.where(pan[:, None], R_prev[:, :, 0], R_prev[:, :, 1])
-    # c_i = o_i + R_{i-1}·Rot_i(θ_i/2)·(0,0,r): the half-angle tilt of the local z axis
-    sh, ch = r * np.sin(theta / 2), r * np.cos(theta / 2)
-    bent = np.where(pan[:, None], -R_prev[:, :, 1], R_prev[:, :, 0])
-    contacts = o_up[:-1] + bent * sh[:, None] + R_prev[:, :, 2] * ch[:, None]
+    _, _, cols, bend_sign = _joint_layout(n)
+    idx = np.arange(n)
+    axes = R_prev[idx, :, cols[0]]
+    # c_i = o_i + R_{i-1}·Rot_i(θ_i/2)·(0,0,r): the local z axis tilted by θ_i/2
+    half = theta[:, None] / 2
+    contacts = o_up[:-1] + r * (
+        R_prev[idx, :, cols[1]] * (bend_sign * np.sin(half)) + R_prev[:, :, 2] * np.cos(half)
+    )
     z_dist = R_up[1:, :, 2]
     markers = o_up[1:] + z_dist * (d - r)
     com = o_up[1:] + z_dist * (d + p.segment_height / 2 - r)

@@ -19,12 +19,13 @@ stiffness) enter as extra terms here.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from .cables import cable_lengths, span_terms
 from .effects import NOMINAL, Effects, friction_factors
-from .kinematics import Frames, forward_kinematics
+from .kinematics import Frames, cross, forward_kinematics, skew
 from .params import RobotParams
 
 FRAMES = ("base", "tip")
@@ -53,23 +54,23 @@ def cable_tensions(p: RobotParams, theta: np.ndarray, L: np.ndarray) -> np.ndarr
     return np.maximum(0.0, p.pretension + p.k * (cable_lengths(p, theta) - L))
 
 
-def point_loads(
-    p: RobotParams, fk: Frames, F_base: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Point forces on the chain: points (m,3), forces (m,3) N, carrying segment (m,) in 1..n."""
+def gravity_loads(p: RobotParams, fk: Frames) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weights per segment s = 1..n: Σf (n,3) N, Σ p×f (n,3) N·m, Σ p fᵀ (n,3,3) N·m.
+
+    Segment i's mass sits at its centre D_i·(0,0,h/2-r); the tip mass at the tip point.
+    """
+    g = np.asarray(p.gravity)
     n = p.n_joints
-    points, forces, segs = [fk.tip], [F_base], [n]
-    if p.has_gravity:
-        g = np.asarray(p.gravity)
-        if p.tip_mass > 0:
-            points.append(fk.tip)
-            forces.append(p.tip_mass * g)
-            segs.append(n)
-        if p.segment_mass > 0:
-            points.extend(fk.com)
-            forces.extend(np.broadcast_to(p.segment_mass * g, (n, 3)))
-            segs.extend(range(1, n + 1))
-    return np.asarray(points), np.asarray(forces), np.asarray(segs)
+    f_seg = np.broadcast_to(p.segment_mass * g, (n, 3)).copy()
+    pts = fk.com
+    F_seg = f_seg
+    PxF = cross(pts, f_seg)
+    PF = pts[:, :, None] * f_seg[:, None, :]
+    f_tip = p.tip_mass * g
+    F_seg[-1] += f_tip
+    PxF[-1] += cross(fk.tip, f_tip)
+    PF[-1] += np.outer(fk.tip, f_tip)
+    return F_seg, PxF, PF
 
 
 def _suffix_sum(per_segment: np.ndarray) -> np.ndarray:
@@ -78,33 +79,68 @@ def _suffix_sum(per_segment: np.ndarray) -> np.ndarray:
 
 
 def load_moments_and_stiffness(
-    fk: Frames, points: np.ndarray, forces: np.ndarray, segs: np.ndarray
+    fk: Frames, F_seg: np.ndarray, PxF_seg: np.ndarray, PF_seg: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """M_b = Σ_{s_k >= b} f_k·(ω_b × (p_k - c_b)) and its Jacobian for base-frame point forces.
+    """M_b = Σ_{s >= b} f·(ω_b × (p - c_b)) and ∂M/∂θ for base-frame forces fixed to segments.
 
     With suffix sums over the carrying segment, ∂²p/∂θ_a∂θ_b = ω_a × (ω_b × (p - c_b))
-    (a < b) sums to K_ab = ω_a·Q_b, Q_b = (G_b - tr(G_b)·I)·ω_b, G_b = Σ (p_k - c_b) f_kᵀ;
+    (a < b) sums to K_ab = ω_a·Q_b, Q_b = (G_b - tr(G_b)·I)·ω_b, G_b = Σ (p - c_b) fᵀ;
     the diagonal adds the contact point's own rolling, ∂c_b/∂θ_b = ½ ω_b × (c_b - o_b).
     """
-    n = fk.axes.shape[0]
-    idx = segs - 1
-    F_seg = np.zeros((n, 3))
-    PxF_seg = np.zeros((n, 3))
-    PF_seg = np.zeros((n, 3, 3))
-    np.add.at(F_seg, idx, forces)
-    np.add.at(PxF_seg, idx, np.cross(points, forces))
-    np.add.at(PF_seg, idx, points[:, :, None] * forces[:, None, :])
     Fs, PxF, PF = _suffix_sum(F_seg), _suffix_sum(PxF_seg), _suffix_sum(PF_seg)
     w, c = fk.axes, fk.contacts
-    M = np.einsum("ni,ni->n", w, PxF - np.cross(c, Fs))
+    M = np.einsum("ni,ni->n", w, PxF - cross(c, Fs))
     G = PF - c[:, :, None] * Fs[:, None, :]
     trace = np.einsum("nii->n", G)
     Q = np.einsum("nij,nj->ni", G, w) - trace[:, None] * w
     A = w @ Q.T
     upper = np.triu(A, 1)
-    roll = 0.5 * np.cross(w, c - fk.joint_origins)
-    diag = np.diag(A) - np.einsum("ni,ni->n", Fs, np.cross(w, roll))
+    roll = 0.5 * cross(w, c - fk.joint_origins)
+    diag = np.diag(A) - np.einsum("ni,ni->n", Fs, cross(w, roll))
     return M, upper + upper.T + np.diag(diag)
+
+
+@lru_cache(maxsize=32)
+def _upper_mask(n: int) -> np.ndarray:
+    """(n, n, 1) mask of a <= b, to mirror a symmetric tensor's upper triangle."""
+    mask = np.triu(np.ones((n, n), dtype=bool))[:, :, None]
+    mask.setflags(write=False)
+    return mask
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Everything the statics needs that depends on the configuration θ alone.
+
+    frames; path lengths l (4,) m; dg_ij/dθ_i and d²g_ij/dθ_i² (n,4); the tip Jacobian
+    rows J_a = ω_a × (p_tip - c_a) (n,3) m/rad; the tip Hessian ∂²p_tip/∂θ_a∂θ_b as
+    (n,n,3) m/rad²; the gravity moments (n,) and their Jacobian (n,n), or None.
+    """
+
+    theta: np.ndarray
+    frames: Frames
+    lengths: np.ndarray
+    dg: np.ndarray
+    d2g: np.ndarray
+    tip_jacobian: np.ndarray
+    tip_hessian: np.ndarray
+    gravity: tuple[np.ndarray, np.ndarray] | None
+
+
+def configuration_terms(p: RobotParams, theta: np.ndarray) -> Geometry:
+    """Kinematics, cable spans and load derivatives at θ: the costly, input-free part."""
+    fk = forward_kinematics(p, theta)
+    g, dg, d2g = span_terms(p, theta)
+    w = fk.axes
+    J = cross(w, fk.tip - fk.contacts)
+    n = p.n_joints
+    # H[a, b] = ω_a × J_b for a <= b, mirrored; the diagonal adds -ω_a × ∂c_a/∂θ_a
+    W = (skew(w).reshape(3 * n, 3) @ J.T).reshape(n, 3, n).transpose(0, 2, 1)
+    H = np.where(_upper_mask(n), W, W.transpose(1, 0, 2))
+    idx = np.arange(n)
+    H[idx, idx] -= cross(w, 0.5 * cross(w, fk.contacts - fk.joint_origins))
+    grav = load_moments_and_stiffness(fk, *gravity_loads(p, fk)) if p.has_gravity else None
+    return Geometry(theta, fk, g.sum(axis=0), dg, d2g, J, H, grav)
 
 
 @dataclass(frozen=True)
@@ -115,6 +151,44 @@ class StaticsTerms:
     stiffness: np.ndarray
     tensions: np.ndarray
     frames: Frames
+
+
+def combine_terms(
+    p: RobotParams,
+    geo: Geometry,
+    L: np.ndarray,
+    F: np.ndarray,
+    frame: str = "base",
+    effects: Effects = NOMINAL,
+    slide: np.ndarray | None = None,
+) -> StaticsTerms:
+    """M and K at `geo` for commands L (m), tip force F (N) in `frame`: the cheap, per-input part."""
+    G, G2 = geo.dg, geo.d2g
+    T = np.maximum(0.0, p.pretension + p.k * (geo.lengths - L))
+    dT = p.k * (T > 0)  # ∂T_j/∂l_j
+    mu = effects.cable_friction
+    if mu > 0 and slide is not None and np.any(slide):
+        fac, _, dbeta = friction_factors(geo.theta, mu, np.asarray(slide, dtype=float))
+        TG = T * fac * G  # T_ij·∂g_ij/∂θ_i
+        M = -TG.sum(axis=1)
+        K = -(fac * G * dT) @ G.T - np.diag((T * fac * G2).sum(axis=1))
+        K += (mu * (TG * slide).sum(axis=1))[:, None] * dbeta
+    else:
+        M = -G @ T
+        K = -(G * dT) @ G.T - np.diag(G2 @ T)
+    fk = geo.frames
+    F_base = fk.tip_rotation @ F if frame == "tip" else F
+    M += geo.tip_jacobian @ F_base
+    K += geo.tip_hessian @ F_base
+    if frame == "tip":
+        K += cross(F_base, geo.tip_jacobian) @ fk.axes.T
+    if geo.gravity is not None:
+        M += geo.gravity[0]
+        K += geo.gravity[1]
+    if effects.joint_stiffness:
+        M -= effects.joint_stiffness * geo.theta
+        K -= effects.joint_stiffness * np.eye(p.n_joints)
+    return StaticsTerms(M, K, T, fk)
 
 
 def moments_and_stiffness(
@@ -131,32 +205,8 @@ def moments_and_stiffness(
     `slide` (4,) gives each cable's sliding direction for friction (+1 hauled in,
     -1 paid out, 0 stuck); it is ignored when `effects.cable_friction` is zero.
     """
-    theta = np.asarray(theta, dtype=float)
-    fk = forward_kinematics(p, theta)
-    g, G, G2 = span_terms(p, theta)
-    T = np.maximum(0.0, p.pretension + p.k * (g.sum(axis=0) - L))
-    dT = p.k * (T > 0)  # ∂T_j/∂l_j
-    mu = effects.cable_friction
-    if mu > 0 and slide is not None and np.any(slide):
-        fac, _, dbeta = friction_factors(theta, mu, np.asarray(slide, dtype=float))
-        TG = T * fac * G  # T_ij·∂g_ij/∂θ_i
-        M = -TG.sum(axis=1)
-        K = -(fac * G * dT) @ G.T - np.diag((T * fac * G2).sum(axis=1))
-        K += (mu * (TG * slide).sum(axis=1))[:, None] * dbeta
-    else:
-        M = -G @ T
-        K = -(G * dT) @ G.T - np.diag(G2 @ T)
-    F_base = fk.tip_rotation @ F if frame == "tip" else F
-    ML, KL = load_moments_and_stiffness(fk, *point_loads(p, fk, F_base))
-    M = M + ML
-    K = K + KL
-    if frame == "tip":
-        J_tip = np.cross(fk.axes, fk.tip - fk.contacts)
-        K += np.cross(F_base, J_tip) @ fk.axes.T
-    if effects.joint_stiffness:
-        M = M - effects.joint_stiffness * theta
-        K = K - effects.joint_stiffness * np.eye(p.n_joints)
-    return StaticsTerms(M, K, T, fk)
+    geo = configuration_terms(p, np.asarray(theta, dtype=float))
+    return combine_terms(p, geo, L, F, frame, effects, slide)
 
 
 def joint_moments(
