@@ -36,14 +36,6 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
-def skew(w: np.ndarray) -> np.ndarray:
-    """Skew-symmetric matrices [w]× of a stack of vectors (n, 3) -> (n, 3, 3)."""
-    S = np.zeros((*w.shape[:-1], 3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
-    return S
-
-
 @lru_cache(maxsize=32)
 def _joint_layout(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Constants of an n-joint chain: transform coefficients for (1, cos θ, sin θ, t_x, t_z)

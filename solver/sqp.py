@@ -28,7 +28,14 @@ from .cables import cable_lengths
 from .effects import NOMINAL, Effects
 from .kinematics import kinematic_angles, tip_quaternion
 from .params import RobotParams
-from .statics import StaticsTerms, check_frame, check_vector, moments_and_stiffness
+from .statics import (
+    Geometry,
+    StaticsTerms,
+    check_frame,
+    check_vector,
+    combine_terms,
+    configuration_terms,
+)
 
 #: max |M| (N·m) below which `solve_equilibrium` stops.
 EQUILIBRIUM_TOLERANCE = 1e-9
@@ -93,6 +100,9 @@ def kinematic_guess(p: RobotParams, L: np.ndarray) -> np.ndarray:
     return np.clip(theta, -p.joint_limit, p.joint_limit)
 
 
+_SOLVED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+
+
 @dataclass
 class _QP:
     """One OSQP instance of fixed sparsity: dense upper-triangular P, A = I."""
@@ -114,14 +124,19 @@ class _QP:
         )
 
     def solve(self, H: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
-        """argmin ½xᵀHx + qᵀx on the box [lo, hi]; None if OSQP did not solve it."""
-        self.solver.update(Px=H[self.rows, self.cols], q=q, l=lo, u=hi)
-        res = self.solver.solve(raise_error=False)
-        ok = res.info.status_val in (
-            osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-        )
-        x = res.x
-        if not ok or x is None or not np.all(np.isfinite(x)):
+        """argmin ½xᵀHx + qᵀx on the box [lo, hi]; None if OSQP did not solve it.
+
+        Calls the OSQP 1.x extension object directly: the Python wrapper's `update` and
+        `solve` rebuild dictionaries on every call and cost 3x the solve itself here.
+        """
+        native = self.solver._solver
+        native.update_data_vec(q=q, l=lo, u=hi)
+        native.update_data_mat(P_x=H[self.rows, self.cols], P_i=None, A_x=None, A_i=None)
+        native.solve()
+        if native.info.status_val not in _SOLVED:
+            return None
+        x = native.solution.x
+        if not np.all(np.isfinite(x)):
             return None
         return np.clip(x, lo, hi)
 
@@ -149,8 +164,8 @@ class Estimator:
         params: RobotParams,
         effects: Effects = NOMINAL,
         theta0: np.ndarray | None = None,
-        max_iterations: int = 2,
-        tolerance: float = EQUILIBRIUM_TOLERANCE,
+        max_iterations: int = 3,
+        tolerance: float = TICK_TOLERANCE,
         ok_tolerance: float = TICK_TOLERANCE,
         trust_radius: float = 0.15,
     ) -> None:
@@ -164,6 +179,7 @@ class Estimator:
         self.trust_radius = float(trust_radius)
         self._qp = _QP(params.n_joints)
         self._theta: np.ndarray | None = None
+        self._geometry: Geometry | None = None
         self._last_L: np.ndarray | None = None
         self._slide = np.zeros(4)
         self.reset(theta0)
@@ -180,6 +196,7 @@ class Estimator:
             lim = self.params.joint_limit
             theta0 = np.clip(theta0, -lim, lim)
         self._theta = theta0
+        self._geometry = None
         self._last_L = None
         self._slide = np.zeros(4)
 
@@ -192,11 +209,9 @@ class Estimator:
         self._last_L = L.copy()
         return self._slide
 
-    def terms(self, theta: np.ndarray, L: np.ndarray, F: np.ndarray, frame: str) -> StaticsTerms:
-        """Statics of the model this estimator runs, at θ."""
-        return moments_and_stiffness(
-            self.params, theta, L, F, frame, self.effects, self._slide
-        )
+    def _terms(self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str) -> StaticsTerms:
+        """Statics of the model this estimator runs, at the configuration of `geo`."""
+        return combine_terms(self.params, geo, L, F, frame, self.effects, self._slide)
 
     def update(
         self,
@@ -244,7 +259,10 @@ class Estimator:
     ) -> tuple[np.ndarray, StaticsTerms, float, int, bool]:
         p = self.params
         lim = p.joint_limit
-        terms = self.terms(theta, L, F, frame)
+        geo = self._geometry
+        if geo is None or geo.theta is not theta:
+            geo = configuration_terms(p, theta)
+        terms = self._terms(geo, L, F, frame)
         res = moment_residual(terms.moments, theta, lim)
         if not np.isfinite(res):
             raise ValueError("the model is not finite at the warm start")
@@ -260,12 +278,14 @@ class Estimator:
                 degraded = True
                 break
             trial = theta + step
-            trial_terms = self.terms(trial, L, F, frame)
+            trial_geo = configuration_terms(p, trial)
+            trial_terms = self._terms(trial_geo, L, F, frame)
             trial_res = moment_residual(trial_terms.moments, trial, lim)
             if not np.isfinite(trial_res):
                 degraded = True
                 break
-            theta, terms, res = trial, trial_terms, trial_res
+            theta, geo, terms, res = trial, trial_geo, trial_terms, trial_res
+        self._geometry = geo
         return theta, terms, res, it, degraded
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from .cables import cable_lengths, span_terms
 from .effects import NOMINAL, Effects, friction_factors
-from .kinematics import Frames, cross, forward_kinematics, skew
+from .kinematics import Frames, cross, forward_kinematics
 from .params import RobotParams
 
 FRAMES = ("base", "tip")
@@ -61,11 +61,9 @@ def gravity_loads(p: RobotParams, fk: Frames) -> tuple[np.ndarray, np.ndarray, n
     """
     g = np.asarray(p.gravity)
     n = p.n_joints
-    f_seg = np.broadcast_to(p.segment_mass * g, (n, 3)).copy()
-    pts = fk.com
-    F_seg = f_seg
-    PxF = cross(pts, f_seg)
-    PF = pts[:, :, None] * f_seg[:, None, :]
+    F_seg = np.broadcast_to(p.segment_mass * g, (n, 3)).copy()
+    PxF = cross(fk.com, F_seg)
+    PF = fk.com[:, :, None] * F_seg[:, None, :]
     f_tip = p.tip_mass * g
     F_seg[-1] += f_tip
     PxF[-1] += cross(fk.tip, f_tip)
@@ -79,13 +77,14 @@ def _suffix_sum(per_segment: np.ndarray) -> np.ndarray:
 
 
 def load_moments_and_stiffness(
-    fk: Frames, F_seg: np.ndarray, PxF_seg: np.ndarray, PF_seg: np.ndarray
+    fk: Frames, contact_roll: np.ndarray, F_seg: np.ndarray, PxF_seg: np.ndarray,
+    PF_seg: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """M_b = Σ_{s >= b} f·(ω_b × (p - c_b)) and ∂M/∂θ for base-frame forces fixed to segments.
 
     With suffix sums over the carrying segment, ∂²p/∂θ_a∂θ_b = ω_a × (ω_b × (p - c_b))
     (a < b) sums to K_ab = ω_a·Q_b, Q_b = (G_b - tr(G_b)·I)·ω_b, G_b = Σ (p - c_b) fᵀ;
-    the diagonal adds the contact point's own rolling, ∂c_b/∂θ_b = ½ ω_b × (c_b - o_b).
+    the diagonal adds the contact point's own rolling, `contact_roll` = ω_b × ∂c_b/∂θ_b.
     """
     Fs, PxF, PF = _suffix_sum(F_seg), _suffix_sum(PxF_seg), _suffix_sum(PF_seg)
     w, c = fk.axes, fk.contacts
@@ -95,17 +94,28 @@ def load_moments_and_stiffness(
     Q = np.einsum("nij,nj->ni", G, w) - trace[:, None] * w
     A = w @ Q.T
     upper = np.triu(A, 1)
-    roll = 0.5 * cross(w, c - fk.joint_origins)
-    diag = np.diag(A) - np.einsum("ni,ni->n", Fs, cross(w, roll))
+    diag = np.diag(A) - np.einsum("ni,ni->n", Fs, contact_roll)
     return M, upper + upper.T + np.diag(diag)
 
 
 @lru_cache(maxsize=32)
 def _upper_mask(n: int) -> np.ndarray:
-    """(n, n, 1) mask of a <= b, to mirror a symmetric tensor's upper triangle."""
-    mask = np.triu(np.ones((n, n), dtype=bool))[:, :, None]
+    """(n, n) mask of a <= b, to mirror a symmetric matrix's upper triangle."""
+    mask = np.triu(np.ones((n, n), dtype=bool))
     mask.setflags(write=False)
     return mask
+
+
+def tip_force_stiffness(geo: Geometry, F: np.ndarray) -> np.ndarray:
+    """F·∂²p_tip/∂θ_a∂θ_b (n,n), N·m/rad, for a base-frame force F fixed in direction.
+
+    For a <= b the Hessian is ω_a × J_b, so the contraction is ω_a·(J_b × F): one matrix
+    product; the diagonal adds -F·(ω_a × ∂c_a/∂θ_a), the rolling of the contact point.
+    """
+    A = geo.frames.axes @ cross(geo.tip_jacobian, F).T
+    K = np.where(_upper_mask(A.shape[0]), A, A.T)
+    K[np.diag_indices_from(K)] -= geo.contact_roll @ F
+    return K
 
 
 @dataclass(frozen=True)
@@ -113,8 +123,8 @@ class Geometry:
     """Everything the statics needs that depends on the configuration θ alone.
 
     frames; path lengths l (4,) m; dg_ij/dθ_i and d²g_ij/dθ_i² (n,4); the tip Jacobian
-    rows J_a = ω_a × (p_tip - c_a) (n,3) m/rad; the tip Hessian ∂²p_tip/∂θ_a∂θ_b as
-    (n,n,3) m/rad²; the gravity moments (n,) and their Jacobian (n,n), or None.
+    rows J_a = ω_a × (p_tip - c_a) (n,3) m/rad; ω_a × ∂c_a/∂θ_a (n,3) m/rad², the
+    contact point's own rolling; the gravity moments (n,) and their Jacobian (n,n), or None.
     """
 
     theta: np.ndarray
@@ -123,7 +133,7 @@ class Geometry:
     dg: np.ndarray
     d2g: np.ndarray
     tip_jacobian: np.ndarray
-    tip_hessian: np.ndarray
+    contact_roll: np.ndarray
     gravity: tuple[np.ndarray, np.ndarray] | None
 
 
@@ -133,14 +143,11 @@ def configuration_terms(p: RobotParams, theta: np.ndarray) -> Geometry:
     g, dg, d2g = span_terms(p, theta)
     w = fk.axes
     J = cross(w, fk.tip - fk.contacts)
-    n = p.n_joints
-    # H[a, b] = ω_a × J_b for a <= b, mirrored; the diagonal adds -ω_a × ∂c_a/∂θ_a
-    W = (skew(w).reshape(3 * n, 3) @ J.T).reshape(n, 3, n).transpose(0, 2, 1)
-    H = np.where(_upper_mask(n), W, W.transpose(1, 0, 2))
-    idx = np.arange(n)
-    H[idx, idx] -= cross(w, 0.5 * cross(w, fk.contacts - fk.joint_origins))
-    grav = load_moments_and_stiffness(fk, *gravity_loads(p, fk)) if p.has_gravity else None
-    return Geometry(theta, fk, g.sum(axis=0), dg, d2g, J, H, grav)
+    roll = cross(w, 0.5 * cross(w, fk.contacts - fk.joint_origins))
+    grav = None
+    if p.has_gravity:
+        grav = load_moments_and_stiffness(fk, roll, *gravity_loads(p, fk))
+    return Geometry(theta, fk, g.sum(axis=0), dg, d2g, J, roll, grav)
 
 
 @dataclass(frozen=True)
@@ -179,7 +186,7 @@ def combine_terms(
     fk = geo.frames
     F_base = fk.tip_rotation @ F if frame == "tip" else F
     M += geo.tip_jacobian @ F_base
-    K += geo.tip_hessian @ F_base
+    K += tip_force_stiffness(geo, F_base)
     if frame == "tip":
         K += cross(F_base, geo.tip_jacobian) @ fk.axes.T
     if geo.gravity is not None:
