@@ -1,0 +1,138 @@
+"""Equilibrium solver and real-time estimator (real OSQP): residual, the paper's results,
+limits, stability, tracking at 1 kHz, bad input."""
+
+import numpy as np
+import pytest
+
+from solver import (
+    Effects,
+    Estimator,
+    RobotParams,
+    cable_lengths,
+    forward_kinematics,
+    kinematic_angles,
+    moments_and_stiffness,
+    solve_equilibrium,
+)
+from solver.baselines import kinematic_shape, slsqp_equilibrium
+
+P = RobotParams()
+STRAIGHT = cable_lengths(P, np.zeros(10))
+
+
+def kinematic_command(p, bend_x_deg, bend_y_deg=0.0):
+    return cable_lengths(p, kinematic_angles(p, np.deg2rad(bend_x_deg), np.deg2rad(bend_y_deg)))
+
+
+@pytest.mark.parametrize(
+    ("bx", "by", "F"),
+    [(0, 0, [0, 0, 0]), (45, 20, [0, 0, 0]), (90, 0, [0.3, -0.2, 0.1]), (-60, 70, [0, 0.981, 0])],
+)
+def test_equilibrium_residual_below_tolerance(bx, by, F):
+    e = solve_equilibrium(P, kinematic_command(P, bx, by), np.array(F, float))
+    assert e.status == "ok" and e.moment_residual < 1e-9
+    assert np.all(np.isfinite(e.joint_angles))
+
+
+def test_bent_less_than_the_kinematic_model():
+    """The seed paper's result: a 90° kinematic pan command bends each pan joint ~16.8°, not 18°."""
+    e = solve_equilibrium(P, kinematic_command(P, 90))
+    pan = np.rad2deg(e.joint_angles[0::2])
+    assert np.allclose(pan, pan[0], atol=0.05)
+    assert pan[0] == pytest.approx(16.8, abs=0.1)
+    assert np.abs(e.joint_angles[1::2]).max() < 1e-9
+
+
+@pytest.mark.parametrize("direction", [[0, 1, 0], [1, 0, 0]])
+def test_100_gram_tip_load_deflects_about_14_mm(direction):
+    F = 0.1 * 9.81 * np.array(direction, float)
+    e = solve_equilibrium(P, STRAIGHT, F)
+    deflection = np.linalg.norm(e.tip - [0, 0, P.straight_tip_z])
+    assert 11e-3 < deflection < 16e-3
+    assert np.dot(e.tip[:2], direction[:2]) > 0  # it bends along the load
+
+
+def test_joint_limits_hold():
+    e = solve_equilibrium(P, kinematic_command(P, 120))  # 24° per pan joint, limit 20°
+    assert np.abs(e.joint_angles).max() <= P.joint_limit + 1e-12
+    assert np.isclose(np.abs(e.joint_angles[0::2]), P.joint_limit).all()
+    assert e.status == "ok"
+    # at the stop the pan moments push into it (reaction of the stop), the rest vanish
+    M = e.moments
+    assert np.all(M[0::2] * np.sign(e.joint_angles[0::2]) > 0)
+
+
+def test_equilibrium_is_stable_and_attracting():
+    L, F = kinematic_command(P, 70, -30), np.array([0.2, 0.3, 0.0])
+    e = solve_equilibrium(P, L, F)
+    K = moments_and_stiffness(P, e.joint_angles, L, F).stiffness
+    assert np.linalg.eigvalsh(-(K + K.T) / 2).min() > 0  # energy locally minimal
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        start = e.joint_angles + rng.normal(0, 0.03, 10)
+        again = solve_equilibrium(P, L, F, theta0=start)
+        assert np.abs(again.joint_angles - e.joint_angles).max() < 1e-8
+
+
+def test_estimator_tracks_a_1khz_sweep():
+    """After every tick of a smooth 0-90° sweep at 1 kHz (1 s) the tip is within 10 µm of the
+    converged equilibrium."""
+    est = Estimator(P)
+    worst = 0.0
+    for k in range(1001):
+        s = 0.5 - 0.5 * np.cos(np.pi * k / 1000)
+        L = kinematic_command(P, 90 * s, 30 * s)
+        F = np.array([0.0, 0.4 * s, 0.0])
+        e = est.update(L, F)
+        assert e.status == "ok" and e.iterations <= est.max_iterations
+        ref = solve_equilibrium(P, L, F, theta0=e.joint_angles)
+        worst = max(worst, np.linalg.norm(ref.tip - e.tip))
+    assert worst < 1e-5
+
+
+def test_estimator_reports_not_converged_within_a_tight_budget():
+    est = Estimator(P, max_iterations=1, trust_radius=0.01)
+    e = est.update(kinematic_command(P, 90))
+    assert e.status == "not_converged" and e.iterations == 1
+    for _ in range(40):
+        e = est.update(kinematic_command(P, 90))
+    assert e.status == "ok"
+
+
+def test_follower_and_friction_models_converge():
+    L = kinematic_command(P, 60)
+    e = solve_equilibrium(P, L, np.array([0.0, 0.0, -0.5]), frame="tip")
+    assert e.moment_residual < 1e-9
+    f = solve_equilibrium(P, L, effects=Effects(cable_friction=0.1), slide=np.ones(4))
+    g = solve_equilibrium(P, L)
+    assert f.moment_residual < 1e-9
+    assert abs(f.joint_angles[0]) < abs(g.joint_angles[0])  # hauling friction: bends less
+
+
+@pytest.mark.parametrize(
+    ("L", "F", "message"),
+    [
+        (np.zeros(3), np.zeros(3), "cable lengths"),
+        (np.array([np.nan, 0, 0, 0]), np.zeros(3), "finite"),
+        (STRAIGHT, np.array([0, np.inf, 0]), "finite"),
+        (STRAIGHT, np.zeros(2), "tip force"),
+    ],
+)
+def test_bad_input_raises_and_keeps_state(L, F, message):
+    est = Estimator(P)
+    good = est.update(kinematic_command(P, 30))
+    with pytest.raises(ValueError, match=message):
+        est.update(L, F)
+    assert np.array_equal(est.joint_angles, good.joint_angles)
+    with pytest.raises(ValueError, match="frame"):
+        est.update(STRAIGHT, np.zeros(3), frame="world")
+
+
+def test_baselines():
+    L = kinematic_command(P, 90)
+    kin = kinematic_shape(P, L)
+    assert np.rad2deg(kin[0]) == pytest.approx(18.0, abs=1e-6)
+    ref = solve_equilibrium(P, L, np.array([0, 0.3, 0]))
+    sl = slsqp_equilibrium(P, L, np.array([0, 0.3, 0]))
+    assert np.linalg.norm(sl.tip - ref.tip) < 1e-5  # SLSQP on the non-smooth Σ|M| stalls near 1 µm
+    assert np.linalg.norm(forward_kinematics(P, kin).tip - ref.tip) > 1e-3  # kinematic model is off

@@ -1,0 +1,122 @@
+"""Statics (SPEC §4): moments against -∂U/∂θ and the stiffness matrix against ∂M/∂θ, by central
+finite differences, with slack cables, tip forces in both frames, gravity, friction."""
+
+import numpy as np
+import pytest
+
+from solver import (
+    Effects,
+    RobotParams,
+    cable_lengths,
+    cable_tensions,
+    forward_kinematics,
+    joint_moments,
+    moments_and_stiffness,
+    potential_energy,
+)
+
+RNG = np.random.default_rng(11)
+H = 1e-6
+
+GRAVITY = RobotParams(segment_mass=2e-4, tip_mass=2e-3, gravity=(0.0, -9.81, 1.0))
+
+
+def fd_moments(p, theta, L, F, effects=Effects()):
+    n = p.n_joints
+    out = np.zeros(n)
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = H
+        out[i] = -(potential_energy(p, theta + e, L, F, effects) - potential_energy(p, theta - e, L, F, effects))
+    return out / (2 * H)
+
+
+def fd_stiffness(p, theta, L, F, frame, effects, slide):
+    n = p.n_joints
+    K = np.zeros((n, n))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = H
+        K[:, i] = joint_moments(p, theta + e, L, F, frame, effects, slide) - joint_moments(
+            p, theta - e, L, F, frame, effects, slide
+        )
+    return K / (2 * H)
+
+
+def random_case(p, slack=False):
+    theta = RNG.uniform(-0.3, 0.3, p.n_joints)
+    L = cable_lengths(p, theta) + RNG.normal(0, 5e-5, 4)
+    if slack:
+        L[1] += 1e-3  # far more than T_pre/k: cable 1 is slack
+    return theta, L, RNG.normal(0, 0.5, 3)
+
+
+@pytest.mark.parametrize("p", [RobotParams(), GRAVITY, RobotParams(n_joints=20)], ids=["nominal", "gravity", "n20"])
+@pytest.mark.parametrize("slack", [False, True])
+def test_moments_are_minus_energy_gradient(p, slack):
+    theta, L, F = random_case(p, slack)
+    if slack:
+        assert cable_tensions(p, theta, L)[1] == 0.0
+    eff = Effects(joint_stiffness=0.02)
+    assert np.abs(joint_moments(p, theta, L, F, effects=eff) - fd_moments(p, theta, L, F, eff)).max() < 1e-9
+
+
+@pytest.mark.parametrize("p", [RobotParams(), GRAVITY], ids=["nominal", "gravity"])
+@pytest.mark.parametrize("frame", ["base", "tip"])
+@pytest.mark.parametrize(
+    ("effects", "slide"),
+    [
+        (Effects(), None),
+        (Effects(cable_friction=0.15, joint_stiffness=0.01), np.array([1.0, -1.0, 0.0, 1.0])),
+    ],
+    ids=["frictionless", "friction"],
+)
+def test_stiffness_matches_finite_differences(p, frame, effects, slide):
+    for slack in (False, True):
+        theta, L, F = random_case(p, slack)
+        K = moments_and_stiffness(p, theta, L, F, frame, effects, slide).stiffness
+        assert np.abs(K - fd_stiffness(p, theta, L, F, frame, effects, slide)).max() < 1e-8
+
+
+def test_tip_frame_force_is_the_base_force_rotated():
+    p = RobotParams()
+    theta, L, F = random_case(p)
+    R = forward_kinematics(p, theta).tip_rotation
+    assert np.allclose(joint_moments(p, theta, L, F, "tip"), joint_moments(p, theta, L, R @ F, "base"))
+
+
+def test_tension_only_cables():
+    p = RobotParams()
+    theta = np.zeros(10)
+    L0 = cable_lengths(p, theta)
+    assert cable_tensions(p, theta, L0) == pytest.approx([5.0] * 4)
+    T = cable_tensions(p, theta, L0 + np.array([0, 1e-3, -1e-4, 0]))
+    assert T[1] == 0.0 and T[2] == pytest.approx(5.0 + p.k * 1e-4)
+
+
+def test_friction_lowers_distal_tension_when_hauling():
+    p = RobotParams()
+    theta = np.full(10, 0.2)
+    L = cable_lengths(p, theta)
+    M0 = joint_moments(p, theta, L, np.zeros(3))
+    Mh = joint_moments(p, theta, L, np.zeros(3), effects=Effects(cable_friction=0.2), slide=np.ones(4))
+    Mp = joint_moments(p, theta, L, np.zeros(3), effects=Effects(cable_friction=0.2), slide=-np.ones(4))
+    # the most distal joint sees the largest change, and haul/pay-out move it oppositely
+    d_h, d_p = np.abs(Mh - M0), np.abs(Mp - M0)
+    assert d_h[-1] > d_h[0] and d_p[-1] > d_p[0]
+    assert np.sign((Mh - M0)[-1]) == -np.sign((Mp - M0)[-1])
+
+
+@pytest.mark.parametrize(
+    ("theta", "L", "F", "frame", "message"),
+    [
+        (np.zeros(9), np.zeros(4), np.zeros(3), "base", "joint angles"),
+        (np.zeros(10), np.zeros(3), np.zeros(3), "base", "cable lengths"),
+        (np.zeros(10), np.zeros(4), [0, np.nan, 0], "base", "finite"),
+        (np.zeros(10), [0, 0, np.inf, 0], np.zeros(3), "base", "finite"),
+        (np.zeros(10), np.zeros(4), np.zeros(3), "world", "frame"),
+    ],
+)
+def test_bad_input_is_a_value_error(theta, L, F, frame, message):
+    with pytest.raises(ValueError, match=message):
+        joint_moments(RobotParams(), theta, L, F, frame)
