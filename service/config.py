@@ -1,0 +1,113 @@
+"""Zenoh session configuration shared by the service and every client.
+
+The embedded default needs no router: the service listens in peer mode on
+`DEFAULT_ENDPOINT` (loopback) and clients connect to it, with multicast scouting
+off so nothing leaves 127.0.0.1.  `--mode client --connect tcp/HOST:PORT` talks
+through a Zenoh router instead; `--zenoh-config FILE` hands a JSON5 file to Zenoh
+as is (explicit `--mode/--listen/--connect` options still override it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from solver.effects import NOMINAL, Effects
+from solver.params import RobotParams
+
+#: where the service listens, and clients connect, when nothing else is said.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7450"
+MODES = ("peer", "client", "router")
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """Mode, endpoints and an optional JSON5 file; `None` fields mean "Zenoh's own default"."""
+
+    mode: str | None = None
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast: bool = False
+
+    def build(self) -> zenoh.Config:
+        """The zenoh.Config: the file (if any), then these options on top."""
+        conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        if self.mode is not None:
+            if self.mode not in MODES:
+                raise ValueError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
+            conf.insert_json5("mode", json.dumps(self.mode))
+        if self.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+            # reconnect quickly when the other side restarts (defaults: 1 s .. 4 s)
+            conf.insert_json5("connect/retry", json.dumps(
+                {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}))
+        if self.config_file is None or self.multicast:
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        return conf
+
+    def open(self) -> zenoh.Session:
+        """Open a session with this configuration."""
+        return zenoh.open(self.build())
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
+    """Add --mode/--listen/--connect/--zenoh-config/--multicast; `role` is "service" or "client"."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", choices=MODES, default=None,
+                   help="Zenoh session mode (default: peer)")
+    default = ("listen on " if role == "service" else "connect to ") + DEFAULT_ENDPOINT
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help=f"endpoint to listen on, repeatable (default: {default} "
+                        "unless --connect or --zenoh-config is given)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. a router's tcp/127.0.0.1:7447; repeatable")
+    g.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="Zenoh JSON5 configuration file, passed to Zenoh as is")
+    g.add_argument("--multicast", action="store_true",
+                   help="enable multicast scouting (off by default so traffic stays on loopback)")
+
+
+def zenoh_options(args: argparse.Namespace, role: str) -> ZenohOptions:
+    """ZenohOptions from parsed arguments, filling in the embedded loopback default."""
+    listen, connect = tuple(args.listen), tuple(args.connect)
+    mode = args.mode
+    if not (listen or connect or args.zenoh_config):
+        if role == "service":
+            listen = (DEFAULT_ENDPOINT,)
+        else:
+            connect = (DEFAULT_ENDPOINT,)
+    if mode is None and not args.zenoh_config:
+        mode = "peer"
+    return ZenohOptions(mode, listen, connect, args.zenoh_config, args.multicast)
+
+
+def load_model(path: str | Path | None) -> tuple[RobotParams, Effects]:
+    """Robot parameters and effects from a TOML file (defaults when `path` is None).
+
+    The file holds SPEC §1 keys at the top level or in a `[robot]` table, and optionally
+    an `[effects]` table of `solver.effects.Effects` names (a fitted model).
+    """
+    if path is None:
+        return RobotParams(), NOMINAL
+    with open(path, "rb") as fh:
+        data = tomllib.load(fh)
+    effects = Effects.from_dict(data.pop("effects", {}))
+    robot = data["robot"] if isinstance(data.get("robot"), dict) else data
+    try:
+        return RobotParams.from_dict(robot), effects
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def model_name(effects: Effects) -> str:
+    """Name of the physics model: "nominal", or the SPEC §7 names of the effects switched on."""
+    on = sorted(effects.to_dict())
+    return "nominal" if not on else "nominal+" + "+".join(on)
