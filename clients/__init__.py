@@ -1,0 +1,1 @@
+"""Command-line programs of the `hrm` tool: everything a user runs."""

@@ -1,0 +1,98 @@
+"""`hrm bench solver`: time per real-time update against the paper's SLSQP method.
+
+On a 1 kHz sweep-and-load trajectory it measures, in one process: the median and p99
+time per `Estimator.update` and its tip error against the converged equilibrium; the
+same for SLSQP on Σ|M| warm-started from its previous solution (the paper's fmincon
+stand-in); their ratio; and how one update scales with the number of joints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from solver import Estimator, RobotParams, solve_equilibrium
+from solver.baselines import slsqp_equilibrium
+
+from .trajectories import command_at, sweep_and_load
+
+
+def _progress(iterable, desc: str, total: int):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # tqdm is a dev/diagnose extra; the benchmark runs without it
+        return iterable
+    return tqdm(iterable, desc=desc, total=total, file=sys.stderr, leave=False)
+
+
+def _trajectory(p: RobotParams, ticks: int, rate: float) -> tuple[list[np.ndarray], np.ndarray]:
+    t = np.arange(ticks) / rate
+    bx, by, F = sweep_and_load(t, period=ticks / rate)
+    return [command_at(p, a, b) for a, b in zip(bx, by, strict=True)], F
+
+
+def bench_estimator(p: RobotParams, ticks: int, rate: float, reference_every: int) -> dict[str, float]:
+    """Median/p99 update time (s) and max tip error (m) against converged equilibria."""
+    Ls, F = _trajectory(p, ticks, rate)
+    est = Estimator(p)
+    times, errors = np.empty(ticks), []
+    for k in _progress(range(ticks), f"estimator n={p.n_joints}", ticks):
+        t0 = time.perf_counter()
+        e = est.update(Ls[k], F[k])
+        times[k] = time.perf_counter() - t0
+        if k % reference_every == 0:
+            ref = solve_equilibrium(p, Ls[k], F[k], theta0=e.joint_angles)
+            errors.append(np.linalg.norm(ref.tip - e.tip))
+    return {"median": float(np.median(times)), "p99": float(np.percentile(times, 99)),
+            "tip_error": float(max(errors)) if errors else float("nan")}
+
+
+def bench_slsqp(p: RobotParams, ticks: int, rate: float, every: int) -> dict[str, float]:
+    """The same trajectory by SLSQP (every `every`-th tick, warm-started from the last)."""
+    Ls, F = _trajectory(p, ticks, rate)
+    theta, times, errors = None, [], []
+    for k in _progress(range(0, ticks, every), "SLSQP baseline", len(range(0, ticks, every))):
+        t0 = time.perf_counter()
+        e = slsqp_equilibrium(p, Ls[k], F[k], theta0=theta)
+        times.append(time.perf_counter() - t0)
+        theta = e.joint_angles
+        ref = solve_equilibrium(p, Ls[k], F[k], theta0=theta)
+        errors.append(np.linalg.norm(ref.tip - e.tip))
+    return {"median": float(np.median(times)), "p99": float(np.percentile(times, 99)),
+            "tip_error": float(max(errors))}
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register `bench solver` options on the `bench` sub-command's parsers."""
+    ap = subparsers.add_parser(
+        "solver", help="time the real-time estimator against the paper's SLSQP method",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("--ticks", type=int, default=2000, help="ticks of the 1 kHz trajectory (default 2000)")
+    ap.add_argument("--slsqp-every", type=int, default=20, help="run SLSQP on every k-th tick (default 20)")
+    ap.add_argument("--joints", type=int, nargs="+", default=[10, 20, 50, 100, 200],
+                    help="joint counts for the scaling table")
+    ap.add_argument("--scaling-ticks", type=int, default=400, help="ticks per joint count (default 400)")
+    ap.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the solver benchmark tables."""
+    rate = 1000.0
+    p = RobotParams()
+    est = bench_estimator(p, args.ticks, rate, reference_every=10)
+    base = bench_slsqp(p, args.ticks, rate, args.slsqp_every)
+    print(f"\nReal-time update vs SLSQP, n = 10, {args.ticks} ticks at 1 kHz (sweep 0-90-0 deg + 0-100 g)")
+    print(f"{'method':<22}{'median (us)':>12}{'p99 (us)':>12}{'max tip error (m)':>20}")
+    for name, r in (("Estimator.update", est), ("SLSQP (paper method)", base)):
+        print(f"{name:<22}{r['median'] * 1e6:>12.1f}{r['p99'] * 1e6:>12.1f}{r['tip_error']:>20.2e}")
+    print(f"speed-up (median SLSQP / median update): {base['median'] / est['median']:.0f}x")
+    print(f"\nScaling of one update with n_joints ({args.scaling_ticks} ticks at 1 kHz)")
+    print(f"{'n_joints':>9}{'median (us)':>13}{'p99 (us)':>12}{'max tip error (m)':>20}")
+    for n in args.joints:
+        r = bench_estimator(RobotParams(n_joints=n), args.scaling_ticks, rate, reference_every=50)
+        print(f"{n:>9}{r['median'] * 1e6:>13.1f}{r['p99'] * 1e6:>12.1f}{r['tip_error']:>20.2e}")
+    return 0
