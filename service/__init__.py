@@ -1,0 +1,1 @@
+"""The running estimator: wire schema, Zenoh node, Rerun logger and configuration."""

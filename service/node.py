@@ -1,0 +1,312 @@
+"""The Zenoh estimator service: one session, latest-wins inputs, one estimator thread.
+
+Data flow per cable-length message:
+
+    Zenoh callback: decode + validate + seq check  ──bad──► estimator/errors
+                    │ good
+                    ▼
+    LatestSlot (capacity 1: a newer command replaces an unread one, counted as dropped)
+                    │
+    estimator thread: Estimator.update(L, newest tip force)
+                    ├─ needs > rated tension at equilibrium ──► errors, warm start restored
+                    ├─► estimate/shape  (express, REAL_TIME, DROP)
+                    └─► Rerun logger slot (never blocks; see `service.viz`)
+
+Tip-force messages only replace the newest force.  Nothing queues without bound:
+the slot holds one command, the force one value, the statistics fixed rings.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from solver.effects import NOMINAL, Effects
+from solver.params import RobotParams
+from solver.sqp import Estimate, Estimator, solve_equilibrium
+
+from . import schema
+from .config import ZenohOptions, model_name
+from .schema import CableCommand, Keys, SchemaError, TipForce
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Everything `hrm serve` configures; see `clients.cli` for the options."""
+
+    robot: str = schema.DEFAULT_ROBOT
+    params: RobotParams = field(default_factory=RobotParams)
+    effects: Effects = NOMINAL
+    max_iterations: int = 2
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    rerun: str | None = None
+    viz_rate: float = 60.0
+    seq_timeout: float = 1.0
+
+    def describe(self) -> dict[str, Any]:
+        """Plain-value summary for the status queryable."""
+        z = self.zenoh
+        return {
+            "robot": self.robot, "max_iterations": self.max_iterations,
+            "rerun": self.rerun, "viz_rate": self.viz_rate, "seq_timeout": self.seq_timeout,
+            "zenoh": {"mode": z.mode, "listen": list(z.listen), "connect": list(z.connect),
+                      "config_file": z.config_file, "multicast": z.multicast},
+        }
+
+
+class LatestSlot:
+    """A one-item mailbox: `put` replaces an unread item (counted in `dropped`), `take` waits."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: Any = None
+        self.dropped = 0
+
+    def put(self, item: Any) -> None:
+        with self._cond:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = item
+            self._cond.notify()
+
+    def take(self, timeout: float) -> Any:
+        """The newest item, or None after `timeout` s without one."""
+        with self._cond:
+            if self._item is None:
+                self._cond.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+
+class RollingStats:
+    """The last `size` samples of a quantity, for percentiles (fixed memory)."""
+
+    def __init__(self, size: int = 4096) -> None:
+        self._buf = np.zeros(size)
+        self._n = 0
+
+    def add(self, x: float) -> None:
+        self._buf[self._n % self._buf.size] = x
+        self._n += 1
+
+    def summary(self) -> dict[str, float | int]:
+        """count, mean, p50, p90, p99 and max (same unit as the samples)."""
+        v = self._buf[: min(self._n, self._buf.size)]
+        if v.size == 0:
+            return {"count": 0}
+        p50, p90, p99 = np.percentile(v, [50, 90, 99])
+        return {"count": self._n, "mean": float(v.mean()), "p50": float(p50),
+                "p90": float(p90), "p99": float(p99), "max": float(v.max())}
+
+
+class Service:
+    """The running estimator node.  `start()`, then `close()` (idempotent) to shut down."""
+
+    def __init__(self, config: ServiceConfig) -> None:
+        self.config = config
+        self.keys = Keys(config.robot)
+        self.params = config.params
+        self.model = model_name(config.effects)
+        self.estimator = Estimator(config.params, config.effects, max_iterations=config.max_iterations)
+        self._commands = LatestSlot()
+        self._lock = threading.Lock()  # guards the force, the seq guard and the counters
+        self._force: TipForce | None = None
+        self._force_used = True
+        self._seq = schema.SeqGuard(config.seq_timeout)
+        self._received = {"cable_lengths": 0, "tip_force": 0, "markers": 0}
+        self._rejected = {"cable_lengths": 0, "tip_force": 0, "markers": 0}
+        self._forces_dropped = 0
+        self._estimated = 0
+        self._statuses = dict.fromkeys(schema.STATUSES, 0)
+        self.latency = RollingStats()
+        self.service_time = RollingStats()
+        self.solve_time = RollingStats()
+        self._stop = threading.Event()
+        self._started = time.time()
+        self._thread: threading.Thread | None = None
+        self._session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        self.viz = None
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def start(self) -> Service:
+        """Open Zenoh, declare everything (the liveliness token last), start the threads."""
+        if self.config.rerun:
+            from .viz import VizLogger  # rerun is imported only when a sink is asked for
+
+            self.viz = VizLogger(self.params, self.config.rerun, self.config.viz_rate,
+                                 app_id=f"hrm_{self.config.robot}")
+        s = self._session = self.config.zenoh.open()
+        k = self.keys
+        self._shape_pub = s.declare_publisher(
+            k.shape, express=True, priority=zenoh.Priority.REAL_TIME,
+            congestion_control=zenoh.CongestionControl.DROP)
+        self._error_pub = s.declare_publisher(k.errors)
+        self._thread = threading.Thread(target=self._run, name="estimator", daemon=True)
+        self._thread.start()
+        self._declared = [
+            self._shape_pub, self._error_pub,
+            s.declare_subscriber(k.cable_lengths, self._on_cable_lengths),
+            s.declare_subscriber(k.tip_force, self._on_tip_force),
+            s.declare_subscriber(k.markers, self._on_markers),
+            s.declare_queryable(k.status, self._on_status),
+        ]
+        self._declared.append(s.liveliness().declare_token(k.alive))
+        return self
+
+    def close(self) -> None:
+        """Stop estimating, withdraw the token and declarations, close Zenoh, flush Rerun."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        for d in reversed(self._declared):
+            d.undeclare()
+        self._declared = []
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        if self.viz is not None:
+            self.viz.close()
+            self.viz = None
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until `stop()` (True) or `timeout` s (False)."""
+        return self._stop.wait(timeout)
+
+    def stop(self) -> None:
+        """Ask `wait()` to return; safe from a signal handler."""
+        self._stop.set()
+
+    # -- input callbacks (Zenoh threads) -------------------------------------------------------
+    def _reject(self, name: str, key: str, exc: SchemaError | ValueError) -> None:
+        with self._lock:
+            self._rejected[name] += 1
+        seq = exc.seq if isinstance(exc, SchemaError) else None
+        self._error_pub.put(schema.encode_error(time.time(), str(exc), key, seq))
+
+    def _admit(self, name: str, key: str, sample: zenoh.Sample, decode: Any) -> Any:
+        """Count, decode, validate and seq-check one input; None (and an error) if bad."""
+        with self._lock:
+            self._received[name] += 1
+        try:
+            msg = decode(sample.payload.to_bytes())
+            with self._lock:
+                self._seq.check(key, msg.seq, time.monotonic())
+        except SchemaError as exc:
+            self._reject(name, key, exc)
+            return None
+        return msg
+
+    def _on_cable_lengths(self, sample: zenoh.Sample) -> None:
+        arrived = time.perf_counter()
+        cmd = self._admit("cable_lengths", self.keys.cable_lengths, sample,
+                          schema.decode_cable_lengths)
+        if cmd is not None:
+            self._commands.put((cmd, arrived))
+
+    def _on_tip_force(self, sample: zenoh.Sample) -> None:
+        force = self._admit("tip_force", self.keys.tip_force, sample, schema.decode_tip_force)
+        if force is not None:
+            with self._lock:
+                if not self._force_used:
+                    self._forces_dropped += 1
+                self._force, self._force_used = force, False
+
+    def _on_markers(self, sample: zenoh.Sample) -> None:
+        n = self.params.n_joints
+        obs = self._admit("markers", self.keys.markers, sample,
+                          lambda b: schema.decode_markers(b, n))
+        if obs is not None and self.viz is not None:
+            self.viz.submit_measurement(obs)
+
+    # -- estimation (its own thread) ----------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            item = self._commands.take(timeout=0.1)
+            if item is not None:
+                self._estimate(*item)
+
+    def _estimate(self, cmd: CableCommand, arrived: float) -> None:
+        with self._lock:
+            force, self._force_used = self._force, True
+        F = np.zeros(3) if force is None else force.force
+        frame = "base" if force is None else force.frame
+        saved = self.estimator.joint_angles
+        try:
+            est = self.estimator.update(cmd.lengths, F, frame=frame)
+            self._check_rated_tension(est, cmd, F, frame, saved)
+        except ValueError as exc:
+            self.estimator.reset(theta0=saved)
+            self._reject("cable_lengths", self.keys.cable_lengths,
+                         SchemaError(str(exc), cmd.seq))
+            return
+        input_seq = (cmd.seq, -1 if force is None else force.seq)
+        input_t = cmd.t if force is None else max(cmd.t, force.t)
+        now = time.time()
+        self._shape_pub.put(schema.encode_shape(now, self._estimated, est, input_seq,
+                                                input_t, self.model))
+        done = time.perf_counter()
+        self._estimated += 1
+        self._statuses[est.status] += 1
+        latency = now - cmd.t
+        self.latency.add(latency)
+        self.service_time.add(done - arrived)
+        self.solve_time.add(est.solve_time)
+        if self.viz is not None:
+            self.viz.submit(cmd, F, est, latency)
+
+    def _check_rated_tension(
+        self, est: Estimate, cmd: CableCommand, F: np.ndarray, frame: str,
+        saved: np.ndarray | None,
+    ) -> None:
+        """ValueError if the command's equilibrium needs more than the rated tension.
+
+        The tick estimate is a cheap first test; only when it exceeds the rating is the
+        equilibrium solved to convergence (from the previous state) to confirm.
+        """
+        rated = self.params.cable_rated_tension
+        if float(np.max(est.tensions)) <= rated:
+            return
+        ref = solve_equilibrium(self.params, cmd.lengths, F, theta0=saved, frame=frame,
+                                effects=self.config.effects)
+        worst = float(np.max(ref.tensions))
+        if worst > rated:
+            j = int(np.argmax(ref.tensions))
+            raise ValueError(f"command needs {worst:.1f} N in cable {j} at equilibrium, more "
+                             f"than the rated {rated:.1f} N; rejected, state kept")
+
+    # -- status queryable -----------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        """Configuration, parameters, model, counters and latency statistics (SI units)."""
+        with self._lock:
+            received = dict(self._received)
+            rejected = dict(self._rejected)
+            forces_dropped = self._forces_dropped
+        dropped = {"cable_lengths": self._commands.dropped, "tip_force": forces_dropped}
+        return {
+            "t": time.time(), "pid": os.getpid(), "uptime": time.time() - self._started,
+            "keys": {name: getattr(self.keys, name) for name in (
+                "cable_lengths", "tip_force", "markers", "shape", "status", "errors", "alive")},
+            "config": self.config.describe(),
+            "params": self.params.to_dict(),
+            "model": self.model, "effects": self.config.effects.to_dict(),
+            "counters": {
+                "received": sum(received.values()), "estimated": self._estimated,
+                "dropped": sum(dropped.values()), "rejected": sum(rejected.values()),
+                "received_by_key": received, "dropped_by_key": dropped,
+                "rejected_by_key": rejected, "statuses": dict(self._statuses),
+            },
+            "latency": self.latency.summary(),
+            "service_time": self.service_time.summary(),
+            "solve_time": self.solve_time.summary(),
+        }
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.status, schema.encode_map(self.status()))

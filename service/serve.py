@@ -1,0 +1,85 @@
+"""`hrm serve` / `python -m service`: options, signal handling and the service's lifetime."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from types import FrameType
+
+from . import schema
+from .config import add_zenoh_arguments, load_model, zenoh_options
+from .node import Service, ServiceConfig
+
+RERUN_HELP = (
+    "Rerun sink for live visualisation: FILE.rrd (save to a file), 'spawn' (start a "
+    "local viewer), 'connect' or 'connect=URL' (a running viewer, default "
+    "rerun+http://127.0.0.1:9876/proxy), 'serve' (host the web viewer), or 'off' (default)"
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of `hrm serve`."""
+    parser.add_argument("--robot-toml", metavar="FILE", default=None,
+                        help="robot parameters (SPEC §1 TOML, optional [effects] table); "
+                             "default: the paper's prototype")
+    parser.add_argument("--robot", default=schema.DEFAULT_ROBOT,
+                        help="robot id in the key expressions hrm/{robot}/... (default: %(default)s)")
+    parser.add_argument("--iterations", type=int, default=2, metavar="N",
+                        help="SQP iterations per tick, the real-time budget (default: %(default)s)")
+    parser.add_argument("--rerun", default="off", metavar="SINK", help=RERUN_HELP)
+    parser.add_argument("--viz-rate", type=float, default=60.0, metavar="HZ",
+                        help="most 3-D Rerun frames per second; time series keep every "
+                             "estimate (default: %(default)s)")
+    parser.add_argument("--seq-timeout", type=float, default=1.0, metavar="S",
+                        help="after this many seconds without input on a key, a seq may start "
+                             "again from any value (a restarted publisher) (default: %(default)s)")
+    add_zenoh_arguments(parser, "service")
+
+
+def config_from_args(args: argparse.Namespace) -> ServiceConfig:
+    """ServiceConfig from parsed `hrm serve` options."""
+    params, effects = load_model(args.robot_toml)
+    if args.iterations < 1:
+        raise ValueError("--iterations must be >= 1")
+    return ServiceConfig(
+        robot=args.robot, params=params, effects=effects, max_iterations=args.iterations,
+        zenoh=zenoh_options(args, "service"),
+        rerun=None if args.rerun == "off" else args.rerun,
+        viz_rate=args.viz_rate, seq_timeout=args.seq_timeout,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the service until SIGINT or SIGTERM, then shut down cleanly."""
+    service = Service(config_from_args(args))
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        service.stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    service.start()
+    z = service.config.zenoh
+    print(f"hrm serve: robot {args.robot!r}, model {service.model}, "
+          f"listen {list(z.listen)}, connect {list(z.connect)}, rerun {args.rerun}; "
+          "ready (Ctrl-C to stop)", flush=True)
+    try:
+        while not service.wait(0.5):
+            pass
+    finally:
+        service.close()
+        c = service.status()["counters"]
+        print(f"hrm serve: stopped after {c['estimated']} estimates "
+              f"({c['dropped']} dropped, {c['rejected']} rejected)", flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m service", description=__doc__)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,201 @@
+"""Live Rerun visualisation of the estimates, off the estimation path.
+
+The estimator thread only appends a tuple to a bounded deque (O(1), never blocks;
+when the logger falls behind the oldest rows are lost, never the estimator's time).
+The logger thread wakes `rate` times a second, sends every queued row's scalars as
+columns (full-rate time series at little cost) and draws the newest one in 3-D.
+
+Entities (all lengths m, forces N, times s):
+
+- `robot/segments`   Cylinders3D, one per segment at its frame
+- `robot/backbone`   LineStrips3D base - contact points - tip, coloured by max tension
+- `robot/cables`     LineStrips3D, the four cable paths, each coloured by its tension
+- `robot/markers`, `robot/tip`, `robot/tip_trail`   estimated markers, tip and trail
+- `robot/kinematic`  the paper's equal-angle shape for the same command (ghost)
+- `robot/measured/markers`, `robot/measured/tip`    from `sensor/markers`, when sent
+- `series/tension/{j}`, `series/measured_tension/{j}`, `series/moment_residual`,
+  `series/solve_time`, `series/latency`, `series/iterations`
+
+Timelines: `time` (the command's message time t) and `seq` (its seq).
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from typing import Any
+
+import numpy as np
+
+from solver.kinematics import forward_kinematics, is_pan, tip_quaternion
+from solver.params import RobotParams
+from solver.sqp import kinematic_guess
+
+from .schema import CableCommand, MarkerObservation
+
+DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
+TRAIL_POINTS = 300
+LOW_COLOUR = np.array([60, 120, 255])
+HIGH_COLOUR = np.array([255, 60, 40])
+
+
+def open_recording(app_id: str, sink: str) -> Any:
+    """A rerun RecordingStream writing to `sink` (FILE.rrd, spawn, connect[=URL], serve)."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(app_id)
+    if sink.endswith(".rrd"):
+        rec.save(sink)
+    elif sink == "spawn":
+        rec.spawn()
+    elif sink == "connect" or sink.startswith("connect="):
+        rec.connect_grpc(sink.partition("=")[2] or DEFAULT_VIEWER_URL)
+    elif sink == "serve":
+        url = rec.serve_grpc()
+        rr.serve_web_viewer(connect_to=url, open_browser=False)
+        print(f"rerun: web viewer serving {url}", flush=True)
+    else:
+        raise ValueError(f"unknown Rerun sink {sink!r}: use FILE.rrd, spawn, connect[=URL], "
+                         "serve or off")
+    return rec
+
+
+def tension_colours(T: np.ndarray, rated: float) -> np.ndarray:
+    """RGB (m, 3) uint8 from blue (slack) to red (rated tension) for tensions T (m,) N."""
+    s = np.clip(np.asarray(T, dtype=float) / rated, 0.0, 1.0)[:, None]
+    return ((1 - s) * LOW_COLOUR + s * HIGH_COLOUR).astype(np.uint8)
+
+
+def cable_paths(p: RobotParams, theta: np.ndarray) -> np.ndarray:
+    """Points of the four cable paths (4, 2n, 3) m: per joint, exit from i-1 and entry to i.
+
+    SPEC §3: the cable leaves segment i-1 at U_{i-1}·(hx, hy, +c) and enters segment i at
+    D_i·(hx, hy, -c), with D_i = U_i·Tz(d).
+    """
+    fk = forward_kinematics(p, theta)
+    n = p.n_joints
+    hx, hy = p.holes[:, 0], p.holes[:, 1]
+    pp = np.where(is_pan(n)[:, None], hy[None, :], hx[None, :])      # (n, 4)
+    c = np.sqrt(p.rolling_radius**2 - pp**2)
+    local_out = np.stack([np.broadcast_to(hx, (n, 4)), np.broadcast_to(hy, (n, 4)), c], -1)
+    local_in = local_out * np.array([1.0, 1.0, -1.0]) + np.array([0.0, 0.0, p.d])
+    R, o = fk.R_up, fk.o_up
+    exits = np.einsum("iab,ijb->jia", R[:-1], local_out) + o[:-1][None]
+    entries = np.einsum("iab,ijb->jia", R[1:], local_in) + o[1:][None]
+    return np.stack([exits, entries], axis=2).reshape(4, 2 * n, 3)
+
+
+def backbone(p: RobotParams, theta: np.ndarray) -> tuple[np.ndarray, Any]:
+    """Backbone points base - contact points - tip (n+2, 3) m, and the frames."""
+    fk = forward_kinematics(p, theta)
+    return np.vstack([fk.o_up[:1], fk.contacts, fk.tip[None]]), fk
+
+
+class VizLogger:
+    """Streams estimates to Rerun from its own thread, at most `rate` 3-D frames per second."""
+
+    def __init__(self, params: RobotParams, sink: str, rate: float = 60.0,
+                 app_id: str = "hrm", queue: int = 8192) -> None:
+        import rerun as rr
+
+        self._rr = rr
+        self.params = params
+        self.period = 1.0 / rate
+        self.rec = open_recording(app_id, sink)
+        self._rows: collections.deque = collections.deque(maxlen=queue)
+        self._measured: MarkerObservation | None = None
+        self._trail: collections.deque = collections.deque(maxlen=TRAIL_POINTS)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rerun-logger", daemon=True)
+        self._thread.start()
+
+    # -- called from the estimator / Zenoh threads: O(1), never blocks ----------------------
+    def submit(self, cmd: CableCommand, F: np.ndarray, est: Any, latency: float) -> None:
+        """Queue one estimate (dropping the oldest queued one if the logger lags)."""
+        self._rows.append((cmd, F, est, latency))
+
+    def submit_measurement(self, obs: MarkerObservation) -> None:
+        """Keep the newest measured tip/markers for the next frame."""
+        self._measured = obs
+
+    def close(self) -> None:
+        """Log what is queued, stop the thread and flush the sink."""
+        self._stop.set()
+        self._thread.join(timeout=10.0)
+        self.rec.flush(timeout_sec=10.0)
+        self.rec.disconnect()
+
+    # -- logger thread -------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self._flush_rows()
+        self._flush_rows()
+
+    def _flush_rows(self) -> None:
+        rows = []
+        while self._rows:
+            rows.append(self._rows.popleft())
+        if rows:
+            self._log_series(rows)
+            self._log_frame(*rows[-1])
+        obs, self._measured = self._measured, None
+        if obs is not None:
+            self._log_measurement(obs)
+
+    def _log_series(self, rows: list[tuple]) -> None:
+        rr, rec = self._rr, self.rec
+        seq = np.array([r[0].seq for r in rows])
+        t = np.array([r[0].t for r in rows])
+        idx = [rr.TimeColumn("seq", sequence=seq), rr.TimeColumn("time", timestamp=t)]
+        T = np.array([r[2].tensions for r in rows])
+        cols = {f"series/tension/{j}": T[:, j] for j in range(4)}
+        measured = [r for r in rows if r[0].tensions is not None]
+        if len(measured) == len(rows):
+            Tm = np.array([r[0].tensions for r in rows])
+            cols.update({f"series/measured_tension/{j}": Tm[:, j] for j in range(4)})
+        cols["series/moment_residual"] = np.array([r[2].moment_residual for r in rows])
+        cols["series/solve_time"] = np.array([r[2].solve_time for r in rows])
+        cols["series/latency"] = np.array([r[3] for r in rows])
+        cols["series/iterations"] = np.array([r[2].iterations for r in rows], dtype=float)
+        for path, values in cols.items():
+            rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
+
+    def _set_time(self, seq: int, t: float) -> None:
+        self.rec.set_time("seq", sequence=seq)
+        self.rec.set_time("time", timestamp=t)
+
+    def _log_frame(self, cmd: CableCommand, F: np.ndarray, est: Any, latency: float) -> None:
+        rr, rec, p = self._rr, self.rec, self.params
+        self._set_time(cmd.seq, cmd.t)
+        theta = est.joint_angles
+        points, fk = backbone(p, theta)
+        rated = p.cable_rated_tension
+        centres = fk.o_up + fk.R_up[:, :, 2] * (p.d + p.segment_height / 2 - p.rolling_radius)
+        quats = np.array([tip_quaternion(R) for R in fk.R_up])
+        rec.log("robot/segments", rr.Cylinders3D(
+            lengths=np.full(p.n_joints + 1, p.segment_height),
+            radii=np.full(p.n_joints + 1, 1.25 * p.hole_radius),
+            centers=centres, quaternions=quats, colors=[180, 180, 190]))
+        rec.log("robot/backbone", rr.LineStrips3D(
+            [points], colors=tension_colours([np.max(est.tensions)], rated), radii=2e-4))
+        rec.log("robot/cables", rr.LineStrips3D(
+            list(cable_paths(p, theta)), colors=tension_colours(est.tensions, rated),
+            radii=1.5e-4, labels=[f"T{j} {T:.1f} N" for j, T in enumerate(est.tensions)]))
+        rec.log("robot/markers", rr.Points3D(est.markers, radii=4e-4, colors=[255, 200, 0]))
+        rec.log("robot/tip", rr.Points3D(est.tip[None], radii=6e-4, colors=[255, 255, 255]))
+        self._trail.append(est.tip)
+        rec.log("robot/tip_trail", rr.LineStrips3D([np.array(self._trail)], radii=1e-4,
+                                                   colors=[200, 200, 200]))
+        ghost, _ = backbone(p, kinematic_guess(p, cmd.lengths))
+        rec.log("robot/kinematic", rr.LineStrips3D([ghost], radii=2e-4,
+                                                   colors=[[150, 150, 150, 90]]))
+
+    def _log_measurement(self, obs: MarkerObservation) -> None:
+        rr = self._rr
+        self._set_time(obs.seq, obs.t)
+        if obs.markers is not None:
+            self.rec.log("robot/measured/markers",
+                         rr.Points3D(obs.markers, radii=5e-4, colors=[0, 255, 120]))
+        if obs.tip is not None:
+            self.rec.log("robot/measured/tip",
+                         rr.Points3D(obs.tip[None], radii=7e-4, colors=[0, 255, 120]))

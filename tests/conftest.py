@@ -1,0 +1,163 @@
+"""Shared helpers for the service tests: free ports, the service in a subprocess, Zenoh clients.
+
+Every test uses real Zenoh sessions on 127.0.0.1 with multicast scouting off and a port
+of its own; the service runs as `python -m service` in a child process.
+"""
+
+from __future__ import annotations
+
+import queue
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from service import schema
+from service.config import ZenohOptions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServiceProcess:
+    """`python -m service` listening on its own loopback port."""
+
+    def __init__(self, endpoint: str, robot: str, extra: list[str], log: Path) -> None:
+        self.endpoint, self.robot, self.extra, self.log = endpoint, robot, extra, log
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> ServiceProcess:
+        cmd = [sys.executable, "-m", "service", "--listen", self.endpoint,
+               "--robot", self.robot, *self.extra]
+        self._out = open(self.log, "a")
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self._out, stderr=subprocess.STDOUT)
+        return self
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGTERM, wait, return the exit code (kill if it hangs)."""
+        assert self.proc is not None
+        self.proc.terminate()
+        try:
+            rc = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait(timeout)
+        self._out.close()
+        return rc
+
+    def output(self) -> str:
+        return self.log.read_text()
+
+
+class Client:
+    """A Zenoh peer connected to the service, collecting shapes and errors in queues."""
+
+    def __init__(self, endpoint: str, robot: str) -> None:
+        self.keys = schema.Keys(robot)
+        self.session = ZenohOptions(mode="peer", connect=(endpoint,)).open()
+        self.shapes: queue.Queue = queue.Queue()
+        self.errors: queue.Queue = queue.Queue()
+        self._subs = [
+            self.session.declare_subscriber(
+                self.keys.shape, lambda s: self.shapes.put(schema.decode_shape(s.payload.to_bytes()))),
+            self.session.declare_subscriber(
+                self.keys.errors, lambda s: self.errors.put(schema.decode_map(s.payload.to_bytes()))),
+        ]
+        self._seq = {"cable_lengths": 0, "tip_force": 0}
+
+    def status(self, timeout: float = 2.0) -> dict[str, Any] | None:
+        for reply in self.session.get(self.keys.status, timeout=timeout):
+            if reply.ok is not None:
+                return schema.decode_map(reply.ok.payload.to_bytes())
+        return None
+
+    def wait_ready(self, timeout: float = 20.0) -> dict[str, Any]:
+        """Poll the status queryable until the service answers."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            st = self.status(timeout=0.5)
+            if st is not None:
+                return st
+            time.sleep(0.1)
+        raise TimeoutError("service did not answer its status queryable")
+
+    def alive(self) -> bool:
+        replies = list(self.session.liveliness().get(self.keys.alive, timeout=1.0))
+        return any(r.ok is not None for r in replies)
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload)
+
+    def send_lengths(self, lengths: Any, seq: int | None = None, **extra: Any) -> int:
+        seq = self._next("cable_lengths", seq)
+        self.put_raw(self.keys.cable_lengths, schema.encode_cable_lengths(
+            time.time(), seq, lengths, extra.get("tensions")))
+        return seq
+
+    def send_force(self, force: Any, seq: int | None = None, frame: str = "base") -> int:
+        seq = self._next("tip_force", seq)
+        self.put_raw(self.keys.tip_force, schema.encode_tip_force(time.time(), seq, force, frame))
+        return seq
+
+    def _next(self, name: str, seq: int | None) -> int:
+        if seq is None:
+            seq = self._seq[name]
+        self._seq[name] = seq + 1
+        return seq
+
+    def next_shape(self, timeout: float = 5.0) -> dict[str, Any]:
+        return self.shapes.get(timeout=timeout)
+
+    def next_error(self, timeout: float = 5.0) -> dict[str, Any]:
+        return self.errors.get(timeout=timeout)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def service_factory(endpoint: str, tmp_path: Path) -> Iterator[Any]:
+    """Start services (`factory(*extra_args)`), all stopped at teardown."""
+    started: list[ServiceProcess] = []
+
+    def factory(*extra: str, robot: str = "test") -> ServiceProcess:
+        svc = ServiceProcess(endpoint, robot, list(extra), tmp_path / "service.log").start()
+        started.append(svc)
+        return svc
+
+    yield factory
+    for svc in started:
+        if svc.proc is not None and svc.proc.poll() is None:
+            svc.stop()
+
+
+@pytest.fixture
+def client_factory(endpoint: str) -> Iterator[Any]:
+    clients: list[Client] = []
+
+    def factory(robot: str = "test") -> Client:
+        c = Client(endpoint, robot)
+        clients.append(c)
+        return c
+
+    yield factory
+    for c in clients:
+        c.close()
