@@ -35,6 +35,7 @@ from .statics import (
     check_vector,
     combine_terms,
     configuration_terms,
+    potential_from_terms,
 )
 
 #: max |M| (N·m) below which `solve_equilibrium` stops.
@@ -73,6 +74,8 @@ class Estimate:
 
 def moment_residual(moments: np.ndarray, theta: np.ndarray, limit: float) -> float:
     """max |M_i| over joints, where a moment pushing a joint into its stop counts as zero."""
+    if np.abs(theta).max() < limit - LIMIT_SLACK:
+        return float(np.abs(moments).max())
     at_upper = theta >= limit - LIMIT_SLACK
     at_lower = theta <= -limit + LIMIT_SLACK
     m = np.where(at_upper, np.minimum(moments, 0.0), moments)
@@ -209,9 +212,11 @@ class Estimator:
         self._last_L = L.copy()
         return self._slide
 
-    def _terms(self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str) -> StaticsTerms:
+    def _terms(
+        self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str, with_stiffness: bool = True
+    ) -> StaticsTerms:
         """Statics of the model this estimator runs, at the configuration of `geo`."""
-        return combine_terms(self.params, geo, L, F, frame, self.effects, self._slide)
+        return combine_terms(self.params, geo, L, F, frame, self.effects, self._slide, with_stiffness)
 
     def update(
         self,
@@ -262,28 +267,43 @@ class Estimator:
         geo = self._geometry
         if geo is None or geo.theta is not theta:
             geo = configuration_terms(p, theta)
-        terms = self._terms(geo, L, F, frame)
+        terms = self._terms(geo, L, F, frame, with_stiffness=False)
         res = moment_residual(terms.moments, theta, lim)
         if not np.isfinite(res):
             raise ValueError("the model is not finite at the warm start")
+        conservative = frame == "base" and not self.effects.cable_friction
+        energy = potential_from_terms(p, geo, terms, L, F, self.effects) if conservative else 0.0
+        radius = self.trust_radius
         it, degraded = 0, False
         while it < budget and res > tol:
             it += 1
+            if terms.stiffness is None:
+                terms = self._terms(geo, L, F, frame)
             scale = max(-float(np.trace(terms.stiffness)) / p.n_joints, 1e-9)
             H = convexified_hessian(terms.stiffness, 1e-6 * scale)
-            lo = np.maximum(-lim - theta, -self.trust_radius)
-            hi = np.minimum(lim - theta, self.trust_radius)
+            lo = np.maximum(-lim - theta, -radius)
+            hi = np.minimum(lim - theta, radius)
             step = self._qp.solve(H / scale, -terms.moments / scale, lo, hi)
             if step is None:
                 degraded = True
                 break
             trial = theta + step
             trial_geo = configuration_terms(p, trial)
-            trial_terms = self._terms(trial_geo, L, F, frame)
+            trial_terms = self._terms(trial_geo, L, F, frame, with_stiffness=False)
             trial_res = moment_residual(trial_terms.moments, trial, lim)
             if not np.isfinite(trial_res):
                 degraded = True
                 break
+            if conservative:
+                # trust-region test on the energy: keep steps that achieve a fair share of the
+                # decrease the quadratic model promised, shrink the region otherwise
+                trial_energy = potential_from_terms(p, trial_geo, trial_terms, L, F, self.effects)
+                promised = float(terms.moments @ step - 0.5 * step @ H @ step)
+                floor = 1e-13 * (abs(energy) + 1e-12)
+                if energy - trial_energy < 0.1 * promised - floor:
+                    radius = max(float(np.abs(step).max()) / 4, 1e-6)
+                    continue
+                energy = trial_energy
             theta, geo, terms, res = trial, trial_geo, trial_terms, trial_res
         self._geometry = geo
         return theta, terms, res, it, degraded

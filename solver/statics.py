@@ -98,6 +98,11 @@ def load_moments_and_stiffness(
     return M, upper + upper.T + np.diag(diag)
 
 
+def diagonal(K: np.ndarray) -> np.ndarray:
+    """Writable view of the diagonal of a square C-contiguous matrix."""
+    return K.reshape(-1)[:: K.shape[0] + 1]
+
+
 @lru_cache(maxsize=32)
 def _upper_mask(n: int) -> np.ndarray:
     """(n, n) mask of a <= b, to mirror a symmetric matrix's upper triangle."""
@@ -114,7 +119,7 @@ def tip_force_stiffness(geo: Geometry, F: np.ndarray) -> np.ndarray:
     """
     A = geo.frames.axes @ cross(geo.tip_jacobian, F).T
     K = np.where(_upper_mask(A.shape[0]), A, A.T)
-    K[np.diag_indices_from(K)] -= geo.contact_roll @ F
+    diagonal(K)[:] -= geo.contact_roll @ F
     return K
 
 
@@ -152,10 +157,11 @@ def configuration_terms(p: RobotParams, theta: np.ndarray) -> Geometry:
 
 @dataclass(frozen=True)
 class StaticsTerms:
-    """Moments M (n,) N·m, their Jacobian K = ∂M/∂θ (n,n) N·m/rad, tensions (4,) N, frames."""
+    """Moments M (n,) N·m, their Jacobian K = ∂M/∂θ (n,n) N·m/rad (None when not asked
+    for), actuator-side tensions (4,) N, frames."""
 
     moments: np.ndarray
-    stiffness: np.ndarray
+    stiffness: np.ndarray | None
     tensions: np.ndarray
     frames: Frames
 
@@ -168,33 +174,44 @@ def combine_terms(
     frame: str = "base",
     effects: Effects = NOMINAL,
     slide: np.ndarray | None = None,
+    with_stiffness: bool = True,
 ) -> StaticsTerms:
-    """M and K at `geo` for commands L (m), tip force F (N) in `frame`: the cheap, per-input part."""
-    G, G2 = geo.dg, geo.d2g
+    """M (and K unless `with_stiffness` is False) at `geo` for commands L (m), tip force F (N)
+    in `frame`: the cheap, per-input part of the statics."""
+    G = geo.dg
     T = np.maximum(0.0, p.pretension + p.k * (geo.lengths - L))
-    dT = p.k * (T > 0)  # ∂T_j/∂l_j
     mu = effects.cable_friction
-    if mu > 0 and slide is not None and np.any(slide):
+    friction = mu > 0 and slide is not None and np.any(slide)
+    if friction:
         fac, _, dbeta = friction_factors(geo.theta, mu, np.asarray(slide, dtype=float))
         TG = T * fac * G  # T_ij·∂g_ij/∂θ_i
         M = -TG.sum(axis=1)
-        K = -(fac * G * dT) @ G.T - np.diag((T * fac * G2).sum(axis=1))
-        K += (mu * (TG * slide).sum(axis=1))[:, None] * dbeta
     else:
         M = -G @ T
-        K = -(G * dT) @ G.T - np.diag(G2 @ T)
     fk = geo.frames
     F_base = fk.tip_rotation @ F if frame == "tip" else F
     M += geo.tip_jacobian @ F_base
+    if geo.gravity is not None:
+        M += geo.gravity[0]
+    if effects.joint_stiffness:
+        M -= effects.joint_stiffness * geo.theta
+    if not with_stiffness:
+        return StaticsTerms(M, None, T, fk)
+    dT = p.k * (T > 0)  # ∂T_j/∂l_j
+    if friction:
+        K = -(fac * G * dT) @ G.T
+        diagonal(K)[:] -= (T * fac * geo.d2g).sum(axis=1)
+        K += (mu * (TG * slide).sum(axis=1))[:, None] * dbeta
+    else:
+        K = -(G * dT) @ G.T
+        diagonal(K)[:] -= geo.d2g @ T
     K += tip_force_stiffness(geo, F_base)
     if frame == "tip":
         K += cross(F_base, geo.tip_jacobian) @ fk.axes.T
     if geo.gravity is not None:
-        M += geo.gravity[0]
         K += geo.gravity[1]
     if effects.joint_stiffness:
-        M -= effects.joint_stiffness * geo.theta
-        K -= effects.joint_stiffness * np.eye(p.n_joints)
+        diagonal(K)[:] -= effects.joint_stiffness
     return StaticsTerms(M, K, T, fk)
 
 
@@ -214,6 +231,22 @@ def moments_and_stiffness(
     """
     geo = configuration_terms(p, np.asarray(theta, dtype=float))
     return combine_terms(p, geo, L, F, frame, effects, slide)
+
+
+def potential_from_terms(
+    p: RobotParams, geo: Geometry, terms: StaticsTerms, L: np.ndarray, F: np.ndarray,
+    effects: Effects = NOMINAL,
+) -> float:
+    """U(θ) (J) from already computed geometry and tensions, for a base-frame tip force."""
+    stretch = np.maximum(0.0, geo.lengths - L + p.pretension / p.k)
+    fk = geo.frames
+    U = 0.5 * p.k * float(stretch @ stretch) - float(F @ fk.tip)
+    if p.has_gravity:
+        g = np.asarray(p.gravity)
+        U -= p.tip_mass * float(g @ fk.tip) + p.segment_mass * float(fk.com.sum(axis=0) @ g)
+    if effects.joint_stiffness:
+        U += 0.5 * effects.joint_stiffness * float(geo.theta @ geo.theta)
+    return U
 
 
 def joint_moments(
@@ -243,10 +276,5 @@ def potential_energy(
     theta = check_vector("joint angles", theta, p.n_joints)
     L = check_vector("cable lengths", L, 4)
     F = check_vector("tip force", F, 3)
-    fk = forward_kinematics(p, theta)
-    stretch = np.maximum(0.0, cable_lengths(p, theta) - L + p.pretension / p.k)
-    U = 0.5 * p.k * float(stretch @ stretch) - float(F @ fk.tip)
-    if p.has_gravity:
-        g = np.asarray(p.gravity)
-        U -= p.tip_mass * float(g @ fk.tip) + p.segment_mass * float(fk.com.sum(axis=0) @ g)
-    return U + 0.5 * effects.joint_stiffness * float(theta @ theta)
+    geo = configuration_terms(p, theta)
+    return potential_from_terms(p, geo, combine_terms(p, geo, L, F, with_stiffness=False), L, F, effects)
