@@ -1,0 +1,162 @@
+"""`hrm record FILE`: record a robot's traffic (inputs and estimates) to a SPEC §6 CSV.
+
+One row per cable-length command received, in arrival order:
+
+- `t`, `L_*`: the command's message time (s since the epoch) and lengths (m);
+  `F_*`: the tip force the estimate used (else the newest one received), base frame, N;
+  `T_*`: the command's load-cell tensions, when the commands carry them (N).
+- `tip_*`, `m{i}_*`: the measured tip and markers from `sensor/markers` (m) when the
+  traffic has them; otherwise `tip_*` is the estimated tip and `tip_measured` is 0.
+- extra columns: `seq`, `tip_measured`, and the estimate that used the command:
+  `est_tip_*` (m), `est_T_*` (N), `est_theta_{i}` (rad), `est_moment_residual` (N·m),
+  `est_solve_time` (s), `est_latency` (s, receipt time minus the command's t);
+  NaN when the command was conflated away (dropped).
+
+`hrm replay` and the diagnosis tool read it back with `clients.recording.read_recording`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from clients.recording import write_recording
+from clients.sim import open_session
+from service import schema
+from service.config import add_zenoh_arguments
+
+
+class Recorder:
+    """Collects the traffic of one robot id from Zenoh callbacks."""
+
+    def __init__(self, session: zenoh.Session, robot: str) -> None:
+        self.keys = schema.Keys(robot)
+        self._lock = threading.Lock()
+        self.commands: list[dict[str, Any]] = []
+        self._by_seq: dict[int, dict[str, Any]] = {}
+        self._forces: dict[int, np.ndarray] = {}
+        self._force = np.zeros(3)
+        handlers = {self.keys.cable_lengths: self._on_command, self.keys.tip_force: self._on_force,
+                    self.keys.markers: self._on_markers, self.keys.shape: self._on_shape}
+        self._subs = [session.declare_subscriber(k, self._guard(h)) for k, h in handlers.items()]
+
+    @staticmethod
+    def _guard(handler: Any) -> Any:
+        """Skip payloads that break the contract (the service reports those)."""
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                handler(sample.payload.to_bytes())
+            except schema.SchemaError:
+                pass
+        return cb
+
+    def _on_command(self, payload: bytes) -> None:
+        cmd = schema.decode_cable_lengths(payload)
+        with self._lock:
+            row = {"cmd": cmd, "F": self._force, "tip": None, "markers": None, "shape": None}
+            self.commands.append(row)
+            self._by_seq[cmd.seq] = row
+
+    def _on_force(self, payload: bytes) -> None:
+        f = schema.decode_tip_force(payload)
+        with self._lock:
+            self._force = f.force
+            self._forces[f.seq] = f.force
+
+    def _on_markers(self, payload: bytes) -> None:
+        obj = schema.decode_map(payload)
+        with self._lock:
+            if self.commands:
+                row = self.commands[-1]
+                row["tip"] = obj.get("tip")
+                row["markers"] = obj.get("markers")
+
+    def _on_shape(self, payload: bytes) -> None:
+        shape = schema.decode_shape(payload)
+        shape["received"] = time.time()
+        with self._lock:
+            row = self._by_seq.get(shape["input_seq"]["cable_lengths"])
+            if row is not None:
+                row["shape"] = shape
+                row["F"] = self._forces.get(shape["input_seq"]["tip_force"], row["F"])
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+    def write(self, path: str | Path) -> int:
+        """Write the rows collected so far; returns their number."""
+        with self._lock:
+            rows = list(self.commands)
+        last = -np.inf
+        kept = []
+        for r in rows:  # SPEC §6 wants t increasing
+            if r["cmd"].t > last:
+                kept.append(r)
+                last = r["cmd"].t
+        rows = kept
+        if not rows:
+            raise ValueError("nothing recorded: no cable-length commands arrived")
+        nan3, nan4 = [np.nan] * 3, [np.nan] * 4
+        shapes = [r["shape"] for r in rows]
+        n = next((len(s["joint_angles"]) for s in shapes if s is not None), 0)
+        est_tip = np.array([s["tip_position"] if s else nan3 for s in shapes])
+        measured = np.array([r["tip"] is not None for r in rows])
+        tip = np.array([r["tip"] if r["tip"] is not None else t for r, t in zip(rows, est_tip,
+                                                                              strict=True)])
+        has_T = all(r["cmd"].tensions is not None for r in rows)
+        markers = None
+        if any(r["markers"] is not None for r in rows):
+            m = next(r["markers"] for r in rows if r["markers"] is not None)
+            blank = np.full((len(m), 3), np.nan)
+            markers = np.array([r["markers"] if r["markers"] is not None else blank for r in rows])
+        est_T = np.array([s["tensions"] if s else nan4 for s in shapes])
+        theta = np.array([s["joint_angles"] if s else [np.nan] * n for s in shapes]).reshape(-1, n)
+        extra = {"seq": [r["cmd"].seq for r in rows], "tip_measured": measured.astype(float)}
+        extra.update({f"est_tip_{a}": est_tip[:, i] for i, a in enumerate("xyz")})
+        extra.update({f"est_T_{j}": est_T[:, j] for j in range(4)})
+        extra.update({f"est_theta_{i + 1}": theta[:, i] for i in range(n)})
+        for name in ("moment_residual", "solve_time"):
+            extra[f"est_{name}"] = [s[name] if s else np.nan for s in shapes]
+        extra["est_latency"] = [s["received"] - r["cmd"].t if s else np.nan
+                                for s, r in zip(shapes, rows, strict=True)]
+        write_recording(path, [r["cmd"].t for r in rows], [r["cmd"].lengths for r in rows],
+                        [r["F"] for r in rows], tip,
+                        [r["cmd"].tensions for r in rows] if has_T else None, markers, extra)
+        return len(rows)
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("record", help="record a robot's inputs and estimates to CSV",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("file", help="output CSV (SPEC §6 columns plus estimate columns)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after this many seconds (default: at SIGINT/SIGTERM)")
+    p.add_argument("--robot", default=schema.DEFAULT_ROBOT, help="robot id (default: %(default)s)")
+    add_zenoh_arguments(p, "client")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with open_session(args) as session:
+        rec = Recorder(session, args.robot)
+        print(f"hrm record: recording {rec.keys.all} to {args.file} "
+              f"({'Ctrl-C to stop' if args.duration is None else f'{args.duration} s'})",
+              flush=True)
+        stop.wait(args.duration)
+        time.sleep(0.1)  # the last estimates
+        rec.close()
+    n = rec.write(args.file)
+    print(f"hrm record: wrote {n} rows to {args.file}")
+    return 0
