@@ -148,10 +148,14 @@ class Service:
             k.shape, express=True, priority=zenoh.Priority.REAL_TIME,
             congestion_control=zenoh.CongestionControl.DROP)
         self._error_pub = s.declare_publisher(k.errors)
+        self._pong_pub = s.declare_publisher(
+            k.pong, express=True, priority=zenoh.Priority.REAL_TIME,
+            congestion_control=zenoh.CongestionControl.DROP)
         self._thread = threading.Thread(target=self._run, name="estimator", daemon=True)
         self._thread.start()
         self._declared = [
-            self._shape_pub, self._error_pub,
+            self._shape_pub, self._error_pub, self._pong_pub,
+            s.declare_subscriber(k.ping, self._on_ping),
             s.declare_subscriber(k.cable_lengths, self._on_cable_lengths),
             s.declare_subscriber(k.tip_force, self._on_tip_force),
             s.declare_subscriber(k.markers, self._on_markers),
@@ -218,6 +222,10 @@ class Service:
                 if not self._force_used:
                     self._forces_dropped += 1
                 self._force, self._force_used = force, False
+
+    def _on_ping(self, sample: zenoh.Sample) -> None:
+        """Bare Zenoh round trip for `hrm bench latency`: echo the payload on `pong`."""
+        self._pong_pub.put(sample.payload)
 
     def _on_markers(self, sample: zenoh.Sample) -> None:
         n = self.params.n_joints
@@ -293,7 +301,8 @@ class Service:
         return {
             "t": time.time(), "pid": os.getpid(), "uptime": time.time() - self._started,
             "keys": {name: getattr(self.keys, name) for name in (
-                "cable_lengths", "tip_force", "markers", "shape", "status", "errors", "alive")},
+                "cable_lengths", "tip_force", "markers", "shape", "status", "errors", "alive",
+                "ping", "pong")},
             "config": self.config.describe(),
             "params": self.params.to_dict(),
             "model": self.model, "effects": self.config.effects.to_dict(),

@@ -69,6 +69,15 @@ class Keys:
         return f"hrm/{self.robot}/estimator/alive"
 
     @property
+    def ping(self) -> str:
+        """Echo request (extension): the service republishes the payload on `pong` as is."""
+        return f"hrm/{self.robot}/estimator/ping"
+
+    @property
+    def pong(self) -> str:
+        return f"hrm/{self.robot}/estimator/pong"
+
+    @property
     def all(self) -> str:
         """Every key of this robot (what `hrm record` subscribes to)."""
         return f"hrm/{self.robot}/**"

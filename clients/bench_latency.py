@@ -1,0 +1,195 @@
+"""`hrm bench latency`: end-to-end latency of the service over Zenoh on loopback.
+
+Starts `python -m service` in its own process (unless --connect names a running one),
+then from this process
+
+1. times a bare Zenoh ping-pong with that process (`estimator/ping` -> `estimator/pong`,
+   echoed on a Zenoh thread with the same QoS as the estimates): the transport floor;
+2. at each rate (default 100, 500, 1000, 2000 Hz) publishes cable commands of a pan
+   sweep for --duration s and times, per command, publish -> receipt of the estimate
+   whose input_seq names it (one perf_counter clock, so no clock offsets).
+
+It prints p50/p90/p99/max (µs), throughput, dropped (the service's conflation count)
+and lost counts, and p50 / ping p50 ("ratio") and (p50 - ping p50) / ping p50 ("added").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from clients.sim import Pacer, RobotPublisher, trajectory
+from service import schema
+from service.config import ZenohOptions
+from solver.params import RobotParams
+
+PING_PAYLOAD = bytes(64)
+
+
+def start_service(endpoint: str, robot: str, args: list[str]) -> subprocess.Popen:
+    """`python -m service` listening on `endpoint`, output discarded."""
+    cmd = [sys.executable, "-m", "service", "--listen", endpoint, "--robot", robot, *args]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def query_status(session: zenoh.Session, keys: schema.Keys, timeout: float = 1.0) -> dict | None:
+    """The service's status reply, or None if nobody answered."""
+    for reply in session.get(keys.status, timeout=timeout):
+        if reply.ok is not None:
+            return schema.decode_map(reply.ok.payload.to_bytes())
+    return None
+
+
+def wait_for_service(session: zenoh.Session, keys: schema.Keys, timeout: float = 20.0) -> dict:
+    """Poll the status queryable until the service answers."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st = query_status(session, keys, 0.5)
+        if st is not None:
+            return st
+        time.sleep(0.1)
+    raise TimeoutError(f"no service answered on {keys.status}")
+
+
+class Probe:
+    """Receives estimates and pongs, stamping arrival with time.perf_counter (s)."""
+
+    def __init__(self, session: zenoh.Session, keys: schema.Keys) -> None:
+        self.arrivals: dict[int, float] = {}
+        self.pong = threading.Event()
+        self._subs = [session.declare_subscriber(keys.shape, self._on_shape),
+                      session.declare_subscriber(keys.pong, lambda s: self.pong.set())]
+
+    def _on_shape(self, sample: zenoh.Sample) -> None:
+        now = time.perf_counter()
+        shape = schema.decode_map(sample.payload.to_bytes())
+        self.arrivals[shape["input_seq"]["cable_lengths"]] = now
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+def ping_pong(session: zenoh.Session, keys: schema.Keys, probe: Probe, count: int) -> np.ndarray:
+    """Round-trip times (s) of `count` sequential 64-byte pings; timeouts are skipped."""
+    pub = session.declare_publisher(keys.ping, express=True, priority=zenoh.Priority.REAL_TIME,
+                                    congestion_control=zenoh.CongestionControl.DROP)
+    rtt = []
+    for _ in range(count):
+        probe.pong.clear()
+        t0 = time.perf_counter()
+        pub.put(PING_PAYLOAD)
+        if probe.pong.wait(1.0):
+            rtt.append(time.perf_counter() - t0)
+    pub.undeclare()
+    return np.array(rtt)
+
+
+def percentiles(x: np.ndarray) -> dict[str, float]:
+    """p50, p90, p99 and max of samples in s (NaN when empty)."""
+    if x.size == 0:
+        return dict.fromkeys(("p50", "p90", "p99", "max"), float("nan"))
+    p50, p90, p99 = np.percentile(x, [50, 90, 99])
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(x.max())}
+
+
+def run_rate(session: zenoh.Session, pub: RobotPublisher, probe: Probe, L: np.ndarray,
+             rate: float, duration: float) -> dict[str, Any]:
+    """Publish L cyclically at `rate` Hz for `duration` s; latency and counts of that run."""
+    keys = pub.keys
+    before = query_status(session, keys)["counters"]
+    sends: dict[int, float] = {}
+    pacer = Pacer(rate)
+    n = max(1, round(rate * duration))
+    t0 = time.perf_counter()
+    for k in range(n):
+        now = time.perf_counter()
+        seq = pub.lengths(L[k % len(L)])
+        sends[seq] = now
+        pacer.wait()
+    elapsed = time.perf_counter() - t0
+    time.sleep(0.3)  # the last estimates
+    after = query_status(session, keys)["counters"]
+    lat = np.array([probe.arrivals[s] - t for s, t in sends.items() if s in probe.arrivals])
+    dropped = after["dropped_by_key"]["cable_lengths"] - before["dropped_by_key"]["cable_lengths"]
+    return {"rate": rate, "sent": n, "send_rate": n / elapsed, "estimated": int(lat.size),
+            "throughput": lat.size / elapsed, "dropped": int(dropped),
+            "lost": int(n - lat.size - dropped), **percentiles(lat)}
+
+
+def format_table(ping: dict[str, float], rows: list[dict[str, Any]]) -> str:
+    """The benchmark table (µs)."""
+    us = 1e6
+    lines = [f"bare Zenoh ping-pong (same two processes): p50 {ping['p50'] * us:.0f} µs, "
+             f"p90 {ping['p90'] * us:.0f}, p99 {ping['p99'] * us:.0f}, max {ping['max'] * us:.0f}",
+             "",
+             f"{'rate Hz':>8} {'sent':>6} {'estim.':>6} {'dropped':>7} {'lost':>5} "
+             f"{'thru Hz':>8} {'p50 µs':>7} {'p90 µs':>7} {'p99 µs':>7} {'max µs':>8} "
+             f"{'ratio':>6} {'added':>6}"]
+    for r in rows:
+        ratio = r["p50"] / ping["p50"]
+        lines.append(
+            f"{r['rate']:>8.0f} {r['sent']:>6d} {r['estimated']:>6d} {r['dropped']:>7d} "
+            f"{r['lost']:>5d} {r['throughput']:>8.0f} {r['p50'] * us:>7.0f} {r['p90'] * us:>7.0f} "
+            f"{r['p99'] * us:>7.0f} {r['max'] * us:>8.0f} {ratio:>6.2f} {ratio - 1:>6.2f}")
+    lines.append("ratio = p50 / ping p50; added = (p50 - ping p50) / ping p50")
+    return "\n".join(lines)
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("latency", help="end-to-end latency over Zenoh vs a bare round trip",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rates", type=float, nargs="+", default=[100, 500, 1000, 2000],
+                   metavar="HZ", help="input rates (default: 100 500 1000 2000)")
+    p.add_argument("--duration", type=float, default=3.0, metavar="S",
+                   help="seconds per rate (default: %(default)s)")
+    p.add_argument("--pings", type=int, default=2000, help="ping-pong round trips (default: 2000)")
+    p.add_argument("--iterations", type=int, default=2,
+                   help="the service's SQP iterations per tick (default: %(default)s)")
+    p.add_argument("--port", type=int, default=7451,
+                   help="loopback port of the service this benchmark starts (default: 7451)")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="measure a service already running there instead of starting one")
+    p.add_argument("--robot", default="bench", help="robot id (default: %(default)s)")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    endpoint = args.connect or f"tcp/127.0.0.1:{args.port}"
+    proc = None if args.connect else start_service(
+        endpoint, args.robot, ["--iterations", str(args.iterations)])
+    keys = schema.Keys(args.robot)
+    try:
+        with ZenohOptions(mode="peer", connect=(endpoint,)).open() as session:
+            wait_for_service(session, keys)
+            probe = Probe(session, keys)
+            pub = RobotPublisher(session, args.robot)
+            L = trajectory("pan", 1000.0, 2.0).commands(RobotParams())
+            run_rate(session, pub, probe, L, 200.0, 0.5)  # warm-up
+            ping = percentiles(ping_pong(session, keys, probe, args.pings))
+            rows = [run_rate(session, pub, probe, L, r, args.duration) for r in args.rates]
+            probe.close()
+            pub.undeclare()
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(10)
+    print(f"hrm bench latency: service in its own process at {endpoint}, "
+          f"{args.iterations} SQP iterations per tick, {os.cpu_count()} cores")
+    print(format_table(ping, rows))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"ping": ping, "rates": rows}, fh, indent=2)
+    return 0
