@@ -18,7 +18,7 @@ previous estimate); `solve_equilibrium` iterates to max |M| < 1e-9 N·m.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import osqp
@@ -106,17 +106,11 @@ def kinematic_guess(p: RobotParams, L: np.ndarray) -> np.ndarray:
 _SOLVED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
 
-@dataclass
 class _QP:
-    """One OSQP instance of fixed sparsity: dense upper-triangular P, A = I."""
+    """One OSQP instance of fixed sparsity (dense upper-triangular P, A = I) and the Hessian
+    it currently holds."""
 
-    n: int
-    solver: osqp.OSQP = field(init=False)
-    rows: np.ndarray = field(init=False)
-    cols: np.ndarray = field(init=False)
-
-    def __post_init__(self) -> None:
-        n = self.n
+    def __init__(self, n: int) -> None:
         P = sp.csc_matrix(np.triu(np.ones((n, n))))
         self.rows, self.cols = P.indices.copy(), np.repeat(np.arange(n), np.diff(P.indptr))
         self.solver = osqp.OSQP()
@@ -125,16 +119,22 @@ class _QP:
             verbose=False, warm_starting=True, polishing=False, eps_abs=1e-12, eps_rel=1e-7,
             max_iter=400, check_termination=5, adaptive_rho=True, scaling=10,
         )
+        # Calls go to the OSQP 1.x extension object directly: the Python wrapper's `update`
+        # and `solve` rebuild dictionaries on every call and cost 3x the solve itself here.
+        self._native = self.solver._solver
+        self.hessian = np.eye(n)
+        self.scale = 1.0
 
-    def solve(self, H: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
-        """argmin ½xᵀHx + qᵀx on the box [lo, hi]; None if OSQP did not solve it.
+    def set_hessian(self, H: np.ndarray) -> None:
+        """Load a positive definite H, scaled to unit mean diagonal; OSQP refactorises."""
+        self.scale = max(float(np.mean(np.diag(H))), 1e-12)
+        self._native.update_data_mat(P_x=H[self.rows, self.cols] / self.scale, P_i=None, A_x=None, A_i=None)
+        self.hessian = H
 
-        Calls the OSQP 1.x extension object directly: the Python wrapper's `update` and
-        `solve` rebuild dictionaries on every call and cost 3x the solve itself here.
-        """
-        native = self.solver._solver
-        native.update_data_vec(q=q, l=lo, u=hi)
-        native.update_data_mat(P_x=H[self.rows, self.cols], P_i=None, A_x=None, A_i=None)
+    def solve(self, M: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+        """argmin ½δᵀHδ - Mᵀδ on the box [lo, hi]; None if OSQP did not solve it."""
+        native = self._native
+        native.update_data_vec(q=-M / self.scale, l=lo, u=hi)
         native.solve()
         if native.info.status_val not in _SOLVED:
             return None
@@ -144,9 +144,8 @@ class _QP:
         return np.clip(x, lo, hi)
 
 
-def convexified_hessian(K: np.ndarray, floor: float) -> np.ndarray:
-    """H = -sym(K) shifted by the smallest multiple of I that makes it ≥ `floor`·I."""
-    H = -0.5 * (K + K.T)
+def convexified_hessian(H: np.ndarray, floor: float) -> np.ndarray:
+    """H (symmetric) shifted by the smallest multiple of I that makes it ≥ `floor`·I."""
     try:
         np.linalg.cholesky(H - floor * np.eye(H.shape[0]))
         return H
@@ -279,11 +278,13 @@ class Estimator:
             it += 1
             if terms.stiffness is None:
                 terms = self._terms(geo, L, F, frame)
-            scale = max(-float(np.trace(terms.stiffness)) / p.n_joints, 1e-9)
-            H = convexified_hessian(terms.stiffness, 1e-6 * scale)
+            K = terms.stiffness
+            H = -0.5 * (K + K.T)
+            H = convexified_hessian(H, 1e-6 * max(float(np.trace(H)) / p.n_joints, 1e-9))
+            self._qp.set_hessian(H)
             lo = np.maximum(-lim - theta, -radius)
             hi = np.minimum(lim - theta, radius)
-            step = self._qp.solve(H / scale, -terms.moments / scale, lo, hi)
+            step = self._qp.solve(terms.moments, lo, hi)
             if step is None:
                 degraded = True
                 break
