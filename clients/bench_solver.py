@@ -50,13 +50,13 @@ def bench_estimator(p: RobotParams, ticks: int, rate: float, reference_every: in
             "tip_error": float(max(errors)) if errors else float("nan")}
 
 
-def bench_slsqp(p: RobotParams, ticks: int, rate: float, every: int) -> dict[str, float]:
+def bench_slsqp(p: RobotParams, ticks: int, rate: float, every: int, ftol: float) -> dict[str, float]:
     """The same trajectory by SLSQP (every `every`-th tick, warm-started from the last)."""
     Ls, F = _trajectory(p, ticks, rate)
     theta, times, errors = None, [], []
     for k in _progress(range(0, ticks, every), "SLSQP baseline", len(range(0, ticks, every))):
         t0 = time.perf_counter()
-        e = slsqp_equilibrium(p, Ls[k], F[k], theta0=theta)
+        e = slsqp_equilibrium(p, Ls[k], F[k], theta0=theta, tolerance=ftol)
         times.append(time.perf_counter() - t0)
         theta = e.joint_angles
         ref = solve_equilibrium(p, Ls[k], F[k], theta0=theta)
@@ -73,6 +73,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     ap.add_argument("--ticks", type=int, default=2000, help="ticks of the 1 kHz trajectory (default 2000)")
     ap.add_argument("--slsqp-every", type=int, default=20, help="run SLSQP on every k-th tick (default 20)")
+    ap.add_argument("--slsqp-ftol", type=float, default=1e-10,
+                    help="SLSQP ftol; 1e-10 gives about the estimator's tip accuracy (default)")
     ap.add_argument("--joints", type=int, nargs="+", default=[10, 20, 50, 100, 200],
                     help="joint counts for the scaling table")
     ap.add_argument("--scaling-ticks", type=int, default=400, help="ticks per joint count (default 400)")
@@ -84,10 +86,10 @@ def run(args: argparse.Namespace) -> int:
     rate = 1000.0
     p = RobotParams()
     est = bench_estimator(p, args.ticks, rate, reference_every=10)
-    base = bench_slsqp(p, args.ticks, rate, args.slsqp_every)
+    base = bench_slsqp(p, args.ticks, rate, args.slsqp_every, args.slsqp_ftol)
     print(f"\nReal-time update vs SLSQP, n = 10, {args.ticks} ticks at 1 kHz (sweep 0-90-0 deg + 0-100 g)")
     print(f"{'method':<22}{'median (us)':>12}{'p99 (us)':>12}{'max tip error (m)':>20}")
-    for name, r in (("Estimator.update", est), ("SLSQP (paper method)", base)):
+    for name, r in (("Estimator.update", est), (f"SLSQP ftol={args.slsqp_ftol:g}", base)):
         print(f"{name:<22}{r['median'] * 1e6:>12.1f}{r['p99'] * 1e6:>12.1f}{r['tip_error']:>20.2e}")
     print(f"speed-up (median SLSQP / median update): {base['median'] / est['median']:.0f}x")
     print(f"\nScaling of one update with n_joints ({args.scaling_ticks} ticks at 1 kHz)")
