@@ -1,12 +1,13 @@
 """`hrm record FILE`: record a robot's traffic (inputs and estimates) to a SPEC §6 CSV.
 
-One row per cable-length command received, in arrival order:
+One row per cable-length command received, in order of their times t:
 
 - `t`, `L_*`: the command's message time (s since the epoch) and lengths (m);
   `F_*`: the tip force the estimate used (else the newest one received), base frame, N;
   `T_*`: the command's load-cell tensions, when the commands carry them (N).
 - `tip_*`, `m{i}_*`: the measured tip and markers from `sensor/markers` (m) when the
-  traffic has them; otherwise `tip_*` is the estimated tip and `tip_measured` is 0.
+  traffic has them (a measurement belongs to the newest
+  command sent before it); otherwise `tip_*` is the estimated tip and `tip_measured` is 0.
 - extra columns: `seq`, `tip_measured`, and the estimate that used the command:
   `est_tip_*` (m), `est_T_*` (N), `est_theta_{i}` (rad), `est_moment_residual` (N·m),
   `est_solve_time` (s), `est_latency` (s, receipt time minus the command's t);
@@ -40,9 +41,10 @@ class Recorder:
         self.keys = schema.Keys(robot)
         self._lock = threading.Lock()
         self.commands: list[dict[str, Any]] = []
-        self._by_seq: dict[int, dict[str, Any]] = {}
+        self._shapes: dict[int, dict[str, Any]] = {}
         self._forces: dict[int, np.ndarray] = {}
         self._force = np.zeros(3)
+        self._measurements: list[dict[str, Any]] = []
         handlers = {self.keys.cable_lengths: self._on_command, self.keys.tip_force: self._on_force,
                     self.keys.markers: self._on_markers, self.keys.shape: self._on_shape}
         self._subs = [session.declare_subscriber(k, self._guard(h)) for k, h in handlers.items()]
@@ -60,9 +62,7 @@ class Recorder:
     def _on_command(self, payload: bytes) -> None:
         cmd = schema.decode_cable_lengths(payload)
         with self._lock:
-            row = {"cmd": cmd, "F": self._force, "tip": None, "markers": None, "shape": None}
-            self.commands.append(row)
-            self._by_seq[cmd.seq] = row
+            self.commands.append({"cmd": cmd, "F": self._force, "tip": None, "markers": None})
 
     def _on_force(self, payload: bytes) -> None:
         f = schema.decode_tip_force(payload)
@@ -71,21 +71,15 @@ class Recorder:
             self._forces[f.seq] = f.force
 
     def _on_markers(self, payload: bytes) -> None:
-        obj = schema.decode_map(payload)
+        obs = schema.decode_map(payload)
         with self._lock:
-            if self.commands:
-                row = self.commands[-1]
-                row["tip"] = obj.get("tip")
-                row["markers"] = obj.get("markers")
+            self._measurements.append(obs)
 
     def _on_shape(self, payload: bytes) -> None:
         shape = schema.decode_shape(payload)
         shape["received"] = time.time()
         with self._lock:
-            row = self._by_seq.get(shape["input_seq"]["cable_lengths"])
-            if row is not None:
-                row["shape"] = shape
-                row["F"] = self._forces.get(shape["input_seq"]["tip_force"], row["F"])
+            self._shapes[shape["input_seq"]["cable_lengths"]] = shape
 
     def close(self) -> None:
         for s in self._subs:
@@ -94,7 +88,19 @@ class Recorder:
     def write(self, path: str | Path) -> int:
         """Write the rows collected so far; returns their number."""
         with self._lock:
-            rows = list(self.commands)
+            rows = sorted(self.commands, key=lambda r: r["cmd"].t)
+            measurements = list(self._measurements)
+            shapes_by_seq = dict(self._shapes)
+            forces = dict(self._forces)
+        for r in rows:  # joined here: an estimate may arrive before its command's copy
+            r["shape"] = shapes_by_seq.get(r["cmd"].seq)
+            if r["shape"] is not None:
+                r["F"] = forces.get(r["shape"]["input_seq"]["tip_force"], r["F"])
+        times = np.array([r["cmd"].t for r in rows])
+        for obs in measurements:  # a measurement belongs to the newest command sent before it
+            k = int(np.searchsorted(times, obs["t"], side="right")) - 1
+            if k >= 0:
+                rows[k]["tip"], rows[k]["markers"] = obs.get("tip"), obs.get("markers")
         last = -np.inf
         kept = []
         for r in rows:  # SPEC §6 wants t increasing

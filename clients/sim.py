@@ -99,7 +99,7 @@ class RobotPublisher:
                "congestion_control": zenoh.CongestionControl.DROP}
         self._cable = session.declare_publisher(self.keys.cable_lengths, **qos)
         self._force = session.declare_publisher(self.keys.tip_force, **qos)
-        self._markers = session.declare_publisher(self.keys.markers)
+        self._markers = session.declare_publisher(self.keys.markers, **qos)
         self.seq = {"cable_lengths": 0, "tip_force": 0, "markers": 0}
         self._last_force: np.ndarray | None = None
 

@@ -1,0 +1,104 @@
+"""The `hrm` clients: trajectories, the CLI, and record + replay against the live service."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.cli import build_parser
+from clients.recording import read_recording, write_recording
+from clients.sim import LOAD_GRAMS, RobotPublisher, trajectory
+from solver.params import RobotParams
+
+P = RobotParams()
+
+
+@pytest.mark.parametrize("name", ["pan", "tilt", "diagonal"])
+def test_sweeps_go_to_90_degrees_and_back(name: str) -> None:
+    tr = trajectory(name, 200.0)
+    total = np.degrees(np.linalg.norm(tr.bend, axis=1))
+    assert total[0] == pytest.approx(0.0) and total.max() == pytest.approx(90.0, abs=0.1)
+    assert total[-1] < 1.0
+    plane = {"pan": 0.0, "tilt": 90.0, "diagonal": 45.0}[name]
+    k = int(np.argmax(total))
+    assert np.degrees(np.arctan2(tr.bend[k, 1], tr.bend[k, 0])) == pytest.approx(plane)
+
+
+def test_circle_turns_the_bending_direction_once() -> None:
+    tr = trajectory("circle", 200.0)
+    phi = np.unwrap(np.arctan2(tr.bend[60:, 1], tr.bend[60:, 0]))
+    assert phi[-1] - phi[0] == pytest.approx(2 * np.pi, abs=0.1)
+
+
+def test_load_steps_cover_the_paper_grid() -> None:
+    tr = trajectory("loads", 100.0)
+    grams = np.round(-tr.F[:, 1] / 9.81 * 1e3, 6)
+    pairs = {(round(float(np.degrees(b))), g) for b, g in zip(tr.bend[:, 0], grams, strict=True)}
+    assert pairs == {(a, g) for a in (0, 30, 60, 90) for g in LOAD_GRAMS}
+
+
+def test_every_subcommand_explains_itself() -> None:
+    parser = build_parser()
+    for cmd in (["serve"], ["sim"], ["replay"], ["record"], ["demo"], ["bench", "latency"]):
+        out = subprocess.run([sys.executable, "-m", "clients.cli", *cmd, "--help"],
+                             capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0 and "usage: hrm" in out.stdout and len(out.stdout) > 300
+    assert parser.parse_args(["sim", "circle", "--rate", "50"]).rate == 50.0
+
+
+def test_record_then_replay_through_the_service(service_factory, client_factory, endpoint,
+                                                tmp_path: Path) -> None:
+    service_factory()
+    c = client_factory()
+    c.wait_ready()
+    # a small recording with measured markers, replayed fast while `hrm record` listens
+    n = 30
+    tr = trajectory("pan", 30.0, 1.0)
+    src = write_recording(tmp_path / "src.csv", tr.t, tr.commands(P), tr.F,
+                          np.tile([0.0, 0.0, 0.06], (n, 1)), markers=np.zeros((n, 10, 3)))
+    out = tmp_path / "rec.csv"
+    rec = subprocess.Popen([sys.executable, "-m", "clients.cli", "record", str(out),
+                            "--robot", "test", "--connect", endpoint, "--duration", "4"],
+                           stdout=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    rep = subprocess.run([sys.executable, "-m", "clients.cli", "replay", str(src), "--robot",
+                          "test", "--connect", endpoint, "--rate", "100"],
+                         capture_output=True, text=True, timeout=30)
+    assert rep.returncode == 0, rep.stderr
+    assert rec.wait(30) == 0
+    r = read_recording(out)
+    assert len(r) == n
+    np.testing.assert_allclose(r.L, tr.commands(P), atol=0)
+    np.testing.assert_allclose(r.tip, np.tile([0.0, 0.0, 0.06], (n, 1)))  # measured ones
+    assert r.markers is not None and r.markers.shape == (n, 10, 3)
+    assert np.all(r.extra["tip_measured"] == 1.0)
+    est = np.column_stack([r.extra[f"est_tip_{a}"] for a in "xyz"])
+    assert np.all(np.isfinite(est)) and est[:, 1].min() < -0.01  # the estimates bent in -y
+    assert np.all(r.extra["est_latency"] > 0)
+
+
+def test_sim_publishes_its_trajectory(service_factory, client_factory, endpoint) -> None:
+    service_factory()
+    c = client_factory()
+    c.wait_ready()
+    out = subprocess.run([sys.executable, "-m", "clients.cli", "sim", "tilt", "--rate", "200",
+                          "--duration", "0.5", "--robot", "test", "--connect", endpoint],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    time.sleep(0.2)
+    st = c.status()["counters"]
+    assert st["received_by_key"]["cable_lengths"] == 100 and st["rejected"] == 0
+    assert st["estimated"] + st["dropped"] == 100
+
+
+def test_publisher_sends_only_force_changes(client_factory) -> None:
+    c = client_factory()
+    pub = RobotPublisher(c.session, "test")
+    for f in ([0, 0, 0], [0, 0, 0], [0, 0, 1]):
+        pub.force(np.array(f, dtype=float))
+    assert pub.seq["tip_force"] == 2
