@@ -117,7 +117,7 @@ class _QP:
         self.solver.setup(
             P, np.zeros(n), sp.identity(n, format="csc"), -np.ones(n), np.ones(n),
             verbose=False, warm_starting=True, polishing=False, eps_abs=1e-12, eps_rel=1e-7,
-            max_iter=400, check_termination=5, adaptive_rho=True, scaling=10,
+            max_iter=400, check_termination=5, adaptive_rho=False, rho=1.0, scaling=0,
         )
         # Calls go to the OSQP 1.x extension object directly: the Python wrapper's `update`
         # and `solve` rebuild dictionaries on every call and cost 3x the solve itself here.
