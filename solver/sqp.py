@@ -35,7 +35,7 @@ from .statics import (
     check_vector,
     combine_terms,
     configuration_terms,
-    potential_from_terms,
+    potential_at,
 )
 
 #: max |M| (N·m) below which `solve_equilibrium` stops.
@@ -271,7 +271,7 @@ class Estimator:
         if not np.isfinite(res):
             raise ValueError("the model is not finite at the warm start")
         conservative = frame == "base" and not self.effects.cable_friction
-        energy = potential_from_terms(p, geo, terms, L, F, self.effects) if conservative else 0.0
+        energy = potential_at(p, geo, L, F, self.effects) if conservative else 0.0
         radius = self.trust_radius
         it, degraded = 0, False
         while it < budget and res > tol:
@@ -298,7 +298,7 @@ class Estimator:
             if conservative:
                 # trust-region test on the energy: keep steps that achieve a fair share of the
                 # decrease the quadratic model promised, shrink the region otherwise
-                trial_energy = potential_from_terms(p, trial_geo, trial_terms, L, F, self.effects)
+                trial_energy = potential_at(p, trial_geo, L, F, self.effects)
                 promised = float(terms.moments @ step - 0.5 * step @ H @ step)
                 floor = 1e-13 * (abs(energy) + 1e-12)
                 if energy - trial_energy < 0.1 * promised - floor:

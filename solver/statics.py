@@ -233,11 +233,10 @@ def moments_and_stiffness(
     return combine_terms(p, geo, L, F, frame, effects, slide)
 
 
-def potential_from_terms(
-    p: RobotParams, geo: Geometry, terms: StaticsTerms, L: np.ndarray, F: np.ndarray,
-    effects: Effects = NOMINAL,
+def potential_at(
+    p: RobotParams, geo: Geometry, L: np.ndarray, F: np.ndarray, effects: Effects = NOMINAL
 ) -> float:
-    """U(θ) (J) from already computed geometry and tensions, for a base-frame tip force."""
+    """U(θ) (J) from already computed geometry, for a base-frame tip force."""
     stretch = np.maximum(0.0, geo.lengths - L + p.pretension / p.k)
     fk = geo.frames
     U = 0.5 * p.k * float(stretch @ stretch) - float(F @ fk.tip)
@@ -276,5 +275,4 @@ def potential_energy(
     theta = check_vector("joint angles", theta, p.n_joints)
     L = check_vector("cable lengths", L, 4)
     F = check_vector("tip force", F, 3)
-    geo = configuration_terms(p, theta)
-    return potential_from_terms(p, geo, combine_terms(p, geo, L, F, with_stiffness=False), L, F, effects)
+    return potential_at(p, configuration_terms(p, theta), L, F, effects)
