@@ -16,7 +16,8 @@ from service import serve
 
 #: top-level sub-commands, in --help order
 COMMANDS = ("clients.demo", "clients.sim", "clients.replay", "clients.record",
-            "clients.diagnose", "clients.generate", "clients.paper")
+            "clients.diagnose", "clients.generate", "clients.paper", "clients.router",
+            "clients.certs")
 #: `hrm bench ...` sub-commands
 BENCHES = ("clients.bench_latency", "clients.bench_solver")
 
