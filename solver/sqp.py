@@ -44,6 +44,8 @@ EQUILIBRIUM_TOLERANCE = 1e-9
 TICK_TOLERANCE = 1e-6
 #: a joint closer than this to its limit counts as resting on it (rad).
 LIMIT_SLACK = 1e-9
+#: largest joint move (rad) of the step that leaves an unstable equilibrium (buckling).
+ESCAPE_STEP = 0.02
 
 
 @dataclass(frozen=True)
@@ -103,7 +105,13 @@ def kinematic_guess(p: RobotParams, L: np.ndarray) -> np.ndarray:
     return np.clip(theta, -p.joint_limit, p.joint_limit)
 
 
-_SOLVED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+#: OSQP outcomes whose iterate is a usable step: ADMM stopped at its iteration cap still
+#: holds a feasible-box, descent-direction iterate that the energy test then judges.
+_USABLE = (
+    osqp.SolverStatus.OSQP_SOLVED,
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+)
 
 
 class _QP:
@@ -136,7 +144,7 @@ class _QP:
         native = self._native
         native.update_data_vec(q=-M / self.scale, l=lo, u=hi)
         native.solve()
-        if native.info.status_val not in _SOLVED:
+        if native.info.status_val not in _USABLE:
             return None
         x = native.solution.x
         if not np.all(np.isfinite(x)):
@@ -144,14 +152,46 @@ class _QP:
         return np.clip(x, lo, hi)
 
 
-def convexified_hessian(H: np.ndarray, floor: float) -> np.ndarray:
-    """H (symmetric) shifted by the smallest multiple of I that makes it ≥ `floor`·I."""
+def joints_on_stops(moments: np.ndarray, theta: np.ndarray, limit: float) -> np.ndarray:
+    """Mask of the joints resting on a stop with their moment pushing into it."""
+    upper = (theta >= limit - LIMIT_SLACK) & (moments > 0)
+    return upper | ((theta <= -limit + LIMIT_SLACK) & (moments < 0))
+
+
+def convexified_hessian(H: np.ndarray, floor: float, held: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The QP Hessian from H = -sym(K): joints `held` by their stops are decoupled (their step
+    is zero, so only the free block shapes the step), then the smallest multiple of I that
+    makes it ≥ `floor`·I is added; also whether that shift was needed (H not safely PD)."""
+    if held.any():
+        H = H.copy()
+        H[held, :] = 0.0
+        H[:, held] = 0.0
+        H[held, held] = max(float(np.trace(H)) / max(1, int((~held).sum())), floor)
     try:
         np.linalg.cholesky(H - floor * np.eye(H.shape[0]))
-        return H
+        return H, False
     except np.linalg.LinAlgError:
         lam = np.linalg.eigvalsh(H)[0]
-        return H + (floor - lam) * np.eye(H.shape[0])
+        return H + (floor - lam) * np.eye(H.shape[0]), True
+
+
+def unstable_direction(K: np.ndarray, theta: np.ndarray, limit: float) -> np.ndarray | None:
+    """The direction of steepest energy descent at an equilibrium that is not a minimum of U
+    (eigenvector of -sym(K)'s most negative eigenvalue over the joints off their stops), or
+    None when the equilibrium is stable."""
+    free = np.abs(theta) < limit - LIMIT_SLACK
+    H = -0.5 * (K + K.T)[np.ix_(free, free)]
+    if not free.any():
+        return None
+    try:
+        np.linalg.cholesky(H)
+        return None
+    except np.linalg.LinAlgError:
+        vec = np.linalg.eigh(H)[1]
+    v = np.zeros_like(theta)
+    v[free] = vec[:, 0]
+    # of the two equivalent ways off the saddle, continue the current bend (or bend +)
+    return -v if (v @ theta < 0 or (v @ theta == 0 and v[np.argmax(np.abs(v))] < 0)) else v
 
 
 class Estimator:
@@ -182,6 +222,8 @@ class Estimator:
         self._qp = _QP(params.n_joints)
         self._theta: np.ndarray | None = None
         self._geometry: Geometry | None = None
+        #: True when the last tick ended on an equilibrium that is not a minimum of U
+        self.unstable = False
         self._last_L: np.ndarray | None = None
         self._slide = np.zeros(4)
         self.reset(theta0)
@@ -251,7 +293,8 @@ class Estimator:
             self._slide, self._last_L = prev_slide, prev_L
             raise
         self._theta = theta
-        status = "degraded" if degraded else ("ok" if res <= self.ok_tolerance else "not_converged")
+        converged = res <= self.ok_tolerance and not self.unstable
+        status = "degraded" if degraded else ("ok" if converged else "not_converged")
         fk = terms.frames
         return Estimate(
             theta.copy(), fk.tip.copy(), fk.tip_rotation.copy(), fk.markers.copy(),
@@ -273,14 +316,35 @@ class Estimator:
         conservative = frame == "base" and not self.effects.cable_friction
         energy = potential_at(p, geo, L, F, self.effects) if conservative else 0.0
         radius = self.trust_radius
-        it, degraded = 0, False
-        while it < budget and res > tol:
+        loaded = bool(np.any(F) or p.has_gravity)
+        it, degraded, shifted = 0, False, False
+        self.unstable = False
+        while it < budget:
+            if res <= tol:
+                # converged: a load can make this a saddle of U (buckling); the last QP's
+                # Hessian vouches for stability unless it needed a shift or there was none
+                if not loaded or (it > 0 and not shifted):
+                    break
+                if terms.stiffness is None:
+                    terms = self._terms(geo, L, F, frame)
+                v = unstable_direction(terms.stiffness, theta, lim)
+                if v is None:
+                    break
+                it += 1
+                self.unstable = True
+                theta = np.clip(theta + ESCAPE_STEP * v / np.abs(v).max(), -lim, lim)
+                geo = configuration_terms(p, theta)
+                terms = self._terms(geo, L, F, frame, with_stiffness=False)
+                res = moment_residual(terms.moments, theta, lim)
+                energy = potential_at(p, geo, L, F, self.effects) if conservative else 0.0
+                continue
             it += 1
             if terms.stiffness is None:
                 terms = self._terms(geo, L, F, frame)
             K = terms.stiffness
             H = -0.5 * (K + K.T)
-            H = convexified_hessian(H, 1e-6 * max(float(np.trace(H)) / p.n_joints, 1e-9))
+            floor = 1e-6 * max(float(np.trace(H)) / p.n_joints, 1e-9)
+            H, shifted = convexified_hessian(H, floor, joints_on_stops(terms.moments, theta, lim))
             self._qp.set_hessian(H)
             lo = np.maximum(-lim - theta, -radius)
             hi = np.minimum(lim - theta, radius)
@@ -300,12 +364,13 @@ class Estimator:
                 # decrease the quadratic model promised, shrink the region otherwise
                 trial_energy = potential_at(p, trial_geo, L, F, self.effects)
                 promised = float(terms.moments @ step - 0.5 * step @ H @ step)
-                floor = 1e-13 * (abs(energy) + 1e-12)
-                if energy - trial_energy < 0.1 * promised - floor:
+                noise = 1e-13 * (abs(energy) + 1e-12)  # round-off in U
+                if energy - trial_energy < 0.1 * promised - noise:
                     radius = max(float(np.abs(step).max()) / 4, 1e-6)
                     continue
                 energy = trial_energy
             theta, geo, terms, res = trial, trial_geo, trial_terms, trial_res
+            self.unstable = False
         self._geometry = geo
         return theta, terms, res, it, degraded
 

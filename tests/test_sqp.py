@@ -74,6 +74,20 @@ def test_equilibrium_is_stable_and_attracting():
         assert np.abs(again.joint_angles - e.joint_angles).max() < 1e-8
 
 
+@pytest.mark.parametrize("compression", [2.0, 4.0, 15.0])
+def test_axial_compression_buckles_to_a_stable_shape(compression):
+    """The straight robot under an axial tip load is an equilibrium at any load, but above
+    the buckling load (between 2 and 4 N here) a saddle of U: the solver must leave it."""
+    F = np.array([0.0, 0.0, -compression])
+    e = solve_equilibrium(P, STRAIGHT, F)
+    assert e.status == "ok" and e.moment_residual < 1e-9
+    K = moments_and_stiffness(P, e.joint_angles, STRAIGHT, F).stiffness
+    free = np.abs(e.joint_angles) < P.joint_limit - 1e-9
+    assert np.linalg.eigvalsh(-(K + K.T)[np.ix_(free, free)] / 2).min() > 0
+    bent = np.abs(e.joint_angles).max()
+    assert (bent == 0.0) if compression == 2.0 else (bent > 0.1)
+
+
 def test_estimator_tracks_a_1khz_sweep():
     """After every tick of a smooth 0-90° sweep at 1 kHz (1 s) the tip is within 10 µm of the
     converged equilibrium."""
