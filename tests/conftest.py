@@ -33,16 +33,26 @@ def free_port() -> int:
 class ServiceProcess:
     """`python -m service` listening on its own loopback port."""
 
-    def __init__(self, endpoint: str, robot: str, extra: list[str], log: Path) -> None:
+    def __init__(self, endpoint: str | None, robot: str, extra: list[str], log: Path,
+                 cwd: Path = ROOT) -> None:
+        """`endpoint` None: no --listen (the Zenoh options are all in `extra`)."""
         self.endpoint, self.robot, self.extra, self.log = endpoint, robot, extra, log
+        self.cwd = cwd
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> ServiceProcess:
-        cmd = [sys.executable, "-m", "service", "--listen", self.endpoint,
-               "--robot", self.robot, *self.extra]
+        listen = [] if self.endpoint is None else ["--listen", self.endpoint]
+        cmd = [sys.executable, "-m", "service", *listen, "--robot", self.robot, *self.extra]
         self._out = open(self.log, "a")
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self._out, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(cmd, cwd=self.cwd, stdout=self._out, stderr=subprocess.STDOUT)
         return self
+
+    def kill(self) -> None:
+        """SIGKILL (no clean shutdown: the crash case) and reap."""
+        assert self.proc is not None
+        self.proc.kill()
+        self.proc.wait(10.0)
+        self._out.close()
 
     def stop(self, timeout: float = 10.0) -> int:
         """SIGTERM, wait, return the exit code (kill if it hangs)."""
@@ -63,9 +73,10 @@ class ServiceProcess:
 class Client:
     """A Zenoh peer connected to the service, collecting shapes and errors in queues."""
 
-    def __init__(self, endpoint: str, robot: str) -> None:
+    def __init__(self, endpoint: str, robot: str, options: ZenohOptions | None = None) -> None:
+        """A peer connected to `endpoint`, or a session of `options` when given."""
         self.keys = schema.Keys(robot)
-        self.session = ZenohOptions(mode="peer", connect=(endpoint,)).open()
+        self.session = (options or ZenohOptions(mode="peer", connect=(endpoint,))).open()
         self.shapes: queue.Queue = queue.Queue()
         self.errors: queue.Queue = queue.Queue()
         self._subs = [
@@ -138,8 +149,11 @@ def service_factory(endpoint: str, tmp_path: Path) -> Iterator[Any]:
     """Start services (`factory(*extra_args)`), all stopped at teardown."""
     started: list[ServiceProcess] = []
 
-    def factory(*extra: str, robot: str = "test") -> ServiceProcess:
-        svc = ServiceProcess(endpoint, robot, list(extra), tmp_path / "service.log").start()
+    def factory(*extra: str, robot: str = "test", listen: bool = True,
+                cwd: Path = ROOT) -> ServiceProcess:
+        """`listen=False`: no --listen on the fixture's endpoint (pass --connect etc. in extra)."""
+        log = tmp_path / f"service{len(started)}.log"
+        svc = ServiceProcess(endpoint if listen else None, robot, list(extra), log, cwd).start()
         started.append(svc)
         return svc
 
