@@ -53,7 +53,7 @@ class Truth:
     """
 
     mu: float = 0.0
-    slip_length: float = 5e-5
+    slip_length: float = 2e-5
     gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     segment_mass: float = 0.0
     tip_mass: float = 0.0
@@ -159,7 +159,8 @@ class TrueRobot:
         # distal[q, i]: span i lies beyond hole q (0-based span i follows holes q <= 2i)
         q, i = np.arange(self.holes)[:, None], np.arange(n)[None, :]
         self.distal = (2 * i >= q).astype(float)
-        self.distal_segments = (n - (np.arange(self.holes) + 1) // 2).astype(float)
+        self.free_length = self.p.cable_length - self.p.straight_tip_z
+        self._last_L: np.ndarray | None = None
         z = -self.p.rolling_radius + self.p.segment_height * (np.arange(truth.mass_points) + 0.5) / truth.mass_points
         self.mass_z = z
         self.EA = self.p.k * self.p.cable_length
@@ -200,26 +201,35 @@ class TrueRobot:
             M += self._gravity(geo.frames)
         return M, K, T, geo.frames
 
-    def _distal_paths(self, theta: np.ndarray) -> np.ndarray:
-        """Cable path beyond each hole (holes, 4), m."""
-        return self.distal @ span_terms(self.p, theta)[0]
+    def _proximal_paths(self, theta: np.ndarray) -> np.ndarray:
+        """Cable path from the base to each hole (holes, 4), m."""
+        return (1.0 - self.distal) @ span_terms(self.p, theta)[0]
 
     def step(
         self, theta: np.ndarray, L: np.ndarray, F: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, Frames]:
-        """Equilibrium for inputs (L, F) from θ, updating the stick-slip state."""
+        """Equilibrium for inputs (L, F) from θ, updating the stick-slip state.
+
+        The cable material at hole q has coordinate ρ_q = C - L + (l_free + x_q)/(1 + ε)
+        (x_q: path from the base to the hole, l_free: free length outside the robot,
+        ε = T/EA), so it slides towards the actuator by Δρ_q ≈ -ΔL + Δx_q - (l_free + x_q)·ΔT/EA.
+        """
         lim = self.p.joint_limit
-        x0 = self._distal_paths(theta)
+        x0 = self._proximal_paths(theta)
         T0 = self.moments(theta, L, F, self.state)[2]
+        dL = L - self._last_L if self._last_L is not None else np.zeros(4)
+        self._last_L = L.copy()
         s = self.state
         for _ in range(3 if self.truth.mu > 0 else 1):
             theta_new, _ = projected_newton(lambda th, s=s: self.moments(th, L, F, s)[:2], theta, lim)
             M, K, T, fk = self.moments(theta_new, L, F, s)
-            x1 = self._distal_paths(theta_new)
-            rest = x1 + self.distal_segments[:, None] * self.p.segment_height
-            haul = -(x1 - x0) - rest * (T - T0)[None, :] / self.EA
+            if self.truth.mu <= 0:
+                break
+            x1 = self._proximal_paths(theta_new)
+            haul = -dL[None, :] + (x1 - x0) - (self.free_length + x1) * (T - T0)[None, :] / self.EA
             sign = np.sign(haul)
-            s = np.where(np.abs(haul) > 0, sign + (self.state - sign) * np.exp(-np.abs(haul) / self.truth.slip_length), self.state)
+            relax = np.exp(-np.abs(haul) / self.truth.slip_length)
+            s = sign + (self.state - sign) * relax
         self.state = s
         return theta_new, T, fk
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .cables import cable_lengths
 from .effects import Effects
 from .kinematics import cross
 from .params import RobotParams
@@ -74,12 +75,24 @@ class Data:
         return self.t.shape[0]
 
 
-def slide_directions(L: np.ndarray, threshold: float = 1e-9) -> np.ndarray:
-    """Sliding direction of every cable at every sample (N,4): +1 hauled in (command
-    shortening), -1 paid out, the last direction held while the command is still, 0
-    before the cable first moves."""
+def slide_directions(
+    L: np.ndarray, l: np.ndarray | None = None, p: RobotParams | None = None,
+    threshold: float = 1e-9,
+) -> np.ndarray:
+    """Sliding direction of every cable at every sample (N,4): +1 hauled in, -1 paid out,
+    the last direction held while the cable is still, 0 before it first moves.
+
+    Without path lengths the slide is the command change, -ΔL.  With the model's path
+    lengths l (N,4) of robot `p`, the cable's stretch is counted too: the material at
+    the base hole moves by -ΔL - l_free·Δε with Δε = (Δl - ΔL)/l_ini, l_free the cable
+    outside the robot, so a tip load that stretches a still cable makes it slide.
+    """
     dL = np.diff(L, axis=0, prepend=L[:1])
-    s = np.where(np.abs(dL) > threshold, -np.sign(dL), np.nan)
+    haul = -dL
+    if l is not None and p is not None:
+        dl = np.diff(l, axis=0, prepend=l[:1])
+        haul = haul - (p.cable_length - p.straight_tip_z) * (dl - dL) / p.cable_length
+    s = np.where(np.abs(haul) > threshold, np.sign(haul), np.nan)
     out = np.empty_like(s)
     last = np.zeros(L.shape[1])
     for k in range(s.shape[0]):
@@ -625,3 +638,107 @@ def heldout_mask(n_samples: int, idx: np.ndarray, train: np.ndarray) -> np.ndarr
     replayed sample at or before it."""
     owner = np.searchsorted(idx, np.arange(n_samples), side="right") - 1
     return ~train[owner]
+
+
+def bend_of(p: RobotParams, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bending angle |(Θ_x, Θ_y)| (rad) and bending direction atan2(Θ_y, Θ_x) (rad) of
+    configurations θ (N,n): Θ_x the sum of the pan joints, Θ_y of the tilt joints."""
+    bx, by = theta[:, 0::2].sum(axis=1), theta[:, 1::2].sum(axis=1)
+    return np.hypot(bx, by), np.arctan2(by, bx)
+
+
+def locate(
+    p: RobotParams, data: Data, nominal: Channels, slide: np.ndarray
+) -> dict[str, object]:
+    """Where the nominal model's mismatch lives, as numbers (SPEC §7 `location`).
+
+    Mean tip error (m) by bending angle (deg bins), bending direction (45° sectors),
+    tip load (N bins), and while the bend grows (cables hauled in) or shrinks (paid
+    out); the mean radial error (m, negative: the robot bends less than the model);
+    per-segment marker errors and per-cable tension errors where recorded.
+    """
+    err = np.linalg.norm(data.tip - nominal.tip, axis=1)
+    bend, direction = bend_of(p, nominal.theta)
+    deg = np.rad2deg(bend)
+    out: dict[str, object] = {}
+
+    def binned(values: np.ndarray, edges: np.ndarray, fmt: str) -> dict[str, float]:
+        k = np.digitize(values, edges[1:-1])
+        return {fmt.format(edges[i], edges[i + 1]): float(err[k == i].mean())
+                for i in range(len(edges) - 1) if np.any(k == i)}
+
+    out["by_bend_deg"] = binned(deg, np.array([0, 15, 30, 45, 60, 75, 180.0]), "{:.0f}-{:.0f}")
+    sector = np.rad2deg(direction) % 360
+    out["by_direction_deg"] = binned(sector, np.r_[0, np.arange(22.5, 360, 45.0), 360], "{:.1f}-{:.1f}")
+    load = np.linalg.norm(data.F, axis=1)
+    out["by_load_N"] = binned(load, np.array([0, 0.05, 0.3, 0.6, 0.9, 10.0]), "{:.2f}-{:.2f}")
+    growing = np.diff(bend, prepend=bend[:1]) > 1e-5
+    shrinking = np.diff(bend, prepend=bend[:1]) < -1e-5
+    out["bend_growing_mean_error"] = float(err[growing].mean()) if growing.any() else None
+    out["bend_shrinking_mean_error"] = float(err[shrinking].mean()) if shrinking.any() else None
+    # radial error: (measured - model) lateral tip displacement along the model's lateral direction
+    lat_model = nominal.tip[:, :2]
+    r_model = np.linalg.norm(lat_model, axis=1)
+    bent = r_model > 1e-3
+    radial = np.einsum("ij,ij->i", data.tip[bent, :2] - lat_model[bent], lat_model[bent] / r_model[bent, None])
+    out["mean_radial_error"] = float(radial.mean()) if bent.any() else 0.0
+    if bent.any():
+        out["radial_error_growing"] = float(radial[growing[bent]].mean()) if growing[bent].any() else None
+        out["radial_error_shrinking"] = float(radial[shrinking[bent]].mean()) if shrinking[bent].any() else None
+    if data.markers is not None:
+        seg = np.linalg.norm(data.markers - nominal.markers, axis=2).mean(axis=0)
+        out["marker_error_by_segment"] = seg.tolist()
+        growth = np.diff(seg, prepend=0.0)
+        out["segment_with_largest_error_growth"] = int(np.argmax(growth)) + 1
+    if data.T is not None:
+        dT = data.T - nominal.tensions
+        out["tension_error_mean_by_cable"] = dT.mean(axis=0).tolist()
+        out["tension_error_rms"] = float(np.sqrt(np.mean(dT**2)))
+    return out
+
+
+@dataclass
+class Diagnosis:
+    """Everything `hrm diagnose` reports: noise, nominal and fitted predictions on every
+    sample, the held-out mask, the search and the fitted physical model."""
+
+    noise: Noise
+    nominal: Channels
+    fitted: Channels
+    heldout: np.ndarray
+    selection: Selection
+    location: dict[str, object]
+    robot: RobotParams
+    effects: Effects
+
+
+def diagnose(
+    p: RobotParams,
+    data: Data,
+    max_fit_samples: int = 160,
+    progress: Callable[[int], None] | None = None,
+) -> Diagnosis:
+    """Baseline, location, attribution and the fitted model for recording `data`.
+
+    The nominal model is replayed on every sample; the noise is estimated from its
+    residual; effects are fitted on a subsample (`split`) and the chosen model is
+    replayed on every sample again for the final errors.
+    """
+    N = len(data)
+    every = np.arange(N)
+    use_m, use_T = data.markers is not None, data.T is not None
+    slide0 = slide_directions(data.L)
+    nominal = replay(p, (), np.zeros(0), data, every, slide0, False, use_m, progress).channels
+    paths = np.array([cable_lengths(p, th) for th in nominal.theta])
+    slide = slide_directions(data.L, paths, p)
+    noise = estimate_noise(data, nominal, use_m, use_T)
+    idx, train = split(N, max_fit_samples)
+    sel = select_effects(p, data, idx, train, slide, noise, progress=progress)
+    final = sel.final
+    robot, effects = physical_model(p, final.names, final.values)
+    if final.names:
+        fitted = replay(p, final.names, final.values, data, every, slide, False, use_m, progress).channels
+    else:
+        fitted = nominal
+    return Diagnosis(noise, nominal, fitted, heldout_mask(N, idx, train), sel,
+                     locate(p, data, nominal, slide), robot, effects)

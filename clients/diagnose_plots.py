@@ -1,0 +1,78 @@
+"""Plots (matplotlib, Agg) and the optional Rerun file of `hrm diagnose`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from solver.identify import Data, Diagnosis, bend_of
+from solver.params import RobotParams
+
+
+def write_plots(out: Path, p: RobotParams, data: Data, diag: Diagnosis) -> list[Path]:
+    """tip_error_vs_bend.png, hysteresis.png and (with markers) segment_residuals.png."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    bend, _ = bend_of(p, diag.nominal.theta)
+    deg = np.rad2deg(bend)
+    e0 = np.linalg.norm(data.tip - diag.nominal.tip, axis=1) * 1e3
+    e1 = np.linalg.norm(data.tip - diag.fitted.tip, axis=1) * 1e3
+    paths = []
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.scatter(deg, e0, s=4, label="nominal model")
+    ax.scatter(deg, e1, s=4, label="fitted model")
+    ax.axhline(diag.noise.tip_floor * 1e3, color="k", ls="--", lw=1, label="noise floor")
+    ax.set(xlabel="modelled bending angle (deg)", ylabel="tip error (mm)", title="Tip error before and after")
+    ax.legend()
+    paths.append(out / "tip_error_vs_bend.png")
+    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    lateral = np.linalg.norm(data.tip[:, :2], axis=1) * 1e3
+    ax.plot(np.linalg.norm(diag.nominal.tip[:, :2], axis=1) * 1e3, lateral, lw=0.8, label="vs nominal")
+    ax.plot(np.linalg.norm(diag.fitted.tip[:, :2], axis=1) * 1e3, lateral, lw=0.8, label="vs fitted")
+    lim = [0, float(lateral.max())]
+    ax.plot(lim, lim, "k--", lw=1)
+    ax.set(xlabel="modelled lateral tip displacement (mm)", ylabel="measured (mm)",
+           title="Hysteresis loop: measured against modelled tip")
+    ax.legend()
+    paths.append(out / "hysteresis.png")
+    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    if data.markers is not None:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        seg = np.arange(1, p.n_joints + 1)
+        for label, ch in (("nominal", diag.nominal), ("fitted", diag.fitted)):
+            ax.bar(seg + (0.2 if label == "fitted" else -0.2), 1e3 * np.linalg.norm(
+                data.markers - ch.markers, axis=2).mean(axis=0), width=0.4, label=label)
+        ax.set(xlabel="segment (joint) i", ylabel="mean marker error (mm)", title="Per-segment residuals")
+        ax.legend()
+        paths.append(out / "segment_residuals.png")
+        fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+        plt.close(fig)
+    return paths
+
+
+def write_rerun(path: Path, data: Data, diag: Diagnosis, max_frames: int = 600) -> None:
+    """Measured, nominal and fitted shapes side by side over time (decimated)."""
+    import rerun as rr
+
+    rr.init("hrm_diagnose", recording_id="diagnose")
+    rr.save(str(path))
+    step = max(1, len(data) // max_frames)
+    for k in range(0, len(data), step):
+        rr.set_time("time", duration=float(data.t[k] - data.t[0]))
+        for name, tip, marks in (
+            ("nominal", diag.nominal.tip[k], diag.nominal.markers[k] if diag.nominal.markers.size else None),
+            ("fitted", diag.fitted.tip[k], diag.fitted.markers[k] if diag.fitted.markers.size else None),
+            ("measured", data.tip[k], None if data.markers is None else data.markers[k]),
+        ):
+            pts = np.vstack([np.zeros(3), marks, tip]) if marks is not None else np.vstack([np.zeros(3), tip])
+            rr.log(f"shape/{name}", rr.LineStrips3D([pts]))
+    rr.disconnect()

@@ -1,0 +1,66 @@
+"""`hrm generate OUT.csv`: a simulated SPEC §6 recording with hidden physics.
+
+    hrm generate out.csv --effect cable_friction=0.1 --effect force_bias=0,0,0.05 \\
+        --noise 1e-4 --seed 0 [--robot ROBOT.toml] [--tip-only]
+
+Vector values are comma-separated.  See `solver.generate` for the protocol and how
+each effect is realised.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from clients.recording import write_recording
+from solver.generate import paper_protocol, simulate, truth_from_effects
+from solver.params import RobotParams
+
+
+def parse_effects(items: list[str]) -> dict[str, object]:
+    """`name=value` or `name=v1,v2,v3` strings as a mapping."""
+    out: dict[str, object] = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        if not value:
+            raise ValueError(f"--effect wants name=value, got {item!r}")
+        parts = [float(v) for v in value.split(",")]
+        out[name.strip()] = parts if len(parts) > 1 else parts[0]
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of `hrm generate`."""
+    p = RobotParams.from_toml(args.robot) if args.robot else RobotParams()
+    truth = truth_from_effects(parse_effects(args.effect or []))
+    sched = paper_protocol(sweep_time=args.sweep_time, step_time=args.step_time)
+    sim = simulate(p, truth, sched, dt=args.dt, noise=args.noise,
+                   tension_noise=args.tension_noise, seed=args.seed)
+    tip_only = args.tip_only
+    write_recording(args.out, sim.t, sim.L, sim.F, sim.tip,
+                    None if tip_only else sim.T, None if tip_only else sim.markers)
+    print(f"wrote {len(sim.t)} samples to {args.out}")
+    return 0
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register `hrm generate`."""
+    sp = subparsers.add_parser(
+        "generate", help="simulate a recording with hidden effects (for hrm diagnose)",
+        description="Simulate the seed paper's protocol (sweeps 0-90-0 deg in several planes, "
+                    "tip loads 0-100 g) on a robot with hidden effects and write a SPEC §6 CSV.")
+    sp.add_argument("out", help="output CSV")
+    sp.add_argument("--robot", help="nominal robot TOML (default: SPEC §1 defaults)")
+    sp.add_argument("--effect", action="append", metavar="NAME=VALUE",
+                    help="hidden effect, repeatable: cable_friction=0.1, gravity=0,-9.81,0 "
+                         "(tip_mass=, segment_mass=), cable_stiffness=0.8, pretension=6.5, "
+                         "hole_radius=1.7e-3, joint_stiffness=0.02, force_bias=0,0.05,0, "
+                         "time_delay=0.1, slip_length=2e-5")
+    sp.add_argument("--noise", type=float, default=1e-4, help="position noise std (m)")
+    sp.add_argument("--tension-noise", type=float, default=0.02, help="tension noise std (N)")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--dt", type=float, default=0.05, help="sample interval (s)")
+    sp.add_argument("--sweep-time", type=float, default=4.0, help="time per 0-90 deg leg (s)")
+    sp.add_argument("--step-time", type=float, default=0.5, help="time per load level (s)")
+    sp.add_argument("--tip-only", action="store_true", help="record no markers or tensions")
+    sp.set_defaults(func=run)
+

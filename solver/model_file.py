@@ -1,0 +1,46 @@
+"""Fitted model files: a robot TOML (SPEC §1 keys) plus an `[effects]` table.
+
+`hrm diagnose --model-out` writes one, `hrm serve --model` runs it:
+
+    n_joints = 10
+    pretension = 6.1
+    ...
+    [effects]
+    cable_friction = 0.1
+    force_bias = [0.0, 0.0, 0.02]
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from .effects import Effects
+from .params import RobotParams
+
+
+def _value(v: object) -> str:
+    """A TOML literal of a number or a list of numbers."""
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    return repr(float(v))
+
+
+def model_toml(p: RobotParams, effects: Effects, comment: str = "") -> str:
+    """TOML text of robot `p` with an `[effects]` table of the non-zero effects."""
+    head = "".join(f"# {line}\n" for line in comment.splitlines())
+    table = "".join(f"{k} = {_value(v)}\n" for k, v in effects.to_dict().items())
+    return head + p.to_toml() + ("\n[effects]\n" + table if table else "")
+
+
+def load_model(path: str | Path) -> tuple[RobotParams, Effects]:
+    """Robot parameters and effects of a model file (a plain robot file has no effects)."""
+    with open(path, "rb") as fh:
+        data = tomllib.load(fh)
+    effects = data.pop("effects", {})
+    if "robot" in data and isinstance(data["robot"], dict):
+        data = data["robot"]
+    try:
+        return RobotParams.from_dict(data), Effects.from_dict(effects)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
