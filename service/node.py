@@ -19,6 +19,7 @@ the slot holds one command, the force one value, the statistics fixed rings.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -48,6 +49,7 @@ class ServiceConfig:
     rerun: str | None = None
     viz_rate: float = 60.0
     seq_timeout: float = 1.0
+    spin: float = 0.002
 
     def describe(self) -> dict[str, Any]:
         """Plain-value summary for the status queryable."""
@@ -55,6 +57,7 @@ class ServiceConfig:
         return {
             "robot": self.robot, "max_iterations": self.max_iterations,
             "rerun": self.rerun, "viz_rate": self.viz_rate, "seq_timeout": self.seq_timeout,
+            "spin": self.spin,
             "zenoh": {"mode": z.mode, "listen": list(z.listen), "connect": list(z.connect),
                       "config_file": z.config_file, "multicast": z.multicast},
         }
@@ -74,6 +77,12 @@ class LatestSlot:
                 self.dropped += 1
             self._item = item
             self._cond.notify()
+
+    def poll(self) -> Any:
+        """The newest item, or None at once if there is none."""
+        with self._cond:
+            item, self._item = self._item, None
+            return item
 
     def take(self, timeout: float) -> Any:
         """The newest item, or None after `timeout` s without one."""
@@ -236,10 +245,27 @@ class Service:
 
     # -- estimation (its own thread) ----------------------------------------------------------
     def _run(self) -> None:
+        """Estimate every command taken from the slot.  After an estimate the thread spins
+        (polls) for `config.spin` s before it blocks again: while commands stream in, the
+        core stays hot and no wake-up is paid (on this class of machine a tick after an
+        idle wait costs ~1.7x one after a busy one, and a thread wake-up ~70 µs)."""
+        if self.config.spin > 0:
+            # let Zenoh's callback threads take the GIL from the spinning thread within 50 µs
+            sys.setswitchinterval(5e-5)
         while not self._stop.is_set():
             item = self._commands.take(timeout=0.1)
-            if item is not None:
+            while item is not None:
                 self._estimate(*item)
+                item = self._next_while_spinning()
+
+    def _next_while_spinning(self) -> Any:
+        """A command that arrives within `config.spin` s, or None."""
+        deadline = time.perf_counter() + self.config.spin
+        while time.perf_counter() < deadline:
+            item = self._commands.poll()
+            if item is not None:
+                return item
+        return None
 
     def _estimate(self, cmd: CableCommand, arrived: float) -> None:
         with self._lock:

@@ -34,6 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seq-timeout", type=float, default=1.0, metavar="S",
                         help="after this many seconds without input on a key, a seq may start "
                              "again from any value (a restarted publisher) (default: %(default)s)")
+    parser.add_argument("--spin", type=float, default=0.002, metavar="S",
+                        help="after an estimate, poll for the next command this long before "
+                             "sleeping: keeps the core hot while commands stream in, at the "
+                             "price of a busy core; 0 = always sleep (default: %(default)s)")
     add_zenoh_arguments(parser, "service")
 
 
@@ -46,7 +50,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         robot=args.robot, params=params, effects=effects, max_iterations=args.iterations,
         zenoh=zenoh_options(args, "service"),
         rerun=None if args.rerun == "off" else args.rerun,
-        viz_rate=args.viz_rate, seq_timeout=args.seq_timeout,
+        viz_rate=args.viz_rate, seq_timeout=args.seq_timeout, spin=args.spin,
     )
 
 
