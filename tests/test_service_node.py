@@ -187,6 +187,9 @@ def test_restart_loses_nothing_sent_after_the_service_is_back(
     c.next_shape()
     svc.proc.send_signal(signal.SIGKILL)
     svc.proc.wait(5)
+    deadline = time.monotonic() + 5  # the token's withdrawal reaches the client asynchronously
+    while c.alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert not c.alive()
     service_factory()
     c.wait_ready()
