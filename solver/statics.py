@@ -148,7 +148,8 @@ def configuration_terms(p: RobotParams, theta: np.ndarray) -> Geometry:
     g, dg, d2g = span_terms(p, theta)
     w = fk.axes
     J = cross(w, fk.tip - fk.contacts)
-    roll = cross(w, 0.5 * cross(w, fk.contacts - fk.joint_origins))
+    # ω × ∂c/∂θ = ω × (½ ω × (c - o)) = -½ (c - o), since c - o is perpendicular to the axis ω
+    roll = -0.5 * (fk.contacts - fk.joint_origins)
     grav = None
     if p.has_gravity:
         grav = load_moments_and_stiffness(fk, roll, *gravity_loads(p, fk))
