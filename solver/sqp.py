@@ -24,9 +24,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .cables import cable_lengths
+from .cables import span_terms
 from .effects import NOMINAL, Effects
-from .kinematics import kinematic_angles, tip_quaternion
+from .kinematics import is_pan, tip_quaternion
 from .params import RobotParams
 from .statics import (
     Geometry,
@@ -85,24 +85,30 @@ def moment_residual(moments: np.ndarray, theta: np.ndarray, limit: float) -> flo
     return float(np.max(np.abs(m)))
 
 
+#: the cable length differences (l_1 - l_3, l_2 - l_0) that the kinematic guess matches
+_DIFFERENCES = np.array([[0.0, 1.0, 0.0, -1.0], [-1.0, 0.0, 1.0, 0.0]])
+
+
 def kinematic_guess(p: RobotParams, L: np.ndarray) -> np.ndarray:
     """Equal-angle configuration whose cable length differences match command L (rad).
 
     Solves l_1 - l_3 = L_1 - L_3 and l_2 - l_0 = L_2 - L_0 for the paper's kinematic
-    model by a few 2-D Newton steps: the continuation start when nothing better is known.
+    model (all pan joints a, all tilt joints b) by Newton steps with the exact Jacobian:
+    the continuation start when nothing better is known.
     """
-    bend = np.zeros(2)
+    pan = is_pan(p.n_joints)
     target = np.array([L[1] - L[3], L[2] - L[0]])
-    h = 1e-6
-    for _ in range(6):
-        def diff(b: np.ndarray) -> np.ndarray:
-            lj = cable_lengths(p, kinematic_angles(p, b[0], b[1]))
-            return np.array([lj[1] - lj[3], lj[2] - lj[0]])
-        r = diff(bend) - target
-        J = np.column_stack([(diff(bend + h * e) - diff(bend - h * e)) / (2 * h) for e in np.eye(2)])
-        bend = bend - np.linalg.solve(J, r)
-    theta = kinematic_angles(p, bend[0], bend[1])
-    return np.clip(theta, -p.joint_limit, p.joint_limit)
+    ab = np.zeros(2)
+    for _ in range(8):
+        theta = np.where(pan, ab[0], ab[1])
+        g, dg, _ = span_terms(p, theta)
+        r = _DIFFERENCES @ g.sum(axis=0) - target
+        J = np.column_stack([_DIFFERENCES @ dg[pan].sum(axis=0), _DIFFERENCES @ dg[~pan].sum(axis=0)])
+        step = np.linalg.solve(J, r)
+        ab = np.clip(ab - step, -np.pi, np.pi)
+        if np.abs(step).max() < 1e-13:
+            break
+    return np.clip(np.where(pan, ab[0], ab[1]), -p.joint_limit, p.joint_limit)
 
 
 #: OSQP outcomes whose iterate is a usable step: ADMM stopped at its iteration cap still
