@@ -19,7 +19,7 @@ COMMANDS = ("clients.demo", "clients.sim", "clients.replay", "clients.record",
             "clients.diagnose", "clients.generate", "clients.paper", "clients.router",
             "clients.certs")
 #: `hrm bench ...` sub-commands
-BENCHES = ("clients.bench_latency", "clients.bench_solver")
+BENCHES = ("clients.bench_latency", "clients.bench_solver", "clients.bench_load")
 
 
 def _register(subparsers: argparse._SubParsersAction, modules: tuple[str, ...]) -> None:
