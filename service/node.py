@@ -50,6 +50,7 @@ class ServiceConfig:
     viz_rate: float = 60.0
     seq_timeout: float = 1.0
     spin: float = 0.002
+    stale_timeout: float = 0.5
 
     def describe(self) -> dict[str, Any]:
         """Plain-value summary for the status queryable."""
@@ -57,7 +58,7 @@ class ServiceConfig:
         return {
             "robot": self.robot, "max_iterations": self.max_iterations,
             "rerun": self.rerun, "viz_rate": self.viz_rate, "seq_timeout": self.seq_timeout,
-            "spin": self.spin,
+            "spin": self.spin, "stale_timeout": self.stale_timeout,
             "zenoh": {"mode": z.mode, "listen": list(z.listen), "connect": list(z.connect),
                       "config_file": z.config_file, "multicast": z.multicast},
         }
@@ -128,6 +129,9 @@ class Service:
         self._force: TipForce | None = None
         self._force_used = True
         self._seq = schema.SeqGuard(config.seq_timeout)
+        self._last_command: tuple[float, int] | None = None  # (monotonic arrival, seq)
+        self._stale = False
+        self._stale_events = 0
         self._received = {"cable_lengths": 0, "tip_force": 0, "markers": 0}
         self._rejected = {"cable_lengths": 0, "tip_force": 0, "markers": 0}
         self._forces_dropped = 0
@@ -222,6 +226,8 @@ class Service:
         cmd = self._admit("cable_lengths", self.keys.cable_lengths, sample,
                           schema.decode_cable_lengths)
         if cmd is not None:
+            with self._lock:
+                self._last_command = (time.monotonic(), cmd.seq)
             self._commands.put((cmd, arrived))
 
     def _on_tip_force(self, sample: zenoh.Sample) -> None:
@@ -254,9 +260,39 @@ class Service:
             sys.setswitchinterval(5e-5)
         while not self._stop.is_set():
             item = self._commands.take(timeout=0.1)
+            self._check_stale()
             while item is not None:
                 self._estimate(*item)
                 item = self._next_while_spinning()
+
+    def input_state(self) -> dict[str, Any]:
+        """Freshness of the command stream: "waiting" (none yet), "fresh" or "stale".
+
+        Stale: no command for more than `config.stale_timeout` s (a lost publisher).  The
+        service then publishes nothing (it never repeats an old estimate as a new one);
+        the last estimate's `input_t` tells its age, and this state says so explicitly.
+        """
+        with self._lock:
+            last = self._last_command
+        if last is None:
+            return {"state": "waiting", "stale": False, "age": None, "last_seq": None,
+                    "stale_timeout": self.config.stale_timeout, "stale_events": self._stale_events}
+        age = time.monotonic() - last[0]
+        stale = age > self.config.stale_timeout
+        return {"state": "stale" if stale else "fresh", "stale": stale, "age": age,
+                "last_seq": last[1], "stale_timeout": self.config.stale_timeout,
+                "stale_events": self._stale_events}
+
+    def _check_stale(self) -> None:
+        """On the fresh -> stale transition, count it and say so once on `errors`."""
+        st = self.input_state()
+        if st["stale"] and not self._stale:
+            self._stale_events += 1
+            self._error_pub.put(schema.encode_error(
+                time.time(), f"input stale: no cable command for {st['age']:.2f} s (timeout "
+                f"{self.config.stale_timeout} s); no estimates until one arrives",
+                self.keys.cable_lengths, st["last_seq"]))
+        self._stale = st["stale"]
 
     def _next_while_spinning(self) -> Any:
         """A command that arrives within `config.spin` s, or None."""
@@ -332,6 +368,7 @@ class Service:
             "config": self.config.describe(),
             "params": self.params.to_dict(),
             "model": self.model, "effects": self.config.effects.to_dict(),
+            "input": self.input_state(),
             "counters": {
                 "received": sum(received.values()), "estimated": self._estimated,
                 "dropped": sum(dropped.values()), "rejected": sum(rejected.values()),

@@ -38,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="after an estimate, poll for the next command this long before "
                              "sleeping: keeps the core hot while commands stream in, at the "
                              "price of a busy core; 0 = always sleep (default: %(default)s)")
+    parser.add_argument("--stale-timeout", type=float, default=0.5, metavar="S",
+                        help="after this many seconds without a cable command the input is "
+                             "flagged stale (status `input.state`, one message on errors) "
+                             "(default: %(default)s)")
     add_zenoh_arguments(parser, "service")
 
 
@@ -51,6 +55,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         zenoh=zenoh_options(args, "service"),
         rerun=None if args.rerun == "off" else args.rerun,
         viz_rate=args.viz_rate, seq_timeout=args.seq_timeout, spin=args.spin,
+        stale_timeout=args.stale_timeout,
     )
 
 

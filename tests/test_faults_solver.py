@@ -109,6 +109,7 @@ def test_live_service_under_solver_faults(service_factory, client_factory) -> No
     rejected = 0
     for L, F in FAULTS.values():
         fseq = c.send_force(F)
+        time.sleep(0.05)  # force and command travel on different keys: no order between them
         for _ in range(3):
             seq = c.send_lengths(L)
             kind, shape = shape_or_error(c)
