@@ -21,13 +21,14 @@ H = 1e-6
 GRAVITY = RobotParams(segment_mass=2e-4, tip_mass=2e-3, gravity=(0.0, -9.81, 1.0))
 
 
-def fd_moments(p, theta, L, F, effects=Effects()):
+def fd_moments(p, theta, L, F, effects):
     n = p.n_joints
     out = np.zeros(n)
     for i in range(n):
         e = np.zeros(n)
         e[i] = H
-        out[i] = -(potential_energy(p, theta + e, L, F, effects) - potential_energy(p, theta - e, L, F, effects))
+        up = potential_energy(p, theta + e, L, F, effects)
+        out[i] = -(up - potential_energy(p, theta - e, L, F, effects))
     return out / (2 * H)
 
 
@@ -51,7 +52,9 @@ def random_case(p, slack=False):
     return theta, L, RNG.normal(0, 0.5, 3)
 
 
-@pytest.mark.parametrize("p", [RobotParams(), GRAVITY, RobotParams(n_joints=20)], ids=["nominal", "gravity", "n20"])
+@pytest.mark.parametrize(
+    "p", [RobotParams(), GRAVITY, RobotParams(n_joints=20)], ids=["nominal", "gravity", "n20"]
+)
 @pytest.mark.parametrize("slack", [False, True])
 def test_moments_are_minus_energy_gradient(p, slack):
     theta, L, F = random_case(p, slack)
