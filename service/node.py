@@ -34,6 +34,7 @@ from solver.sqp import Estimate, Estimator, solve_equilibrium
 
 from . import schema
 from .config import ZenohOptions, model_name
+from .election import Election
 from .schema import CableCommand, Keys, SchemaError, TipForce
 
 
@@ -146,6 +147,8 @@ class Service:
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self.viz = None
+        self._election: Election | None = None
+        self._alive: Any = None  # the `alive` liveliness token, held while active
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> Service:
@@ -174,8 +177,25 @@ class Service:
             s.declare_subscriber(k.markers, self._on_markers),
             s.declare_queryable(k.status, self._on_status),
         ]
-        self._declared.append(s.liveliness().declare_token(k.alive))
+        self._election = Election(s, self.config.robot, self._set_role)
         return self
+
+    @property
+    def active(self) -> bool:
+        """True while this process is the one estimator that publishes for its robot id."""
+        return self._election is not None and self._election.active
+
+    def _set_role(self, active: bool, others: int) -> None:
+        """Election callback: hold the `alive` token (and publish) only while active."""
+        assert self._session is not None
+        if active and self._alive is None:
+            self._alive = self._session.liveliness().declare_token(self.keys.alive)
+        elif not active and self._alive is not None:
+            self._alive.undeclare()
+            self._alive = None
+        print(f"hrm serve: robot {self.config.robot!r}: "
+              f"{'active' if active else 'standby (another estimator is active)'}, "
+              f"{others} other estimator(s) for this robot id", flush=True)
 
     def close(self) -> None:
         """Stop estimating, withdraw the token and declarations, close Zenoh, flush Rerun."""
@@ -183,6 +203,11 @@ class Service:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+        if self._election is not None:
+            self._election.close()  # a standby elsewhere takes over now
+        if self._alive is not None:
+            self._alive.undeclare()
+            self._alive = None
         for d in reversed(self._declared):
             d.undeclare()
         self._declared = []
@@ -206,7 +231,8 @@ class Service:
         with self._lock:
             self._rejected[name] += 1
         seq = exc.seq if isinstance(exc, SchemaError) else None
-        self._error_pub.put(schema.encode_error(time.time(), str(exc), key, seq))
+        if self.active:
+            self._error_pub.put(schema.encode_error(time.time(), str(exc), key, seq))
 
     def _admit(self, name: str, key: str, sample: zenoh.Sample, decode: Any) -> Any:
         """Count, decode, validate and seq-check one input; None (and an error) if bad."""
@@ -288,6 +314,7 @@ class Service:
         st = self.input_state()
         if st["stale"] and not self._stale:
             self._stale_events += 1
+        if st["stale"] and not self._stale and self.active:
             self._error_pub.put(schema.encode_error(
                 time.time(), f"input stale: no cable command for {st['age']:.2f} s (timeout "
                 f"{self.config.stale_timeout} s); no estimates until one arrives",
@@ -320,8 +347,9 @@ class Service:
         input_seq = (cmd.seq, -1 if force is None else force.seq)
         input_t = cmd.t if force is None else max(cmd.t, force.t)
         now = time.time()
-        self._shape_pub.put(schema.encode_shape(now, self._estimated, est, input_seq,
-                                                input_t, self.model))
+        if self.active:  # a standby keeps its state warm but never double-publishes
+            self._shape_pub.put(schema.encode_shape(now, self._estimated, est, input_seq,
+                                                    input_t, self.model))
         done = time.perf_counter()
         self._estimated += 1
         self._statuses[est.status] += 1
@@ -368,6 +396,9 @@ class Service:
             "config": self.config.describe(),
             "params": self.params.to_dict(),
             "model": self.model, "effects": self.config.effects.to_dict(),
+            "role": "active" if self.active else "standby",
+            "instance": None if self._election is None else self._election.instance,
+            "candidates": [] if self._election is None else self._election.candidates(),
             "input": self.input_state(),
             "counters": {
                 "received": sum(received.values()), "estimated": self._estimated,

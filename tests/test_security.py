@@ -60,6 +60,7 @@ def variant(tmp: Path, name: str, drop: str, ep: str) -> ZenohOptions:
 def test_only_authenticated_clients_reach_the_estimator(secure, service_factory) -> None:
     tmp, ep = secure
     svc = service_factory("--mode", "client", "--connect", ep, "--zenoh-config", "estimator.json5",
+                          "--stale-timeout", "10",
                           robot=ROBOT, listen=False, cwd=tmp)
     robot = Client(ep, ROBOT, role("robot", ep))
     viewer = Client(ep, ROBOT, role("viewer", ep))
