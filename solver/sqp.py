@@ -320,7 +320,7 @@ class Estimator:
         if not np.isfinite(res):
             raise ValueError("the model is not finite at the warm start")
         conservative = frame == "base" and not self.effects.cable_friction
-        energy = potential_at(p, geo, L, F, self.effects) if conservative else 0.0
+        energy = None  # U at θ, computed when a step first needs it
         radius = self.trust_radius
         loaded = bool(np.any(F) or p.has_gravity)
         it, degraded, shifted = 0, False, False
@@ -342,7 +342,7 @@ class Estimator:
                 geo = configuration_terms(p, theta)
                 terms = self._terms(geo, L, F, frame, with_stiffness=False)
                 res = moment_residual(terms.moments, theta, lim)
-                energy = potential_at(p, geo, L, F, self.effects) if conservative else 0.0
+                energy = None
                 continue
             it += 1
             if terms.stiffness is None:
@@ -368,6 +368,8 @@ class Estimator:
             if conservative:
                 # trust-region test on the energy: keep steps that achieve a fair share of the
                 # decrease the quadratic model promised, shrink the region otherwise
+                if energy is None:
+                    energy = potential_at(p, geo, L, F, self.effects)
                 trial_energy = potential_at(p, trial_geo, L, F, self.effects)
                 promised = float(terms.moments @ step - 0.5 * step @ H @ step)
                 noise = 1e-13 * (abs(energy) + 1e-12)  # round-off in U
