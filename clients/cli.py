@@ -19,7 +19,8 @@ COMMANDS = ("clients.demo", "clients.sim", "clients.replay", "clients.record",
             "clients.diagnose", "clients.generate", "clients.paper", "clients.router",
             "clients.certs")
 #: `hrm bench ...` sub-commands
-BENCHES = ("clients.bench_latency", "clients.bench_solver", "clients.bench_load")
+BENCHES = ("clients.bench_latency", "clients.bench_solver", "clients.bench_load",
+           "clients.bench_diagnose")
 
 
 def _register(subparsers: argparse._SubParsersAction, modules: tuple[str, ...]) -> None:

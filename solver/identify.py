@@ -328,11 +328,15 @@ def replay(
     jacobian: bool = False,
     want_markers: bool = False,
     progress: Callable[[int], None] | None = None,
+    theta_start: np.ndarray | None = None,
 ) -> Replay:
     """Replay samples `idx` (in order) of `data` through the model by continuation.
 
     slide (N_all,4): sliding directions of every recorded sample (`slide_directions`).
     With `jacobian`, the derivatives of tip, markers and tensions with respect to π.
+    `theta_start` (len(idx), n): per-sample starting points (a previous replay's
+    equilibria, so a parameter change is tracked on the same branch); default: the
+    previous sample's equilibrium.
     """
     var = build(p, names, values)
     q = var.p
@@ -360,6 +364,8 @@ def replay(
     lower_tri = np.tril(np.ones((n, n), dtype=bool))  # [s, b]: marker s moves with joint b <= s
     for k in range(N):
         L, F, s = L_all[k], F_all[k], slide[idx[k]]
+        if theta_start is not None:
+            theta = theta_start[k]
 
         def fun(th: np.ndarray, L: np.ndarray = L, F: np.ndarray = F, s: np.ndarray = s) -> tuple[np.ndarray, np.ndarray]:
             geo = configuration_terms(q, th)
@@ -385,7 +391,10 @@ def replay(
                 dT[:, a] = (t2.tensions - terms.tensions) / h
             dth = np.zeros((n, P))
             Kf = terms.stiffness[np.ix_(free, free)]
-            dth[free] = -np.linalg.solve(Kf, dM[free])
+            try:
+                dth[free] = -np.linalg.solve(Kf, dM[free])
+            except np.linalg.LinAlgError:  # a marginally stable joint: least squares
+                dth[free] = -np.linalg.lstsq(Kf, dM[free], rcond=None)[0]
             d_tip[k] = geo.tip_jacobian.T @ dth
             taut = terms.tensions > 0
             d_tens[k] = dT + (q.k * taut)[:, None] * (geo.dg.T @ dth)
@@ -498,6 +507,7 @@ def fit(
     start: np.ndarray | None = None,
     max_iter: int = 8,
     progress: Callable[[int], None] | None = None,
+    theta_start: np.ndarray | None = None,
 ) -> Fit:
     """Levenberg-Marquardt on π of effects `names`, residuals of training samples `idx[train]`.
 
@@ -509,7 +519,7 @@ def fit(
     x = nominal_values(p, names) if start is None else np.asarray(start, dtype=float).copy()
     lower = np.concatenate([SPECS[n].lower for n in names]) if names else np.zeros(0)
     lam = 1e-3
-    rep = replay(p, names, x, data, idx, slide, bool(names), want_m, progress)
+    rep = replay(p, names, x, data, idx, slide, bool(names), want_m, progress, theta_start)
     r, J = residual_vector(data, idx, rep, noise)
     cost = float(np.sum(r[train] ** 2))
     it = 0
@@ -523,7 +533,8 @@ def fit(
         for _ in range(6):
             dx = np.linalg.solve(A + lam * D, -g)
             xn = np.maximum(x + dx, lower)
-            rep_n = replay(p, names, xn, data, idx, slide, True, want_m, progress)
+            rep_n = replay(p, names, xn, data, idx, slide, True, want_m, progress,
+                           rep.channels.theta)
             rn, Jn = residual_vector(data, idx, rep_n, noise)
             cn = float(np.sum(rn[train] ** 2))
             if cn < cost:
@@ -577,44 +588,73 @@ def select_effects(
     noise: Noise,
     candidates: Sequence[str] = EFFECT_NAMES,
     max_effects: int = 3,
-    explained_rms: float = 1.1,
+    explained_rms: float = 1.03,
+    shortlist: int = 7,
     progress: Callable[[int], None] | None = None,
+    theta_start: np.ndarray | None = None,
 ) -> Selection:
     """Greedy forward selection of effects by BIC, confirmed on held-out samples.
 
-    An effect is accepted when it lowers the BIC by more than `BIC_TIE` and the
-    held-out normalised SSE by more than 5 %; the search stops when the held-out RMS
-    falls below `explained_rms` (the data are explained down to the noise).  Rivals
-    within `BIC_TIE`, or with a held-out SSE within 2 % of the winner's, are recorded
-    as equally good alternatives of that round.
+    Each round fits every remaining candidate together with the effects accepted so
+    far (after the first round only the `shortlist` best of the previous round).  The
+    winner is the simplest fit whose held-out SSE is within 2 % of the lowest and whose
+    BIC is within `BIC_TIE` of the lowest; it is accepted when it lowers the BIC by
+    more than `BIC_TIE` and the held-out normalised SSE by more than 5 %.  The search
+    stops when the held-out RMS falls below `explained_rms` (explained down to the
+    noise).  Rivals within `BIC_TIE` or 2 % held-out SSE are recorded as equally good
+    alternatives of that round.
     """
-    current = fit(p, (), data, idx, train, slide, noise, progress=progress)
+    current = fit(p, (), data, idx, train, slide, noise, progress=progress, theta_start=theta_start)
     baseline = current
     steps: list[Fit] = []
     rounds: list[list[Fit]] = []
     alternatives: list[list[str]] = []
+    pool = list(candidates)
     while len(steps) < max_effects and current.held_rms > explained_rms:
         trials = []
-        for name in candidates:
+        for name in pool:
             if name in current.names:
                 continue
             start = np.concatenate([current.values, nominal_values(p, [name])])
             trials.append(fit(p, (*current.names, name), data, idx, train, slide, noise, start,
-                              progress=progress))
+                              progress=progress, theta_start=current.channels.theta))
         if not trials:
             break
         trials.sort(key=lambda f: f.bic)
-        best = trials[0]
         rounds.append(trials)
+        lowest_bic, lowest_sse = trials[0].bic, min(f.sse_held for f in trials)
+        tied = [f for f in trials if f.bic < lowest_bic + BIC_TIE or f.sse_held <= 1.02 * lowest_sse]
+        best = min(tied, key=lambda f: (f.n_params, f.bic))
         if not (best.bic < current.bic - BIC_TIE and best.sse_held < 0.95 * current.sse_held):
             break
-        alternatives.append([
-            f.names[-1] for f in trials[1:]
-            if f.bic < best.bic + BIC_TIE or f.sse_held <= 1.02 * best.sse_held
-        ])
+        alternatives.append([f.names[-1] for f in tied if f is not best])
         steps.append(best)
         current = best
+        pool = [f.names[-1] for f in trials if f is not best][:shortlist]
+    if len(steps) > 2:
+        steps, alternatives = _prune(p, data, idx, train, slide, noise, steps, alternatives, progress)
     return Selection(baseline, steps, rounds, alternatives)
+
+
+def _prune(
+    p: RobotParams, data: Data, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
+    noise: Noise, steps: list[Fit], alternatives: list[list[str]],
+    progress: Callable[[int], None] | None,
+) -> tuple[list[Fit], list[list[str]]]:
+    """Drop an early effect that later ones made redundant: refit without it and keep
+    the smaller model when its BIC is no more than `BIC_TIE` worse."""
+    final = steps[-1]
+    for k, name in enumerate(final.names[:-1]):
+        keep = tuple(n for n in final.names if n != name)
+        start = np.concatenate([values_of(final.names, final.values, n) for n in keep])
+        smaller = fit(p, keep, data, idx, train, slide, noise, start, progress=progress,
+                      theta_start=final.channels.theta)
+        if smaller.bic <= final.bic + BIC_TIE:
+            # rebuild the chain of accepted fits without the redundant effect
+            chain = [f for f in steps if name not in f.names] + [smaller]
+            alts = [a for i, a in enumerate(alternatives) if i != k]
+            return chain[-(len(keep)):] if len(chain) >= len(keep) else [smaller], alts
+    return steps, alternatives
 
 
 # ---------------------------------------------------------------------------------------
@@ -715,7 +755,7 @@ class Diagnosis:
 def diagnose(
     p: RobotParams,
     data: Data,
-    max_fit_samples: int = 160,
+    max_fit_samples: int = 140,
     progress: Callable[[int], None] | None = None,
 ) -> Diagnosis:
     """Baseline, location, attribution and the fitted model for recording `data`.
@@ -733,11 +773,13 @@ def diagnose(
     slide = slide_directions(data.L, paths, p)
     noise = estimate_noise(data, nominal, use_m, use_T)
     idx, train = split(N, max_fit_samples)
-    sel = select_effects(p, data, idx, train, slide, noise, progress=progress)
+    sel = select_effects(p, data, idx, train, slide, noise, progress=progress,
+                         theta_start=nominal.theta[idx])
     final = sel.final
     robot, effects = physical_model(p, final.names, final.values)
     if final.names:
-        fitted = replay(p, final.names, final.values, data, every, slide, False, use_m, progress).channels
+        fitted = replay(p, final.names, final.values, data, every, slide, False, use_m, progress,
+                        nominal.theta).channels
     else:
         fitted = nominal
     return Diagnosis(noise, nominal, fitted, heldout_mask(N, idx, train), sel,

@@ -1,0 +1,115 @@
+"""`hrm diagnose` on generated recordings where the effect is present but not labelled.
+
+The recordings are small (the paper's protocol, coarsely sampled, seeded noise); the
+diagnosis is given only the nominal robot.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from clients.diagnose import build_report
+from solver import identify
+from solver.generate import paper_protocol, simulate, truth_from_effects
+from solver.model_file import load_model, model_toml
+from solver.params import RobotParams
+
+P = RobotParams()
+SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
+
+
+def diagnose(effects: dict, tip_only: bool = False, seed: int = 1, dt: float = 0.15) -> dict:
+    sim = simulate(P, truth_from_effects(effects), SCHEDULE, dt=dt, seed=seed)
+    data = identify.Data.of(sim)
+    if tip_only:
+        data = identify.Data(data.t, data.L, data.F, data.tip)
+    diag = identify.diagnose(P, data, max_fit_samples=120)
+    report = build_report(data, diag)
+    report["_diag"] = diag
+    return report
+
+
+def params_of(report: dict, effect: str) -> dict:
+    return next(f["parameters"] for f in report["findings"] if f["effect"] == effect)
+
+
+def within(value: float, truth: float, tol: float = 0.2) -> bool:
+    return abs(value - truth) <= tol * abs(truth)
+
+
+def assert_modelled_to_noise(report: dict) -> None:
+    floor = report["noise"]["tip_floor"]
+    assert report["final"]["heldout_mean_tip_error"] <= 2 * floor
+
+
+def test_noise_only_is_none():
+    rep = diagnose({})
+    assert rep["verdict"] == "none"
+    assert rep["findings"] == []
+    assert_modelled_to_noise(rep)
+
+
+@pytest.mark.parametrize(("effect", "value", "key"), [
+    ("pretension", 6.5, "pretension"),
+    ("cable_stiffness", 0.8, "stiffness_factor"),
+    ("joint_stiffness", 0.02, "joint_stiffness"),
+    ("time_delay", 0.15, "time_delay"),
+    ("hole_radius", 1.76e-3, "hole_radius"),
+])
+def test_single_scalar_effect(effect, value, key):
+    rep = diagnose({effect: value})
+    assert rep["verdict"] == effect
+    assert within(params_of(rep, effect)[key], value)
+    assert_modelled_to_noise(rep)
+
+
+def test_force_bias():
+    bias = [0.05, 0.0, 0.05]
+    rep = diagnose({"force_bias": bias})
+    assert rep["verdict"] == "force_bias"
+    got = np.asarray(params_of(rep, "force_bias")["force_bias"])
+    assert np.linalg.norm(got - bias) <= 0.2 * np.linalg.norm(bias)
+    assert_modelled_to_noise(rep)
+
+
+def test_gravity_horizontal_robot():
+    rep = diagnose({"gravity": [0.0, -9.81, 0.0], "tip_mass": 8e-3, "segment_mass": 1e-3})
+    assert rep["verdict"] == "gravity"
+    g = params_of(rep, "gravity")
+    assert np.dot(g["gravity"], [0, -1, 0]) / 9.81 > 0.95
+    assert within(g["tip_mass"], 8e-3)
+    assert_modelled_to_noise(rep)
+
+
+def test_friction_from_tip_positions_only():
+    rep = diagnose({"cable_friction": 0.15}, tip_only=True, dt=0.1)
+    assert rep["verdict"] == "cable_friction"
+    assert within(params_of(rep, "cable_friction")["mu"], 0.15)
+    assert_modelled_to_noise(rep)
+
+
+def test_two_effects_found():
+    rep = diagnose({"cable_stiffness": 0.8, "force_bias": [0.0, 0.06, 0.0]})
+    names = {f["effect"] for f in rep["findings"]}
+    assert {"cable_stiffness", "force_bias"} <= names
+    assert within(params_of(rep, "cable_stiffness")["stiffness_factor"], 0.8)
+    assert_modelled_to_noise(rep)
+
+
+def test_report_schema_and_model_file(tmp_path):
+    rep = diagnose({"joint_stiffness": 0.02})
+    diag = rep.pop("_diag")
+    text = json.dumps(rep)
+    back = json.loads(text)
+    assert set(back["baseline"]) == {"mean_tip_error", "max_tip_error"}
+    assert set(back["final"]) == {"mean_tip_error", "max_tip_error", "heldout_mean_tip_error"}
+    for f in back["findings"]:
+        assert {"effect", "parameters", "evidence", "location", "improvement"} <= set(f)
+    path = tmp_path / "fitted.toml"
+    path.write_text(model_toml(diag.robot, diag.effects, "test"))
+    robot, effects = load_model(path)
+    assert robot == diag.robot
+    assert within(effects.joint_stiffness, 0.02)
