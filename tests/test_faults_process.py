@@ -58,6 +58,7 @@ def test_kill_9_and_restart_recovers_without_restarting_clients(
           f"{[(k, s, f'{e:.1e}') for k, s, e in ticks[:first_ok]]}")
     assert first_ok <= RESTART_TICKS
     assert all(status == "ok" and err < 1e-5 for _, status, err in ticks[first_ok:])
+    time.sleep(0.3)  # the viewer's copies travel on their own
     got = drain(viewer.shapes)  # the viewer saw the new service's estimates too
     assert len(got) >= 10 and got[-1]["input_seq"]["cable_lengths"] == 15
     assert robot.alive()
