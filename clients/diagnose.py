@@ -129,8 +129,10 @@ def summary(report: dict[str, object]) -> str:
         lines.append(f"  the nominal model fits within the noise "
                      f"(tip noise {report['noise']['tip_std'] * 1e3:.3f} mm per axis)")
     b, fin = report["baseline"], report["final"]
-    lines.append(f"tip error before: mean {b['mean_tip_error'] * 1e3:.3f} mm, max {b['max_tip_error'] * 1e3:.3f} mm; "
-                 f"after: mean {fin['mean_tip_error'] * 1e3:.3f} mm, max {fin['max_tip_error'] * 1e3:.3f} mm, "
+    lines.append(f"tip error before: mean {b['mean_tip_error'] * 1e3:.3f} mm, "
+                 f"max {b['max_tip_error'] * 1e3:.3f} mm; "
+                 f"after: mean {fin['mean_tip_error'] * 1e3:.3f} mm, "
+                 f"max {fin['max_tip_error'] * 1e3:.3f} mm, "
                  f"held-out mean {fin['heldout_mean_tip_error'] * 1e3:.3f} mm")
     return "\n".join(lines)
 

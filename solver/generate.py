@@ -161,8 +161,8 @@ class TrueRobot:
         self.distal = (2 * i >= q).astype(float)
         self.free_length = self.p.cable_length - self.p.straight_tip_z
         self._last_L: np.ndarray | None = None
-        z = -self.p.rolling_radius + self.p.segment_height * (np.arange(truth.mass_points) + 0.5) / truth.mass_points
-        self.mass_z = z
+        frac = (np.arange(truth.mass_points) + 0.5) / truth.mass_points
+        self.mass_z = -self.p.rolling_radius + self.p.segment_height * frac
         self.EA = self.p.k * self.p.cable_length
 
     def _hole_factors(self, theta: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -222,7 +222,7 @@ class TrueRobot:
         s = self.state
         for _ in range(3 if self.truth.mu > 0 else 1):
             theta_new, _ = projected_newton(lambda th, s=s: self.moments(th, L, F, s)[:2], theta, lim)
-            M, K, T, fk = self.moments(theta_new, L, F, s)
+            T, fk = self.moments(theta_new, L, F, s)[2:]
             if self.truth.mu <= 0:
                 break
             x1 = self._proximal_paths(theta_new)

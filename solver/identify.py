@@ -76,21 +76,21 @@ class Data:
 
 
 def slide_directions(
-    L: np.ndarray, l: np.ndarray | None = None, p: RobotParams | None = None,
+    L: np.ndarray, paths: np.ndarray | None = None, p: RobotParams | None = None,
     threshold: float = 1e-9,
 ) -> np.ndarray:
     """Sliding direction of every cable at every sample (N,4): +1 hauled in, -1 paid out,
     the last direction held while the cable is still, 0 before it first moves.
 
     Without path lengths the slide is the command change, -ΔL.  With the model's path
-    lengths l (N,4) of robot `p`, the cable's stretch is counted too: the material at
+    lengths `paths` l (N,4) of robot `p`, the cable's stretch is counted too: the material at
     the base hole moves by -ΔL - l_free·Δε with Δε = (Δl - ΔL)/l_ini, l_free the cable
     outside the robot, so a tip load that stretches a still cable makes it slide.
     """
     dL = np.diff(L, axis=0, prepend=L[:1])
     haul = -dL
-    if l is not None and p is not None:
-        dl = np.diff(l, axis=0, prepend=l[:1])
+    if paths is not None and p is not None:
+        dl = np.diff(paths, axis=0, prepend=paths[:1])
         haul = haul - (p.cable_length - p.straight_tip_z) * (dl - dL) / p.cable_length
     s = np.where(np.abs(haul) > threshold, np.sign(haul), np.nan)
     out = np.empty_like(s)
@@ -367,7 +367,9 @@ def replay(
         if theta_start is not None:
             theta = theta_start[k]
 
-        def fun(th: np.ndarray, L: np.ndarray = L, F: np.ndarray = F, s: np.ndarray = s) -> tuple[np.ndarray, np.ndarray]:
+        def fun(
+            th: np.ndarray, L: np.ndarray = L, F: np.ndarray = F, s: np.ndarray = s
+        ) -> tuple[np.ndarray, np.ndarray]:
             geo = configuration_terms(q, th)
             terms = combine_terms(q, geo, L, F, "base", var.effects, s)
             cache["geo"], cache["terms"] = geo, terms
@@ -440,7 +442,9 @@ def estimate_noise(data: Data, pred: Channels, use_markers: bool, use_tensions: 
     """
     floor_pos, floor_T = 1e-7, TENSION_MODEL_FLOOR
     tip = max(robust_sigma(data.tip - pred.tip), floor_pos)
-    mk = max(robust_sigma((data.markers - pred.markers).reshape(len(data), -1)), floor_pos) if use_markers else None
+    mk = None
+    if use_markers:
+        mk = max(robust_sigma((data.markers - pred.markers).reshape(len(data), -1)), floor_pos)
     tn = max(robust_sigma(data.T - pred.tensions), floor_T) if use_tensions else None
     return Noise(tip, mk, tn)
 
@@ -522,8 +526,9 @@ def fit(
     rep = replay(p, names, x, data, idx, slide, bool(names), want_m, progress, theta_start)
     r, J = residual_vector(data, idx, rep, noise)
     cost = float(np.sum(r[train] ** 2))
-    it = 0
+    iterations = 0
     for it in range(1, max_iter + 1 if names else 1):
+        iterations = it
         Jt = J[train].reshape(-1, x.size)
         rt = r[train].ravel()
         A = Jt.T @ Jt
@@ -557,7 +562,7 @@ def fit(
     tip_err = np.linalg.norm(data.tip[idx] - rep.channels.tip, axis=1)
     return Fit(
         names, x, std, cost, n_tr, float(np.sum(r[held] ** 2)), int(r[held].size),
-        float(tip_err[held].mean()) if held.any() else float("nan"), it, rep.channels,
+        float(tip_err[held].mean()) if held.any() else float("nan"), iterations, rep.channels,
     )
 
 
@@ -631,9 +636,26 @@ def select_effects(
         steps.append(best)
         current = best
         pool = [f.names[-1] for f in trials if f is not best][:shortlist]
-    if len(steps) > 2:
+    if len(steps) >= 2:
         steps, alternatives = _prune(p, data, idx, train, slide, noise, steps, alternatives, progress)
+        runners_up = [f.names[-1] for f in rounds[0][:4]]
+        steps, alternatives = _swap(p, data, idx, train, slide, noise, steps, alternatives,
+                                    runners_up, progress)
     return Selection(baseline, steps, rounds, alternatives)
+
+
+def _chain(
+    p: RobotParams, data: Data, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
+    noise: Noise, final: Fit, progress: Callable[[int], None] | None,
+) -> list[Fit]:
+    """The nested fits names[:1], names[:2], ... ending in `final` (for the evidence)."""
+    chain = []
+    for i in range(1, len(final.names)):
+        names = final.names[:i]
+        start = np.concatenate([values_of(final.names, final.values, n) for n in names])
+        chain.append(fit(p, names, data, idx, train, slide, noise, start, progress=progress,
+                         theta_start=final.channels.theta))
+    return [*chain, final]
 
 
 def _prune(
@@ -641,26 +663,51 @@ def _prune(
     noise: Noise, steps: list[Fit], alternatives: list[list[str]],
     progress: Callable[[int], None] | None,
 ) -> tuple[list[Fit], list[list[str]]]:
-    """Drop an early effect that later ones made redundant: refit without it and keep
-    the smaller model when its BIC is no more than `BIC_TIE` worse."""
+    """Drop an effect that the others made redundant: refit without it and keep the
+    smaller model when its BIC is no more than `BIC_TIE` worse."""
     final = steps[-1]
-    for k, name in enumerate(final.names[:-1]):
+    for k, name in enumerate(final.names):
         keep = tuple(n for n in final.names if n != name)
         start = np.concatenate([values_of(final.names, final.values, n) for n in keep])
         smaller = fit(p, keep, data, idx, train, slide, noise, start, progress=progress,
                       theta_start=final.channels.theta)
         if smaller.bic <= final.bic + BIC_TIE:
-            # rebuild the chain of accepted fits without the redundant effect
-            chain = [f for f in steps if name not in f.names] + [smaller]
             alts = [a for i, a in enumerate(alternatives) if i != k]
-            return chain[-(len(keep)):] if len(chain) >= len(keep) else [smaller], alts
+            return _chain(p, data, idx, train, slide, noise, smaller, progress), alts
+    return steps, alternatives
+
+
+def _swap(
+    p: RobotParams, data: Data, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
+    noise: Noise, steps: list[Fit], alternatives: list[list[str]], rivals: list[str],
+    progress: Callable[[int], None] | None,
+) -> tuple[list[Fit], list[list[str]]]:
+    """Replace an accepted effect by a simpler rival (one of the first round's best) when
+    the model with the rival is no more than `BIC_TIE` worse: the simplest explanation."""
+    final = steps[-1]
+    for k, name in enumerate(final.names):
+        for rival in rivals:
+            if rival in final.names or SPECS[rival].size >= SPECS[name].size:
+                continue
+            names = tuple(rival if n == name else n for n in final.names)
+            start = np.concatenate([
+                nominal_values(p, [n]) if n == rival else values_of(final.names, final.values, n)
+                for n in names])
+            other = fit(p, names, data, idx, train, slide, noise, start, progress=progress,
+                        theta_start=final.channels.theta)
+            if other.bic <= final.bic + BIC_TIE:
+                alts = [list(a) for a in alternatives]
+                alts[k] = sorted({*alts[k], name} - {rival})
+                return _chain(p, data, idx, train, slide, noise, other, progress), alts
     return steps, alternatives
 
 
 # ---------------------------------------------------------------------------------------
 # the whole search on a recording
 # ---------------------------------------------------------------------------------------
-def split(n_samples: int, max_fit_samples: int, block: int = 8, every: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def split(
+    n_samples: int, max_fit_samples: int, block: int = 8, every: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
     """Fitting subset and its training mask.
 
     The fit replays every s-th sample (s chosen so at most `max_fit_samples` remain);
@@ -720,11 +767,15 @@ def locate(
     lat_model = nominal.tip[:, :2]
     r_model = np.linalg.norm(lat_model, axis=1)
     bent = r_model > 1e-3
-    radial = np.einsum("ij,ij->i", data.tip[bent, :2] - lat_model[bent], lat_model[bent] / r_model[bent, None])
+    unit = lat_model[bent] / r_model[bent, None]
+    radial = np.einsum("ij,ij->i", data.tip[bent, :2] - lat_model[bent], unit)
     out["mean_radial_error"] = float(radial.mean()) if bent.any() else 0.0
-    if bent.any():
-        out["radial_error_growing"] = float(radial[growing[bent]].mean()) if growing[bent].any() else None
-        out["radial_error_shrinking"] = float(radial[shrinking[bent]].mean()) if shrinking[bent].any() else None
+
+    def mean_or_none(mask: np.ndarray) -> float | None:
+        return float(radial[mask].mean()) if mask.any() else None
+
+    out["radial_error_growing"] = mean_or_none(growing[bent])
+    out["radial_error_shrinking"] = mean_or_none(shrinking[bent])
     if data.markers is not None:
         seg = np.linalg.norm(data.markers - nominal.markers, axis=2).mean(axis=0)
         out["marker_error_by_segment"] = seg.tolist()
