@@ -117,12 +117,19 @@ def location_sentences(loc: dict[str, object]) -> list[str]:
     return out
 
 
+def _fmt(v: object) -> str:
+    """A number, or a list of numbers, to 4 significant digits."""
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
 def summary(report: dict[str, object]) -> str:
     """The short terminal summary."""
     lines = [f"verdict: {report['verdict']}"]
     for f in report["findings"]:
-        params = ", ".join(f"{k}={v}" if not isinstance(v, float) else f"{k}={v:.4g}"
-                           for k, v in f["parameters"].items() if not k.endswith("_std"))
+        params = ", ".join(f"{k}={_fmt(v)}" for k, v in f["parameters"].items()
+                           if not k.endswith("_std"))
         lines.append(f"  {f['effect']}: {params}")
         lines.append(f"    {f['evidence']}")
     if not report["findings"]:
