@@ -23,7 +23,8 @@ import zenoh
 
 from clients.trajectories import G, command_at
 from service import schema
-from service.config import ZenohOptions, add_zenoh_arguments, load_model, zenoh_options
+from service.config import ZenohOptions, add_zenoh_arguments, zenoh_options
+from solver.model_file import load_model
 from solver.params import RobotParams
 
 LOAD_ANGLES_DEG = (0.0, 30.0, 60.0, 90.0)
@@ -185,7 +186,7 @@ def open_session(args: argparse.Namespace) -> zenoh.Session:
 
 
 def run(args: argparse.Namespace) -> int:
-    params, _ = load_model(args.robot_toml)
+    params = load_model(args.robot_toml)[0] if args.robot_toml else RobotParams()
     traj = trajectory(args.trajectory, args.rate, args.duration)
     with open_session(args) as session:
         pub = RobotPublisher(session, args.robot)

@@ -11,14 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import tomllib
 from dataclasses import dataclass
-from pathlib import Path
 
 import zenoh
 
-from solver.effects import NOMINAL, Effects
-from solver.params import RobotParams
+from solver.effects import Effects
 
 #: where the service listens, and clients connect, when nothing else is said.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7450"
@@ -87,24 +84,6 @@ def zenoh_options(args: argparse.Namespace, role: str) -> ZenohOptions:
     if mode is None and not args.zenoh_config:
         mode = "peer"
     return ZenohOptions(mode, listen, connect, args.zenoh_config, args.multicast)
-
-
-def load_model(path: str | Path | None) -> tuple[RobotParams, Effects]:
-    """Robot parameters and effects from a TOML file (defaults when `path` is None).
-
-    The file holds SPEC §1 keys at the top level or in a `[robot]` table, and optionally
-    an `[effects]` table of `solver.effects.Effects` names (a fitted model).
-    """
-    if path is None:
-        return RobotParams(), NOMINAL
-    with open(path, "rb") as fh:
-        data = tomllib.load(fh)
-    effects = Effects.from_dict(data.pop("effects", {}))
-    robot = data["robot"] if isinstance(data.get("robot"), dict) else data
-    try:
-        return RobotParams.from_dict(robot), effects
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
 
 
 def model_name(effects: Effects) -> str:

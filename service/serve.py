@@ -7,8 +7,12 @@ import signal
 import sys
 from types import FrameType
 
+from solver.effects import NOMINAL
+from solver.model_file import load_model
+from solver.params import RobotParams
+
 from . import schema
-from .config import add_zenoh_arguments, load_model, zenoh_options
+from .config import add_zenoh_arguments, zenoh_options
 from .node import Service, ServiceConfig
 
 RERUN_HELP = (
@@ -20,8 +24,9 @@ RERUN_HELP = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of `hrm serve`."""
-    parser.add_argument("--robot-toml", metavar="FILE", default=None,
-                        help="robot parameters (SPEC §1 TOML, optional [effects] table); "
+    parser.add_argument("--model", "--robot-toml", dest="model", metavar="FILE", default=None,
+                        help="the model to run: a robot TOML (SPEC §1 keys) or a fitted model "
+                             "from `hrm diagnose --model-out` (plus an [effects] table); "
                              "default: the paper's prototype")
     parser.add_argument("--robot", default=schema.DEFAULT_ROBOT,
                         help="robot id in the key expressions hrm/{robot}/... (default: %(default)s)")
@@ -47,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     """ServiceConfig from parsed `hrm serve` options."""
-    params, effects = load_model(args.robot_toml)
+    params, effects = load_model(args.model) if args.model else (RobotParams(), NOMINAL)
     if args.iterations < 1:
         raise ValueError("--iterations must be >= 1")
     return ServiceConfig(

@@ -11,7 +11,9 @@ import msgpack
 import numpy as np
 
 from solver.cables import cable_lengths
+from solver.effects import Effects
 from solver.kinematics import kinematic_angles
+from solver.model_file import model_toml
 from solver.params import RobotParams
 from solver.sqp import solve_equilibrium
 
@@ -36,6 +38,28 @@ def drain(q: queue.Queue) -> list:
             out.append(q.get_nowait())
         except queue.Empty:
             return out
+
+
+def test_serve_runs_a_fitted_model_file(service_factory, client_factory, tmp_path) -> None:
+    """`hrm serve --model FITTED.toml` (what `hrm diagnose --model-out` writes) runs its effects."""
+    effects = Effects(joint_stiffness=0.02, force_bias=(0.0, 0.1, 0.0))
+    path = tmp_path / "fitted.toml"
+    path.write_text(model_toml(P, effects, "fitted by a test"))
+    service_factory("--model", str(path))
+    c = client_factory()
+    c.wait_ready()
+    F = np.array([0.0, 0.3, 0.0])
+    c.send_force(F)
+    time.sleep(0.05)
+    L = command(60.0)
+    for _ in range(25):
+        c.send_lengths(L)
+        shape = c.next_shape()
+    assert shape["model"] == "nominal+force_bias+joint_stiffness"
+    ref = solve_equilibrium(P, L, F, effects=effects)  # F as read; the model removes the bias
+    nominal = solve_equilibrium(P, L, F)
+    np.testing.assert_allclose(shape["joint_angles"], ref.joint_angles, atol=1e-5)
+    assert np.abs(ref.joint_angles - nominal.joint_angles).max() > 1e-3  # the effects matter
 
 
 def test_estimates_match_the_converged_model(service_factory, client_factory) -> None:
