@@ -71,6 +71,25 @@ class Effects:
 NOMINAL = Effects()
 
 
+def base_hole_slide(
+    cable_length: float, robot_length: float, dL: np.ndarray, dl: np.ndarray
+) -> np.ndarray:
+    """How far each cable's material moves towards the actuator at the base hole (m).
+
+    -ΔL (the command hauls in) less the change of stretch of the cable outside the
+    robot: with strain change Δε = (Δl - ΔL)/l_ini over the free length
+    l_free = l_ini - robot length, the base hole sees -ΔL - l_free·Δε.  So a tip load that
+    stretches a cable whose command stands still still makes it slide.
+    """
+    return -dL - (cable_length - robot_length) * (dl - dL) / cable_length
+
+
+def slide_after(last: np.ndarray, haul: np.ndarray, threshold: float = 1e-9) -> np.ndarray:
+    """Sliding direction per cable (+1 hauled in, -1 paid out) after a move of `haul` (m):
+    its sign where the cable moved by more than `threshold`, else the last direction."""
+    return np.where(np.abs(haul) > threshold, np.sign(haul), last)
+
+
 def smooth_abs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """√(θ² + ε²) - ε and its derivative: |θ| with a continuous slope (rad, -)."""
     root = np.sqrt(theta * theta + WRAP_SMOOTHING**2)

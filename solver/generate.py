@@ -22,15 +22,17 @@ its own code rather than the fit's:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from .cables import cable_lengths, span_terms
 from .effects import Effects
-from .identify import projected_newton
+from .identify import MOMENT_TOLERANCE
 from .kinematics import Frames, cross, kinematic_angles
 from .params import RobotParams
+from .sqp import LIMIT_SLACK
 from .statics import combine_terms, configuration_terms
 
 #: the effect names a recording can hide, with their parameter keys (SPEC §7).
@@ -39,6 +41,53 @@ EFFECT_KEYS = {
     "hole_radius": "hole_radius", "joint_stiffness": "joint_stiffness", "force_bias": "force_bias",
     "time_delay": "time_delay", "gravity": "gravity",
 }
+
+
+# ---------------------------------------------------------------------------------------
+# the simulated robot's own equilibrium solver, independent of the estimator's SQP
+# ---------------------------------------------------------------------------------------
+def descent_step(K: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """Newton step H⁻¹M on the energy, H = -sym(K) shifted to be positive definite (rad)."""
+    H = -0.5 * (K + K.T)
+    scale = max(float(np.trace(H)) / max(H.shape[0], 1), 1e-12)
+    try:
+        c = np.linalg.cholesky(H - 1e-6 * scale * np.eye(H.shape[0]))
+    except np.linalg.LinAlgError:
+        H = H + (1e-3 * scale - np.linalg.eigvalsh(H)[0]) * np.eye(H.shape[0])
+        c = np.linalg.cholesky(H)
+    return np.linalg.solve(c.T, np.linalg.solve(c, M))
+
+
+def projected_newton(
+    fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    theta: np.ndarray,
+    limit: float,
+    tol: float = MOMENT_TOLERANCE,
+    max_iter: int = 40,
+    max_step: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stable equilibrium M(θ) = 0 near θ with |θ_i| <= `limit`; `fun(θ)` -> (M, K=∂M/∂θ).
+
+    Newton steps on the free joints with the Hessian -K made positive definite, a step
+    bounded by `max_step` rad, joints pushed into a limit held there.  Returns θ and
+    the boolean mask of free joints.
+    """
+    theta = np.clip(np.asarray(theta, dtype=float), -limit, limit)
+    for _ in range(max_iter):
+        M, K = fun(theta)
+        pinned = ((theta >= limit - LIMIT_SLACK) & (M > 0)) | ((theta <= -limit + LIMIT_SLACK) & (M < 0))
+        free = ~pinned
+        if np.max(np.abs(M[free]), initial=0.0) < tol:
+            return theta, free
+        step = descent_step(K[np.ix_(free, free)], M[free])
+        big = np.max(np.abs(step))
+        if big > max_step:
+            step *= max_step / big
+        theta = theta.copy()
+        theta[free] = np.clip(theta[free] + step, -limit, limit)
+    M, _ = fun(theta)
+    return theta, ~(((theta >= limit - LIMIT_SLACK) & (M > 0)) | ((theta <= -limit + LIMIT_SLACK) & (M < 0)))
+
 
 
 @dataclass(frozen=True)

@@ -28,17 +28,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .cables import cable_lengths
-from .effects import Effects
+from .effects import Effects, base_hole_slide, slide_after
 from .kinematics import cross
 from .params import RobotParams
+from .sqp import Estimator, joints_on_stops
 from .statics import Geometry, combine_terms, configuration_terms
 
 #: standard gravity (m/s²): the magnitude of the unknown gravity vector.
 G0 = 9.81
 #: moment tolerance of the continuation solves (N·m).
 MOMENT_TOLERANCE = 1e-10
-#: a joint within this of its limit (rad) counts as resting on it.
-LIMIT_SLACK = 1e-9
+#: SQP iterations allowed per sample of a replay
+REPLAY_ITERATIONS = 40
 #: smallest tension error (N) the fit trusts: the tension change of the path change
 #: that moves the tip by about 0.1 mm (k·Δl ≈ 22.5e3 N/m · 4 µm).
 TENSION_MODEL_FLOOR = 0.1
@@ -88,63 +89,16 @@ def slide_directions(
     outside the robot, so a tip load that stretches a still cable makes it slide.
     """
     dL = np.diff(L, axis=0, prepend=L[:1])
-    haul = -dL
-    if paths is not None and p is not None:
+    if paths is None or p is None:
+        haul = -dL
+    else:
         dl = np.diff(paths, axis=0, prepend=paths[:1])
-        haul = haul - (p.cable_length - p.straight_tip_z) * (dl - dL) / p.cable_length
-    s = np.where(np.abs(haul) > threshold, np.sign(haul), np.nan)
-    out = np.empty_like(s)
+        haul = base_hole_slide(p.cable_length, p.straight_tip_z, dL, dl)
+    out = np.empty_like(haul)
     last = np.zeros(L.shape[1])
-    for k in range(s.shape[0]):
-        last = np.where(np.isnan(s[k]), last, s[k])
-        out[k] = last
+    for k in range(haul.shape[0]):
+        last = out[k] = slide_after(last, haul[k], threshold)
     return out
-
-
-# ---------------------------------------------------------------------------------------
-# equilibrium
-# ---------------------------------------------------------------------------------------
-def descent_step(K: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """Newton step H⁻¹M on the energy, H = -sym(K) shifted to be positive definite (rad)."""
-    H = -0.5 * (K + K.T)
-    scale = max(float(np.trace(H)) / max(H.shape[0], 1), 1e-12)
-    try:
-        c = np.linalg.cholesky(H - 1e-6 * scale * np.eye(H.shape[0]))
-    except np.linalg.LinAlgError:
-        H = H + (1e-3 * scale - np.linalg.eigvalsh(H)[0]) * np.eye(H.shape[0])
-        c = np.linalg.cholesky(H)
-    return np.linalg.solve(c.T, np.linalg.solve(c, M))
-
-
-def projected_newton(
-    fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
-    theta: np.ndarray,
-    limit: float,
-    tol: float = MOMENT_TOLERANCE,
-    max_iter: int = 40,
-    max_step: float = 0.1,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Stable equilibrium M(θ) = 0 near θ with |θ_i| <= `limit`; `fun(θ)` -> (M, K=∂M/∂θ).
-
-    Newton steps on the free joints with the Hessian -K made positive definite, a step
-    bounded by `max_step` rad, joints pushed into a limit held there.  Returns θ and
-    the boolean mask of free joints.
-    """
-    theta = np.clip(np.asarray(theta, dtype=float), -limit, limit)
-    for _ in range(max_iter):
-        M, K = fun(theta)
-        pinned = ((theta >= limit - LIMIT_SLACK) & (M > 0)) | ((theta <= -limit + LIMIT_SLACK) & (M < 0))
-        free = ~pinned
-        if np.max(np.abs(M[free]), initial=0.0) < tol:
-            return theta, free
-        step = descent_step(K[np.ix_(free, free)], M[free])
-        big = np.max(np.abs(step))
-        if big > max_step:
-            step *= max_step / big
-        theta = theta.copy()
-        theta[free] = np.clip(theta[free] + step, -limit, limit)
-    M, _ = fun(theta)
-    return theta, ~(((theta >= limit - LIMIT_SLACK) & (M > 0)) | ((theta <= -limit + LIMIT_SLACK) & (M < 0)))
 
 
 # ---------------------------------------------------------------------------------------
@@ -359,26 +313,18 @@ def replay(
     d_tip = np.zeros((N, 3, P)) if jacobian else None
     d_tens = np.zeros((N, 4, P)) if jacobian else None
     d_marks = np.zeros((N, n, 3, P)) if jacobian and want_markers else None
-    theta = np.zeros(n)
-    cache: dict[str, object] = {}
+    # the real-time estimator's solver, iterated to convergence: continuation from sample to sample
+    est = Estimator(q, var.effects, max_iterations=REPLAY_ITERATIONS, tolerance=MOMENT_TOLERANCE,
+                    ok_tolerance=MOMENT_TOLERANCE)
     lower_tri = np.tril(np.ones((n, n), dtype=bool))  # [s, b]: marker s moves with joint b <= s
     for k in range(N):
         L, F, s = L_all[k], F_all[k], slide[idx[k]]
         if theta_start is not None:
-            theta = theta_start[k]
-
-        def fun(
-            th: np.ndarray, L: np.ndarray = L, F: np.ndarray = F, s: np.ndarray = s
-        ) -> tuple[np.ndarray, np.ndarray]:
-            geo = configuration_terms(q, th)
-            terms = combine_terms(q, geo, L, F, "base", var.effects, s)
-            cache["geo"], cache["terms"] = geo, terms
-            return terms.moments, terms.stiffness
-
-        theta, free = projected_newton(fun, theta, q.joint_limit)
-        if cache["geo"].theta is not theta:  # the last evaluation was not at the returned θ
-            fun(theta)
-        geo, terms = cache["geo"], cache["terms"]
+            est.reset(theta_start[k])
+        est.update(L, F, slide=s)
+        geo, terms = est.linearisation(L, F)
+        theta = geo.theta
+        free = ~joints_on_stops(terms.moments, theta, q.joint_limit)
         fk = geo.frames
         thetas[k], tip[k], tens[k] = theta, fk.tip, terms.tensions
         if want_markers:

@@ -25,7 +25,7 @@ import osqp
 import scipy.sparse as sp
 
 from .cables import span_terms
-from .effects import NOMINAL, Effects
+from .effects import NOMINAL, Effects, base_hole_slide, slide_after
 from .kinematics import is_pan, tip_quaternion
 from .params import RobotParams
 from .statics import (
@@ -232,6 +232,7 @@ class Estimator:
         self.unstable = False
         self._last_L: np.ndarray | None = None
         self._slide = np.zeros(4)
+        self._path_change = np.zeros(4)
         self.reset(theta0)
 
     @property
@@ -249,15 +250,31 @@ class Estimator:
         self._geometry = None
         self._last_L = None
         self._slide = np.zeros(4)
+        self._path_change = np.zeros(4)
 
-    def _update_slide(self, L: np.ndarray) -> np.ndarray:
-        """Sliding direction per cable from the command change: +1 hauled in, -1 paid out."""
+    def _update_slide(self, L: np.ndarray) -> None:
+        """Sliding direction per cable (+1 hauled in, -1 paid out) from the command change and
+        the last tick's path-length change (`effects.base_hole_slide`), held while still."""
         if self._last_L is not None:
-            dL = self._last_L - L
-            moving = np.abs(dL) > 1e-9
-            self._slide = np.where(moving, np.sign(dL), self._slide)
+            p = self.params
+            haul = base_hole_slide(p.cable_length, p.straight_tip_z, L - self._last_L, self._path_change)
+            self._slide = slide_after(self._slide, haul)
         self._last_L = L.copy()
-        return self._slide
+
+    def linearisation(
+        self, L: np.ndarray, F: np.ndarray | None = None, frame: str = "base"
+    ) -> tuple[Geometry, StaticsTerms]:
+        """Configuration terms and statics (with K = ∂M/∂θ) at the current estimate for inputs
+        L, F: what a sensitivity analysis of the equilibrium needs (dθ*/dπ = -K⁻¹ ∂M/∂π)."""
+        if self._theta is None:
+            raise ValueError("no estimate yet: call update first")
+        F = np.zeros(3) if F is None else np.asarray(F, dtype=float)
+        if any(self.effects.force_bias):
+            F = F - np.asarray(self.effects.force_bias)
+        geo = self._geometry
+        if geo is None or geo.theta is not self._theta:
+            geo = configuration_terms(self.params, self._theta)
+        return geo, self._terms(geo, np.asarray(L, dtype=float), F, frame)
 
     def _terms(
         self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str, with_stiffness: bool = True
@@ -272,12 +289,15 @@ class Estimator:
         frame: str = "base",
         max_iterations: int | None = None,
         tolerance: float | None = None,
+        slide: np.ndarray | None = None,
     ) -> Estimate:
         """One tick: at most `max_iterations` SQP steps from the previous estimate.
 
-        L: cable commands (4,) m; F: tip force (3,) N in `frame`.  Returns the best
-        estimate reached; on a numerical failure the last good state is kept and the
-        status says "degraded".  Invalid input raises ValueError and changes nothing.
+        L: cable commands (4,) m; F: tip force (3,) N in `frame`; `slide` (4,): the cables'
+        sliding directions for friction, when the caller knows them better than the
+        estimator's own inference from the command stream.  Returns the best estimate
+        reached; on a numerical failure the last good state is kept and the status says
+        "degraded".  Invalid input raises ValueError and changes nothing.
         """
         t0 = time.perf_counter()
         p = self.params
@@ -290,15 +310,20 @@ class Estimator:
         tol = self.tolerance if tolerance is None else float(tolerance)
         prev_slide = self._slide.copy()
         prev_L = None if self._last_L is None else self._last_L.copy()
-        if self.effects.cable_friction > 0:
+        if slide is not None:
+            self._slide = check_vector("slide", slide, 4)
+        elif self.effects.cable_friction > 0:
             self._update_slide(L)
         theta = kinematic_guess(p, L) if self._theta is None else self._theta
+        paths_before = None if self._geometry is None else self._geometry.lengths
         try:
             theta, terms, res, it, degraded = self._iterate(theta, L, F, frame, budget, tol)
         except ValueError:
             self._slide, self._last_L = prev_slide, prev_L
             raise
         self._theta = theta
+        if paths_before is not None:
+            self._path_change = self._geometry.lengths - paths_before
         converged = res <= self.ok_tolerance and not self.unstable
         status = "degraded" if degraded else ("ok" if converged else "not_converged")
         fk = terms.frames
@@ -400,6 +425,4 @@ def solve_equilibrium(
     "not_converged" (or "degraded" on a numerical failure).
     """
     est = Estimator(p, effects, theta0, max_iterations, tolerance, tolerance)
-    if slide is not None:
-        est._slide = check_vector("slide", slide, 4)
-    return est.update(L, F, frame)
+    return est.update(L, F, frame, slide=slide)
