@@ -65,7 +65,8 @@ def build_report(data: Data, diag: Diagnosis) -> dict[str, object]:
         rival = f" {', '.join(alternatives)} explain(s) the data equally well." if alternatives else ""
         findings.append({
             "effect": name,
-            "parameters": effect_parameters(step, name),
+            "parameters": effect_parameters(step, name) | (
+                {"slide": diag.effects.cable_friction_slide} if name == "cable_friction" else {}),
             "evidence": (
                 f"Adding {MEANING[name]} lowers the held-out residual from {prev.held_rms:.2f} to "
                 f"{step.held_rms:.2f} times the noise and the held-out mean tip error from "

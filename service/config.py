@@ -88,5 +88,5 @@ def zenoh_options(args: argparse.Namespace, role: str) -> ZenohOptions:
 
 def model_name(effects: Effects) -> str:
     """Name of the physics model: "nominal", or the SPEC §7 names of the effects switched on."""
-    on = sorted(effects.to_dict())
+    on = sorted(k for k in effects.to_dict() if k != "cable_friction_slide")
     return "nominal" if not on else "nominal+" + "+".join(on)

@@ -23,12 +23,12 @@ scored on training blocks of the recording and checked on held-out blocks.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .cables import cable_lengths
-from .effects import Effects, base_hole_slide, slide_after
+from .effects import SLIDE_RULES, Effects, base_hole_slide, slide_after
 from .kinematics import cross
 from .params import RobotParams
 from .sqp import Estimator, joints_on_stops
@@ -81,7 +81,8 @@ def slide_directions(
     threshold: float = 1e-9,
 ) -> np.ndarray:
     """Sliding direction of every cable at every sample (N,4): +1 hauled in, -1 paid out,
-    the last direction held while the cable is still, 0 before it first moves.
+    the last direction held while the cable is still, 0 before it first moves; the
+    "stretch" rule of `effects.SLIDE_RULES` with path lengths, the "command" rule without.
 
     Without path lengths the slide is the command change, -ΔL.  With the model's path
     lengths `paths` l (N,4) of robot `p`, the cable's stretch is counted too: the material at
@@ -749,6 +750,23 @@ class Diagnosis:
     effects: Effects
 
 
+def _friction_slide_rule(
+    p: RobotParams, data: Data, idx: np.ndarray, train: np.ndarray, noise: Noise,
+    sel: Selection, stretch: np.ndarray, command: np.ndarray,
+    progress: Callable[[int], None] | None,
+) -> tuple[Selection, np.ndarray, str]:
+    """Which slide rule the friction follows: the chosen model refitted with the cables'
+    slides from the command alone replaces the stretch-rule fit when it explains the
+    training data better by more than `BIC_TIE` (same parameters, so the BIC compares SSE)."""
+    final = sel.final
+    other = fit(p, final.names, data, idx, train, command, noise, final.values,
+                progress=progress, theta_start=final.channels.theta)
+    if other.bic < final.bic - BIC_TIE:
+        steps = _chain(p, data, idx, train, command, noise, other, progress)
+        return replace(sel, steps=steps), command, SLIDE_RULES[1]
+    return sel, stretch, SLIDE_RULES[0]
+
+
 def diagnose(
     p: RobotParams,
     data: Data,
@@ -772,8 +790,14 @@ def diagnose(
     idx, train = split(N, max_fit_samples)
     sel = select_effects(p, data, idx, train, slide, noise, progress=progress,
                          theta_start=nominal.theta[idx])
+    rule = SLIDE_RULES[0]
+    if "cable_friction" in sel.final.names:
+        sel, slide, rule = _friction_slide_rule(p, data, idx, train, noise, sel, slide, slide0,
+                                                progress)
     final = sel.final
     robot, effects = physical_model(p, final.names, final.values)
+    if "cable_friction" in final.names:
+        effects = replace(effects, cable_friction_slide=rule)
     if final.names:
         fitted = replay(p, final.names, final.values, data, every, slide, False, use_m, progress,
                         nominal.theta).channels

@@ -20,9 +20,11 @@ from .params import RobotParams
 
 
 def _value(v: object) -> str:
-    """A TOML literal of a number or a list of numbers."""
+    """A TOML literal of a number, a word or a list of numbers."""
     if isinstance(v, list | tuple):
         return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, str):
+        return f'"{v}"'
     return repr(float(v))
 
 

@@ -240,6 +240,11 @@ class Estimator:
         """Current warm start θ (rad), None before the first update after a reset."""
         return None if self._theta is None else self._theta.copy()
 
+    @property
+    def slide(self) -> np.ndarray:
+        """Each cable's current sliding direction for friction: +1 hauled in, -1 paid out."""
+        return self._slide.copy()
+
     def reset(self, theta0: np.ndarray | None = None) -> None:
         """Forget the warm start; the next update starts from `theta0` or the kinematic guess."""
         if theta0 is not None:
@@ -257,7 +262,8 @@ class Estimator:
         the last tick's path-length change (`effects.base_hole_slide`), held while still."""
         if self._last_L is not None:
             p = self.params
-            haul = base_hole_slide(p.cable_length, p.straight_tip_z, L - self._last_L, self._path_change)
+            haul = base_hole_slide(p.cable_length, p.straight_tip_z, L - self._last_L,
+                                   self._path_change, self.effects.stretch_weight)
             self._slide = slide_after(self._slide, haul)
         self._last_L = L.copy()
 

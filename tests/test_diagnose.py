@@ -13,9 +13,13 @@ import pytest
 
 from clients.diagnose import build_report
 from solver import identify
+from solver.cables import cable_lengths
+from solver.effects import Effects
 from solver.generate import paper_protocol, simulate, truth_from_effects
+from solver.kinematics import kinematic_angles
 from solver.model_file import load_model, model_toml
 from solver.params import RobotParams
+from solver.sqp import Estimator
 
 P = RobotParams()
 SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
@@ -113,3 +117,30 @@ def test_report_schema_and_model_file(tmp_path):
     robot, effects = load_model(path)
     assert robot == diag.robot
     assert within(effects.joint_stiffness, 0.02)
+
+
+def plain_capstan_recording(mu: float, dt: float = 0.15, seed: int = 3) -> identify.Data:
+    """The simplest reading of the effect, as another simulator of the SPEC might write it:
+    capstan friction whose direction is the command's (hauled in / paid out, held while the
+    command stands), solved by this project's estimator; tip positions only, seeded noise."""
+    t = np.arange(0.0, SCHEDULE.times[-1], dt)
+    bend, F = SCHEDULE.at(t)
+    L = np.array([cable_lengths(P, kinematic_angles(P, bx, by)) for bx, by in bend])
+    slides = identify.slide_directions(L)
+    est = Estimator(P, Effects(cable_friction=mu), max_iterations=60, tolerance=1e-10)
+    tip = np.array([est.update(L[k], F[k], slide=slides[k]).tip for k in range(t.size)])
+    tip += np.random.default_rng(seed).normal(0.0, 1e-4, tip.shape)
+    return identify.Data(t, L, F, tip)
+
+
+def test_friction_of_a_plain_capstan_simulator():
+    """Friction whose slide follows the command alone is recognised as such and its μ
+    recovered closely, with the slide rule written to the model the service runs."""
+    data = plain_capstan_recording(0.12)
+    diag = identify.diagnose(P, data, max_fit_samples=120)
+    rep = build_report(data, diag)
+    assert rep["verdict"] == "cable_friction"
+    par = params_of(rep, "cable_friction")
+    assert within(par["mu"], 0.12, 0.1) and par["slide"] == "command"
+    assert diag.effects.cable_friction_slide == "command"
+    assert_modelled_to_noise(rep)

@@ -113,6 +113,32 @@ def test_estimator_reports_not_converged_within_a_tight_budget():
     assert e.status == "ok"
 
 
+def test_friction_slide_rules_of_the_live_estimator():
+    """With the command still and the tip load rising, the stretch rule sees the loaded cable
+    slide (its stretch grows), the command rule holds the last direction."""
+    L = kinematic_command(P, 40)
+    seen = {}
+    for rule in ("stretch", "command"):
+        est = Estimator(P, Effects(cable_friction=0.1, cable_friction_slide=rule))
+        est.update(kinematic_command(P, 39.9))
+        est.update(L)  # hauled in: cable 3 shortens
+        before = est.slide
+        for f in np.linspace(0.0, -1.0, 20):  # a load towards +y straightens: cable 3 stretches
+            est.update(L, np.array([0.0, -f, 0.0]))
+        seen[rule] = (before, est.slide)
+    assert seen["command"][1][3] == seen["command"][0][3] == 1.0
+    assert seen["stretch"][1][3] == -1.0
+
+
+def test_model_file_round_trip_with_friction_rule(tmp_path):
+    from solver.model_file import load_model, model_toml
+
+    eff = Effects(cable_friction=0.1, cable_friction_slide="command", force_bias=(0.0, 0.1, 0.0))
+    path = tmp_path / "m.toml"
+    path.write_text(model_toml(P, eff))
+    assert load_model(path) == (P, eff)
+
+
 def test_follower_and_friction_models_converge():
     L = kinematic_command(P, 60)
     e = solve_equilibrium(P, L, np.array([0.0, 0.0, -0.5]), frame="tip")
