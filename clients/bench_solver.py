@@ -11,8 +11,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Iterable
 
 import numpy as np
+from tqdm import tqdm
 
 from solver import Estimator, RobotParams, solve_equilibrium
 from solver.baselines import slsqp_equilibrium
@@ -20,11 +22,8 @@ from solver.baselines import slsqp_equilibrium
 from .trajectories import command_at, sweep_and_load
 
 
-def _progress(iterable, desc: str, total: int):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # tqdm is a dev/diagnose extra; the benchmark runs without it
-        return iterable
+def _progress(iterable: Iterable[int], desc: str, total: int) -> Iterable[int]:
+    """A progress bar on stderr."""
     return tqdm(iterable, desc=desc, total=total, file=sys.stderr, leave=False)
 
 

@@ -12,7 +12,10 @@ from solver.params import RobotParams
 
 def write_plots(out: Path, p: RobotParams, data: Data, diag: Diagnosis) -> list[Path]:
     """tip_error_vs_bend.png, hysteresis.png and (with markers) segment_residuals.png."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise ValueError("--plots needs matplotlib: pip install 'hrm-estimator[diagnose]'") from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
