@@ -8,6 +8,7 @@ import numpy as np
 
 from solver.identify import Data, Diagnosis, bend_of
 from solver.params import RobotParams
+from solver.sqp import kinematic_guess
 
 
 def write_plots(out: Path, p: RobotParams, data: Data, diag: Diagnosis) -> list[Path]:
@@ -35,15 +36,23 @@ def write_plots(out: Path, p: RobotParams, data: Data, diag: Diagnosis) -> list[
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    lateral = np.linalg.norm(data.tip[:, :2], axis=1) * 1e3
-    ax.plot(np.linalg.norm(diag.nominal.tip[:, :2], axis=1) * 1e3, lateral, lw=0.8, label="vs nominal")
-    ax.plot(np.linalg.norm(diag.fitted.tip[:, :2], axis=1) * 1e3, lateral, lw=0.8, label="vs fitted")
-    lim = [0, float(lateral.max())]
-    ax.plot(lim, lim, "k--", lw=1)
-    ax.set(xlabel="modelled lateral tip displacement (mm)", ylabel="measured (mm)",
-           title="Hysteresis loop: measured against modelled tip")
-    ax.legend()
+    # hysteresis: radial tip error (measured minus model, along the bend) against the
+    # commanded bend, unloaded samples, split by bending up / straightening
+    cmd_bend, _ = bend_of(p, np.array([kinematic_guess(p, L) for L in data.L]))
+    rising = np.gradient(cmd_bend) >= 0
+    unloaded = np.linalg.norm(data.F, axis=1) < 1e-3
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for ax, (label, ch) in zip(axes, (("nominal model", diag.nominal), ("fitted model", diag.fitted)),
+                               strict=True):
+        radial = (np.linalg.norm(data.tip[:, :2], axis=1) - np.linalg.norm(ch.tip[:, :2], axis=1)) * 1e3
+        for mask, name in ((rising, "bending up"), (~rising, "straightening")):
+            m = mask & unloaded
+            ax.scatter(np.rad2deg(cmd_bend[m]), radial[m], s=4, label=name)
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set(xlabel="commanded bend (deg)", title=f"vs {label}")
+    axes[0].set_ylabel("measured - modelled radial tip position (mm)")
+    axes[0].legend()
+    fig.suptitle("Hysteresis: radial tip error while bending up and while straightening (no load)")
     paths.append(out / "hysteresis.png")
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
