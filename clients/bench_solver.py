@@ -76,7 +76,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     help="SLSQP ftol; 1e-10 gives about the estimator's tip accuracy (default)")
     ap.add_argument("--joints", type=int, nargs="+", default=[10, 20, 50, 100, 200],
                     help="joint counts for the scaling table")
-    ap.add_argument("--scaling-ticks", type=int, default=400, help="ticks per joint count (default 400)")
+    ap.add_argument("--scaling-ticks", type=int, default=2000,
+                    help="ticks per joint count, the same trajectory in as many ticks (default 2000)")
     ap.set_defaults(func=run)
 
 
