@@ -14,6 +14,7 @@ import pytest
 from clients.cli import build_parser
 from clients.recording import read_recording, write_recording
 from clients.sim import LOAD_GRAMS, RobotPublisher, trajectory
+from clients.trajectories import command_at
 from solver.params import RobotParams
 
 P = RobotParams()
@@ -110,3 +111,19 @@ def test_publisher_sends_only_force_changes(client_factory) -> None:
     for f in ([0, 0, 0], [0, 0, 0], [0, 0, 1]):
         pub.force(np.array(f, dtype=float))
     assert pub.seq["tip_force"] == 2
+
+
+def test_status_lists_the_live_estimator(service_factory, client_factory, endpoint) -> None:
+    service_factory()
+    c = client_factory()
+    c.wait_ready()
+    c.send_lengths(command_at(P, 0.3, 0.0))
+    c.next_shape()
+    out = subprocess.run([sys.executable, "-m", "clients.cli", "status", "--connect", endpoint],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    line = next(ln for ln in out.stdout.splitlines() if ln.startswith("test"))
+    assert "active" in line and "nominal" in line and "estimated 1," in line
+    none = subprocess.run([sys.executable, "-m", "clients.cli", "status", "nobody", "--connect",
+                           endpoint, "--timeout", "0.5"], capture_output=True, text=True, timeout=30)
+    assert none.returncode == 1 and "no estimator answered" in none.stdout
