@@ -48,7 +48,7 @@ class ServiceConfig:
     max_iterations: int = 2
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     rerun: str | None = None
-    viz_rate: float = 60.0
+    viz_rate: float = 30.0
     seq_timeout: float = 1.0
     spin: float = 0.002
     stale_timeout: float = 0.5

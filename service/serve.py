@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, default=2, metavar="N",
                         help="SQP iterations per tick, the real-time budget (default: %(default)s)")
     parser.add_argument("--rerun", default="off", metavar="SINK", help=RERUN_HELP)
-    parser.add_argument("--viz-rate", type=float, default=60.0, metavar="HZ",
+    parser.add_argument("--viz-rate", type=float, default=30.0, metavar="HZ",
                         help="most 3-D Rerun frames per second; time series keep every "
                              "estimate (default: %(default)s)")
     parser.add_argument("--seq-timeout", type=float, default=1.0, metavar="S",
