@@ -6,8 +6,8 @@ import argparse
 import time
 
 from solver.generate import paper_protocol, simulate, truth_from_effects
-from solver.identify import Data
 from solver.params import RobotParams
+from solver.recording import Recording
 
 
 def run(args: argparse.Namespace) -> int:
@@ -19,7 +19,7 @@ def run(args: argparse.Namespace) -> int:
     dt = sched.times[-1] / (args.samples - 1)
     sim = simulate(p, truth_from_effects({"cable_friction": 0.1, "force_bias": [0.0, 0.05, 0.0]}),
                    sched, dt=dt, seed=args.seed)
-    data = Data.of(sim)
+    data = Recording.of(sim)
     t0 = time.perf_counter()
     diag = run_diagnosis(p, data)
     elapsed = time.perf_counter() - t0

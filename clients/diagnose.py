@@ -17,9 +17,10 @@ import numpy as np
 
 from clients.recording import read_recording
 from solver import identify as ident
-from solver.identify import SPECS, Data, Diagnosis, Fit, gravity_from_weights, values_of
+from solver.identify import SPECS, Diagnosis, Fit, gravity_from_weights, values_of
 from solver.model_file import model_toml
 from solver.params import RobotParams
+from solver.recording import Recording
 
 #: what each effect does, for the evidence sentences
 MEANING = {
@@ -52,7 +53,7 @@ def _tip_errors(measured: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     return np.linalg.norm(measured - predicted, axis=1)
 
 
-def build_report(data: Data, diag: Diagnosis) -> dict[str, object]:
+def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
     """The SPEC §7 report of a diagnosis."""
     e0 = _tip_errors(data.tip, diag.nominal.tip)
     e1 = _tip_errors(data.tip, diag.fitted.tip)
@@ -145,7 +146,7 @@ def summary(report: dict[str, object]) -> str:
     return "\n".join(lines)
 
 
-def run_diagnosis(p: RobotParams, data: Data, show_progress: bool = True) -> Diagnosis:
+def run_diagnosis(p: RobotParams, data: Recording, show_progress: bool = True) -> Diagnosis:
     """`identify.diagnose` with a tqdm progress bar (stderr) counting replayed samples."""
     from tqdm import tqdm
     with tqdm(desc="diagnose", unit="solve", file=sys.stderr, disable=not show_progress,
@@ -157,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     """Entry point of `hrm diagnose`."""
     t0 = time.perf_counter()
     p = RobotParams.from_toml(args.robot) if args.robot else RobotParams()
-    data = Data.of(read_recording(args.recording))
+    data = read_recording(args.recording)
     diag = run_diagnosis(p, data, not args.quiet)
     report = build_report(data, diag)
     report["elapsed_s"] = time.perf_counter() - t0

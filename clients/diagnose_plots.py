@@ -6,12 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from solver.identify import Data, Diagnosis, bend_of
+from solver.identify import Diagnosis, bend_of
 from solver.params import RobotParams
+from solver.recording import Recording
 from solver.sqp import kinematic_guess
 
 
-def write_plots(out: Path, p: RobotParams, data: Data, diag: Diagnosis) -> list[Path]:
+def write_plots(out: Path, p: RobotParams, data: Recording, diag: Diagnosis) -> list[Path]:
     """tip_error_vs_bend.png, hysteresis.png and (with markers) segment_residuals.png."""
     try:
         import matplotlib
@@ -71,7 +72,7 @@ def write_plots(out: Path, p: RobotParams, data: Data, diag: Diagnosis) -> list[
     return paths
 
 
-def write_rerun(path: Path, data: Data, diag: Diagnosis, max_frames: int = 600) -> None:
+def write_rerun(path: Path, data: Recording, diag: Diagnosis, max_frames: int = 600) -> None:
     """Measured, nominal and fitted shapes side by side over time (decimated)."""
     import rerun as rr
 

@@ -10,31 +10,16 @@ from __future__ import annotations
 
 import csv
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from solver.recording import Recording
 
 REQUIRED = ("t", "L_0", "L_1", "L_2", "L_3", "F_x", "F_y", "F_z", "tip_x", "tip_y", "tip_z")
 TENSIONS = ("T_0", "T_1", "T_2", "T_3")
 XYZ = ("x", "y", "z")
 _MARKER = re.compile(r"^m(\d+)_([xyz])$")
-
-
-@dataclass(frozen=True)
-class Recording:
-    """Samples of a recording: t (N,) s, L (N,4) m, F (N,3) N, tip (N,3) m, T (N,4) N, markers (N,n,3) m."""
-
-    t: np.ndarray
-    L: np.ndarray
-    F: np.ndarray
-    tip: np.ndarray
-    T: np.ndarray | None = None
-    markers: np.ndarray | None = None
-    extra: dict[str, np.ndarray] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(self.t.shape[0])
 
 
 def marker_columns(n: int) -> list[str]:

@@ -31,6 +31,7 @@ from .cables import cable_lengths
 from .effects import SLIDE_RULES, Effects, base_hole_slide, slide_after
 from .kinematics import cross
 from .params import RobotParams
+from .recording import Recording
 from .sqp import Estimator, joints_on_stops
 from .statics import Geometry, combine_terms, configuration_terms
 
@@ -50,30 +51,6 @@ EFFECT_NAMES = (
     "cable_friction", "gravity", "cable_stiffness", "pretension", "hole_radius",
     "joint_stiffness", "force_bias", "time_delay",
 )
-
-
-@dataclass(frozen=True)
-class Data:
-    """A recording as arrays: t (N,) s, L (N,4) m, F (N,3) N, tip (N,3) m,
-    optional tensions T (N,4) N and markers (N,n,3) m."""
-
-    t: np.ndarray
-    L: np.ndarray
-    F: np.ndarray
-    tip: np.ndarray
-    T: np.ndarray | None = None
-    markers: np.ndarray | None = None
-
-    @classmethod
-    def of(cls, rec: object) -> Data:
-        """Arrays of any recording object with attributes t, L, F, tip[, T, markers]."""
-        def arr(name: str) -> np.ndarray | None:
-            v = getattr(rec, name, None)
-            return None if v is None else np.asarray(v, dtype=float)
-        return cls(arr("t"), arr("L"), arr("F"), arr("tip"), arr("T"), arr("markers"))
-
-    def __len__(self) -> int:
-        return self.t.shape[0]
 
 
 def slide_directions(
@@ -253,7 +230,7 @@ class Channels:
     theta: np.ndarray
 
 
-def inputs_at(data: Data, idx: np.ndarray, delay: float) -> tuple[np.ndarray, np.ndarray]:
+def inputs_at(data: Recording, idx: np.ndarray, delay: float) -> tuple[np.ndarray, np.ndarray]:
     """Commands L (m) and forces F (N) at times t[idx] - τ, linear in the recording."""
     if delay <= 0:
         return data.L[idx], data.F[idx]
@@ -277,7 +254,7 @@ def replay(
     p: RobotParams,
     names: Sequence[str],
     values: np.ndarray,
-    data: Data,
+    data: Recording,
     idx: np.ndarray,
     slide: np.ndarray,
     jacobian: bool = False,
@@ -380,7 +357,7 @@ def robust_sigma(residual: np.ndarray) -> float:
     return float(np.median(np.abs(d2)) / (0.6745 * np.sqrt(6.0))) if d2.size else 0.0
 
 
-def estimate_noise(data: Data, pred: Channels, use_markers: bool, use_tensions: bool) -> Noise:
+def estimate_noise(data: Recording, pred: Channels, use_markers: bool, use_tensions: bool) -> Noise:
     """Noise levels from the data: robust second differences of measured - nominal.
 
     Tensions are floored at `TENSION_MODEL_FLOOR`: a load cell resolves path lengths
@@ -397,7 +374,7 @@ def estimate_noise(data: Data, pred: Channels, use_markers: bool, use_tensions: 
 
 
 def residual_vector(
-    data: Data, idx: np.ndarray, rep: Replay, noise: Noise
+    data: Recording, idx: np.ndarray, rep: Replay, noise: Noise
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Normalised residuals (measured - predicted)/σ per sample (N, m) and ∂r/∂π (N, m, P)."""
     ch = rep.channels
@@ -450,7 +427,7 @@ class Fit:
 def fit(
     p: RobotParams,
     names: Sequence[str],
-    data: Data,
+    data: Recording,
     idx: np.ndarray,
     train: np.ndarray,
     slide: np.ndarray,
@@ -533,7 +510,7 @@ class Selection:
 
 def select_effects(
     p: RobotParams,
-    data: Data,
+    data: Recording,
     idx: np.ndarray,
     train: np.ndarray,
     slide: np.ndarray,
@@ -592,7 +569,7 @@ def select_effects(
 
 
 def _chain(
-    p: RobotParams, data: Data, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
+    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
     noise: Noise, final: Fit, progress: Callable[[int], None] | None,
 ) -> list[Fit]:
     """The nested fits names[:1], names[:2], ... ending in `final` (for the evidence)."""
@@ -606,7 +583,7 @@ def _chain(
 
 
 def _prune(
-    p: RobotParams, data: Data, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
+    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
     noise: Noise, steps: list[Fit], alternatives: list[list[str]],
     progress: Callable[[int], None] | None,
 ) -> tuple[list[Fit], list[list[str]]]:
@@ -625,7 +602,7 @@ def _prune(
 
 
 def _swap(
-    p: RobotParams, data: Data, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
+    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
     noise: Noise, steps: list[Fit], alternatives: list[list[str]], rivals: list[str],
     progress: Callable[[int], None] | None,
 ) -> tuple[list[Fit], list[list[str]]]:
@@ -682,7 +659,7 @@ def bend_of(p: RobotParams, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def locate(
-    p: RobotParams, data: Data, nominal: Channels, slide: np.ndarray
+    p: RobotParams, data: Recording, nominal: Channels, slide: np.ndarray
 ) -> dict[str, object]:
     """Where the nominal model's mismatch lives, as numbers (SPEC §7 `location`).
 
@@ -751,7 +728,7 @@ class Diagnosis:
 
 
 def _friction_slide_rule(
-    p: RobotParams, data: Data, idx: np.ndarray, train: np.ndarray, noise: Noise,
+    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, noise: Noise,
     sel: Selection, stretch: np.ndarray, command: np.ndarray,
     progress: Callable[[int], None] | None,
 ) -> tuple[Selection, np.ndarray, str]:
@@ -769,7 +746,7 @@ def _friction_slide_rule(
 
 def diagnose(
     p: RobotParams,
-    data: Data,
+    data: Recording,
     max_fit_samples: int = 140,
     progress: Callable[[int], None] | None = None,
 ) -> Diagnosis:

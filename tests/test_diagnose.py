@@ -19,6 +19,7 @@ from solver.generate import paper_protocol, simulate, truth_from_effects
 from solver.kinematics import kinematic_angles
 from solver.model_file import load_model, model_toml
 from solver.params import RobotParams
+from solver.recording import Recording
 from solver.sqp import Estimator
 
 P = RobotParams()
@@ -27,9 +28,9 @@ SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
 
 def diagnose(effects: dict, tip_only: bool = False, seed: int = 1, dt: float = 0.15) -> dict:
     sim = simulate(P, truth_from_effects(effects), SCHEDULE, dt=dt, seed=seed)
-    data = identify.Data.of(sim)
+    data = Recording.of(sim)
     if tip_only:
-        data = identify.Data(data.t, data.L, data.F, data.tip)
+        data = Recording(data.t, data.L, data.F, data.tip)
     diag = identify.diagnose(P, data, max_fit_samples=120)
     report = build_report(data, diag)
     report["_diag"] = diag
@@ -119,7 +120,7 @@ def test_report_schema_and_model_file(tmp_path):
     assert within(effects.joint_stiffness, 0.02)
 
 
-def plain_capstan_recording(mu: float, dt: float = 0.15, seed: int = 3) -> identify.Data:
+def plain_capstan_recording(mu: float, dt: float = 0.15, seed: int = 3) -> Recording:
     """The simplest reading of the effect, as another simulator of the SPEC might write it:
     capstan friction whose direction is the command's (hauled in / paid out, held while the
     command stands), solved by this project's estimator; tip positions only, seeded noise."""
@@ -130,7 +131,7 @@ def plain_capstan_recording(mu: float, dt: float = 0.15, seed: int = 3) -> ident
     est = Estimator(P, Effects(cable_friction=mu), max_iterations=60, tolerance=1e-10)
     tip = np.array([est.update(L[k], F[k], slide=slides[k]).tip for k in range(t.size)])
     tip += np.random.default_rng(seed).normal(0.0, 1e-4, tip.shape)
-    return identify.Data(t, L, F, tip)
+    return Recording(t, L, F, tip)
 
 
 def test_friction_of_a_plain_capstan_simulator():
