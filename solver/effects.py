@@ -9,8 +9,9 @@ are held here:
   T_ij = T_j · exp(-μ·s_j·β_i), with T_j the actuator-side tension of the spring law,
   β_i = Σ_{m<i}|θ_m| + |θ_i|/2 the wrap angle from the base to span i, and
   s_j = +1 while cable j is hauled in, -1 while paid out, 0 while it sticks.
-  `cable_friction_slide` says how the slide is known: "stretch" (the command change and
-  the cable's change of stretch, `base_hole_slide`) or "command" (the command alone).
+  `cable_friction_slide` says how the slide is known: "holes" (at every hole, from the
+  command change, the change of the path to that hole and of the cable's stretch,
+  `hole_slides`) or "command" (one direction per cable, the command change's).
 - `force_bias` b (N): the force sensor reads F + b, so the model uses F_read - b.
 - `time_delay` τ (s): measurements lag the commands by τ.
 """
@@ -22,8 +23,10 @@ from typing import Any
 
 import numpy as np
 
+from .params import RobotParams
+
 #: how a cable's sliding direction is inferred: from the command and the stretch, or the command
-SLIDE_RULES = ("stretch", "command")
+SLIDE_RULES = ("holes", "command")
 #: |θ| is smoothed as √(θ² + ε²) so the friction term has a continuous Jacobian (rad).
 WRAP_SMOOTHING = 1e-4
 
@@ -36,7 +39,7 @@ class Effects:
     cable_friction: float = 0.0
     force_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
     time_delay: float = 0.0
-    cable_friction_slide: str = "stretch"
+    cable_friction_slide: str = "holes"
 
     def __post_init__(self) -> None:
         if self.cable_friction_slide not in SLIDE_RULES:
@@ -70,10 +73,6 @@ class Effects:
                 out[f.name] = list(v) if isinstance(v, tuple) else v
         return out
 
-    @property
-    def stretch_weight(self) -> float:
-        """1 when a friction slide counts the cable's change of stretch, 0 when not."""
-        return 1.0 if self.cable_friction_slide == "stretch" else 0.0
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Effects:
@@ -88,19 +87,30 @@ class Effects:
 NOMINAL = Effects()
 
 
-def base_hole_slide(
-    cable_length: float, robot_length: float, dL: np.ndarray, dl: np.ndarray,
-    stretch_weight: float = 1.0,
-) -> np.ndarray:
-    """How far each cable's material moves towards the actuator at the base hole (m).
+def hole_paths(span_lengths: np.ndarray) -> np.ndarray:
+    """x_q: cable path from the base to each hole q (2n-1, 4), m, from the spans g (n, 4).
 
-    -ΔL (the command hauls in) less the change of stretch of the cable outside the
-    robot: with strain change Δε = (Δl - ΔL)/l_ini over the free length
-    l_free = l_ini - robot length, the base hole sees -ΔL - l_free·Δε.  So a tip load that
-    stretches a cable whose command stands still still makes it slide.  `stretch_weight`
-    0 leaves the stretch out (the slide is the command change alone).
+    Hole q = 2i is the exit from segment i into span i, q = 2i+1 the entry into segment
+    i+1 from span i, so x_q is the sum of the spans before index (q+1)//2.
     """
-    return -dL - stretch_weight * (cable_length - robot_length) * (dl - dL) / cable_length
+    before = np.vstack([np.zeros((1, 4)), np.cumsum(span_lengths, axis=0)])
+    return before[(np.arange(hole_count(span_lengths.shape[0])) + 1) // 2]
+
+
+def hole_slides(
+    p: RobotParams, dL: np.ndarray, x: np.ndarray, dx: np.ndarray, dT: np.ndarray
+) -> np.ndarray:
+    """How far the cable material moves towards the actuator at every hole (2n-1, 4), m.
+
+    The material at hole q sits at ρ_q = C - L + (l_free + x_q)/(1 + ε) along the cable
+    (l_free = l_ini - robot length outside the robot, ε = T/(k·l_ini) its strain), so a
+    step moves it by Δρ_q ≈ -ΔL + Δx_q - (l_free + x_q)·ΔT/(k·l_ini): the command hauls
+    the cable in, a longer path to the hole pulls material through it, stretch lets less
+    through.  Near the anchor at the tip the first two cancel and the cable hardly slides.
+    Leading sample axes broadcast: dL, dT (..., 4), x, dx (..., 2n-1, 4).
+    """
+    free = p.cable_length - p.straight_tip_z
+    return -dL[..., None, :] + dx - (free + x) * (dT / (p.k * p.cable_length))[..., None, :]
 
 
 def slide_after(last: np.ndarray, haul: np.ndarray, threshold: float = 1e-9) -> np.ndarray:
@@ -115,13 +125,32 @@ def smooth_abs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return root - WRAP_SMOOTHING, theta / root
 
 
+def hole_count(n_joints: int) -> int:
+    """Holes a cable passes before its last span: per joint the exit from segment i-1 and
+    the entry into segment i, 2n - 1 in all (the entry into the last segment carries no span)."""
+    return 2 * n_joints - 1
+
+
 def friction_factors(
     theta: np.ndarray, mu: float, slide: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Capstan factors exp(-μ s_j β_i) (n,4), the wrap angles β (n,) and ∂β_i/∂θ_m (n,n)."""
-    a, da = smooth_abs(theta)
-    beta = np.cumsum(a) - a / 2
+) -> tuple[np.ndarray, np.ndarray]:
+    """Capstan factors exp(-μ E_ij) (n,4) of every span and cable and ∂E_ij/∂θ_m (n,n,4).
+
+    Hole q (0..2n-2) wraps w_q = |θ_{q//2}|/2; span i lies beyond holes q <= 2i, so its
+    exposure is E_ij = Σ_{q<=2i} s_qj·w_q with s_qj the cable's sliding direction at the
+    hole: `slide` (4,) is one direction per cable, the same at every hole (then
+    E_ij = s_j·(Σ_{m<i}|θ_m| + |θ_i|/2)), or (2n-1, 4) one per hole.
+    """
     n = theta.shape[0]
-    dbeta = np.tril(np.broadcast_to(da, (n, n)), -1) + np.diag(da / 2)
-    factors = np.exp(-mu * np.outer(beta, slide))
-    return factors, beta, dbeta
+    a, da = smooth_abs(theta)
+    s = np.broadcast_to(np.asarray(slide, dtype=float), (hole_count(n), 4))
+    w = np.repeat(a / 2, 2)[: hole_count(n)]
+    E = np.cumsum(s * w[:, None], axis=0)[0::2]
+    # hole q = 2m and 2m+1 wrap joint m: both lie before span i > m, only q = 2m before span m
+    s_pad = np.vstack([s, np.zeros((1, 4))])
+    both = (s_pad[0::2] + s_pad[1::2]) * (da / 2)[:, None]  # (n,4): joint m's two holes
+    first = s_pad[0::2] * (da / 2)[:, None]  # (n,4): joint m's exit hole only
+    dE = np.where(np.tril(np.ones((n, n), dtype=bool), -1)[:, :, None], both[None, :, :], 0.0)
+    idx = np.arange(n)
+    dE[idx, idx] = first
+    return np.exp(-mu * E), dE

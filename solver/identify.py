@@ -27,8 +27,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .cables import cable_lengths
-from .effects import SLIDE_RULES, Effects, base_hole_slide, slide_after
+from .cables import span_lengths
+from .effects import SLIDE_RULES, Effects, hole_paths, hole_slides, slide_after
 from .kinematics import cross
 from .params import RobotParams
 from .recording import Recording
@@ -54,26 +54,26 @@ EFFECT_NAMES = (
 
 
 def slide_directions(
-    L: np.ndarray, paths: np.ndarray | None = None, p: RobotParams | None = None,
-    threshold: float = 1e-9,
+    L: np.ndarray, p: RobotParams | None = None, theta: np.ndarray | None = None,
+    tensions: np.ndarray | None = None, threshold: float = 1e-9,
 ) -> np.ndarray:
-    """Sliding direction of every cable at every sample (N,4): +1 hauled in, -1 paid out,
-    the last direction held while the cable is still, 0 before it first moves; the
-    "stretch" rule of `effects.SLIDE_RULES` with path lengths, the "command" rule without.
+    """Sliding directions at every sample, +1 hauled in, -1 paid out, the last direction held
+    while a cable stands still, 0 before it first moves (`effects.SLIDE_RULES`):
 
-    Without path lengths the slide is the command change, -ΔL.  With the model's path
-    lengths `paths` l (N,4) of robot `p`, the cable's stretch is counted too: the material at
-    the base hole moves by -ΔL - l_free·Δε with Δε = (Δl - ΔL)/l_ini, l_free the cable
-    outside the robot, so a tip load that stretches a still cable makes it slide.
+    - "command" rule, without `theta`: one per cable from the command change, (N,4);
+    - "holes" rule, with the model's equilibria θ (N,n) and tensions (N,4) of robot `p`:
+      one per hole and cable from `effects.hole_slides`, (N,2n-1,4).
     """
     dL = np.diff(L, axis=0, prepend=L[:1])
-    if paths is None or p is None:
+    if theta is None:
         haul = -dL
     else:
-        dl = np.diff(paths, axis=0, prepend=paths[:1])
-        haul = base_hole_slide(p.cable_length, p.straight_tip_z, dL, dl)
+        x = np.array([hole_paths(span_lengths(p, th)) for th in theta])
+        dx = np.diff(x, axis=0, prepend=x[:1])
+        dT = np.diff(tensions, axis=0, prepend=tensions[:1])
+        haul = hole_slides(p, dL, x, dx, dT)
     out = np.empty_like(haul)
-    last = np.zeros(L.shape[1])
+    last = np.zeros(haul.shape[1:])
     for k in range(haul.shape[0]):
         last = out[k] = slide_after(last, haul[k], threshold)
     return out
@@ -729,11 +729,11 @@ class Diagnosis:
 
 def _friction_slide_rule(
     p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, noise: Noise,
-    sel: Selection, stretch: np.ndarray, command: np.ndarray,
+    sel: Selection, holes: np.ndarray, command: np.ndarray,
     progress: Callable[[int], None] | None,
 ) -> tuple[Selection, np.ndarray, str]:
     """Which slide rule the friction follows: the chosen model refitted with the cables'
-    slides from the command alone replaces the stretch-rule fit when it explains the
+    slides from the command alone replaces the per-hole fit when it explains the
     training data better by more than `BIC_TIE` (same parameters, so the BIC compares SSE)."""
     final = sel.final
     other = fit(p, final.names, data, idx, train, command, noise, final.values,
@@ -741,7 +741,7 @@ def _friction_slide_rule(
     if other.bic < final.bic - BIC_TIE:
         steps = _chain(p, data, idx, train, command, noise, other, progress)
         return replace(sel, steps=steps), command, SLIDE_RULES[1]
-    return sel, stretch, SLIDE_RULES[0]
+    return sel, holes, SLIDE_RULES[0]
 
 
 def diagnose(
@@ -761,8 +761,7 @@ def diagnose(
     use_m, use_T = data.markers is not None, data.T is not None
     slide0 = slide_directions(data.L)
     nominal = replay(p, (), np.zeros(0), data, every, slide0, False, use_m, progress).channels
-    paths = np.array([cable_lengths(p, th) for th in nominal.theta])
-    slide = slide_directions(data.L, paths, p)
+    slide = slide_directions(data.L, p, nominal.theta, nominal.tensions)
     noise = estimate_noise(data, nominal, use_m, use_T)
     idx, train = split(N, max_fit_samples)
     sel = select_effects(p, data, idx, train, slide, noise, progress=progress,

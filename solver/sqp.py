@@ -25,7 +25,7 @@ import osqp
 import scipy.sparse as sp
 
 from .cables import span_terms
-from .effects import NOMINAL, Effects, base_hole_slide, slide_after
+from .effects import NOMINAL, Effects, hole_count, hole_paths, hole_slides, slide_after
 from .kinematics import is_pan, tip_quaternion
 from .params import RobotParams
 from .statics import (
@@ -231,8 +231,6 @@ class Estimator:
         #: True when the last tick ended on an equilibrium that is not a minimum of U
         self.unstable = False
         self._last_L: np.ndarray | None = None
-        self._slide = np.zeros(4)
-        self._path_change = np.zeros(4)
         self.reset(theta0)
 
     @property
@@ -242,8 +240,16 @@ class Estimator:
 
     @property
     def slide(self) -> np.ndarray:
-        """Each cable's current sliding direction for friction: +1 hauled in, -1 paid out."""
+        """Current sliding directions for friction, +1 hauled in, -1 paid out: (4,) per cable
+        ("command" rule) or (2n-1, 4) per hole ("holes" rule)."""
         return self._slide.copy()
+
+    def _check_slide(self, slide: np.ndarray) -> np.ndarray:
+        s = np.asarray(slide, dtype=float)
+        if s.shape not in ((4,), (hole_count(self.params.n_joints), 4)) or not np.all(np.isfinite(s)):
+            raise ValueError(f"slide must be finite, (4,) or ({hole_count(self.params.n_joints)}, 4), "
+                             f"got shape {s.shape}")
+        return s
 
     def reset(self, theta0: np.ndarray | None = None) -> None:
         """Forget the warm start; the next update starts from `theta0` or the kinematic guess."""
@@ -254,18 +260,31 @@ class Estimator:
         self._theta = theta0
         self._geometry = None
         self._last_L = None
-        self._slide = np.zeros(4)
-        self._path_change = np.zeros(4)
+        per_hole = self.effects.cable_friction_slide == "holes"
+        self._slide = np.zeros((hole_count(self.params.n_joints), 4) if per_hole else 4)
+        self._holes: tuple[np.ndarray, np.ndarray] | None = None
+        zeros = np.zeros((hole_count(self.params.n_joints), 4))
+        self._hole_motion = (zeros, zeros, np.zeros(4))
 
     def _update_slide(self, L: np.ndarray) -> None:
-        """Sliding direction per cable (+1 hauled in, -1 paid out) from the command change and
-        the last tick's path-length change (`effects.base_hole_slide`), held while still."""
+        """Sliding directions for friction from the command change: one per cable ("command"
+        rule) or one per hole ("holes" rule, `effects.hole_slides`, with the path and tension
+        changes of the last tick), each held while its cable stands still there."""
         if self._last_L is not None:
-            p = self.params
-            haul = base_hole_slide(p.cable_length, p.straight_tip_z, L - self._last_L,
-                                   self._path_change, self.effects.stretch_weight)
+            dL = L - self._last_L
+            if self.effects.cable_friction_slide == "command":
+                haul = -dL
+            else:
+                haul = hole_slides(self.params, dL, *self._hole_motion)
             self._slide = slide_after(self._slide, haul)
         self._last_L = L.copy()
+
+    def _track_holes(self, geo: Geometry, tensions: np.ndarray) -> None:
+        """Remember the hole paths x_q and tensions of this estimate and their change."""
+        x = hole_paths(geo.spans)
+        if self._holes is not None:
+            self._hole_motion = (x, x - self._holes[0], tensions - self._holes[1])
+        self._holes = (x, tensions.copy())
 
     def linearisation(
         self, L: np.ndarray, F: np.ndarray | None = None, frame: str = "base"
@@ -299,8 +318,8 @@ class Estimator:
     ) -> Estimate:
         """One tick: at most `max_iterations` SQP steps from the previous estimate.
 
-        L: cable commands (4,) m; F: tip force (3,) N in `frame`; `slide` (4,): the cables'
-        sliding directions for friction, when the caller knows them better than the
+        L: cable commands (4,) m; F: tip force (3,) N in `frame`; `slide` ((4,) or (2n-1, 4)):
+        the sliding directions for friction, when the caller knows them better than the
         estimator's own inference from the command stream.  Returns the best estimate
         reached; on a numerical failure the last good state is kept and the status says
         "degraded".  Invalid input raises ValueError and changes nothing.
@@ -317,19 +336,18 @@ class Estimator:
         prev_slide = self._slide.copy()
         prev_L = None if self._last_L is None else self._last_L.copy()
         if slide is not None:
-            self._slide = check_vector("slide", slide, 4)
+            self._slide = self._check_slide(slide)
         elif self.effects.cable_friction > 0:
             self._update_slide(L)
         theta = kinematic_guess(p, L) if self._theta is None else self._theta
-        paths_before = None if self._geometry is None else self._geometry.lengths
         try:
             theta, terms, res, it, degraded = self._iterate(theta, L, F, frame, budget, tol)
         except ValueError:
             self._slide, self._last_L = prev_slide, prev_L
             raise
         self._theta = theta
-        if paths_before is not None:
-            self._path_change = self._geometry.lengths - paths_before
+        if self.effects.cable_friction > 0:
+            self._track_holes(self._geometry, terms.tensions)
         converged = res <= self.ok_tolerance and not self.unstable
         status = "degraded" if degraded else ("ok" if converged else "not_converged")
         fk = terms.frames

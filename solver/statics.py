@@ -127,13 +127,14 @@ def tip_force_stiffness(geo: Geometry, F: np.ndarray) -> np.ndarray:
 class Geometry:
     """Everything the statics needs that depends on the configuration θ alone.
 
-    frames; path lengths l (4,) m; dg_ij/dθ_i and d²g_ij/dθ_i² (n,4); the tip Jacobian
+    frames; spans g_ij (n,4) and path lengths l (4,) m; dg_ij/dθ_i and d²g_ij/dθ_i² (n,4); the tip Jacobian
     rows J_a = ω_a × (p_tip - c_a) (n,3) m/rad; ω_a × ∂c_a/∂θ_a (n,3) m/rad², the
     contact point's own rolling; the gravity moments (n,) and their Jacobian (n,n), or None.
     """
 
     theta: np.ndarray
     frames: Frames
+    spans: np.ndarray
     lengths: np.ndarray
     dg: np.ndarray
     d2g: np.ndarray
@@ -153,7 +154,7 @@ def configuration_terms(p: RobotParams, theta: np.ndarray) -> Geometry:
     grav = None
     if p.has_gravity:
         grav = load_moments_and_stiffness(fk, roll, *gravity_loads(p, fk))
-    return Geometry(theta, fk, g.sum(axis=0), dg, d2g, J, roll, grav)
+    return Geometry(theta, fk, g, g.sum(axis=0), dg, d2g, J, roll, grav)
 
 
 @dataclass(frozen=True)
@@ -184,7 +185,7 @@ def combine_terms(
     mu = effects.cable_friction
     friction = mu > 0 and slide is not None and np.any(slide)
     if friction:
-        fac, _, dbeta = friction_factors(geo.theta, mu, np.asarray(slide, dtype=float))
+        fac, dE = friction_factors(geo.theta, mu, slide)
         TG = T * fac * G  # T_ij·∂g_ij/∂θ_i
         M = -TG.sum(axis=1)
     else:
@@ -202,7 +203,7 @@ def combine_terms(
     if friction:
         K = -(fac * G * dT) @ G.T
         diagonal(K)[:] -= (T * fac * geo.d2g).sum(axis=1)
-        K += (mu * (TG * slide).sum(axis=1))[:, None] * dbeta
+        K += mu * np.einsum("ij,imj->im", TG, dE)
     else:
         K = -(G * dT) @ G.T
         diagonal(K)[:] -= geo.d2g @ T
@@ -227,8 +228,9 @@ def moments_and_stiffness(
 ) -> StaticsTerms:
     """Joint moments M(θ) and K = ∂M/∂θ for commands L (m), tip force F (N) in `frame`.
 
-    `slide` (4,) gives each cable's sliding direction for friction (+1 hauled in,
-    -1 paid out, 0 stuck); it is ignored when `effects.cable_friction` is zero.
+    `slide` gives the cables' sliding directions for friction (+1 hauled in, -1 paid out,
+    0 stuck): (4,) one per cable, or (2n-1, 4) one per hole (`effects.friction_factors`);
+    it is ignored when `effects.cable_friction` is zero.
     """
     geo = configuration_terms(p, np.asarray(theta, dtype=float))
     return combine_terms(p, geo, L, F, frame, effects, slide)

@@ -63,6 +63,7 @@ def test_noise_only_is_none():
     ("joint_stiffness", 0.02, "joint_stiffness"),
     ("time_delay", 0.15, "time_delay"),
     ("hole_radius", 1.76e-3, "hole_radius"),
+    ("cable_friction", 0.1, "mu"),  # stick-slip per hole in the generator, all channels
 ])
 def test_single_scalar_effect(effect, value, key):
     rep = diagnose({effect: value})

@@ -114,11 +114,12 @@ def test_estimator_reports_not_converged_within_a_tight_budget():
 
 
 def test_friction_slide_rules_of_the_live_estimator():
-    """With the command still and the tip load rising, the stretch rule sees the loaded cable
-    slide (its stretch grows), the command rule holds the last direction."""
+    """With the command still and the tip load rising, the per-hole rule sees the loaded cable
+    slide at the base hole (its stretch grows), the command rule holds the last direction;
+    near the tip anchor the cable barely moves, so there the hauled cable's slide is small."""
     L = kinematic_command(P, 40)
     seen = {}
-    for rule in ("stretch", "command"):
+    for rule in ("holes", "command"):
         est = Estimator(P, Effects(cable_friction=0.1, cable_friction_slide=rule))
         est.update(kinematic_command(P, 39.9))
         est.update(L)  # hauled in: cable 3 shortens
@@ -127,7 +128,8 @@ def test_friction_slide_rules_of_the_live_estimator():
             est.update(L, np.array([0.0, -f, 0.0]))
         seen[rule] = (before, est.slide)
     assert seen["command"][1][3] == seen["command"][0][3] == 1.0
-    assert seen["stretch"][1][3] == -1.0
+    assert seen["holes"][0].shape == (2 * P.n_joints - 1, 4)
+    assert seen["holes"][0][0, 3] == 1.0 and seen["holes"][1][0, 3] == -1.0
 
 
 def test_model_file_round_trip_with_friction_rule(tmp_path):
