@@ -2,18 +2,20 @@
 
 Data flow per cable-length message:
 
-    Zenoh callback: decode + validate + seq check  ──bad──► estimator/errors
-                    │ good
+    Zenoh ring channels (cable_lengths, tip_force; Rust side, no Python on arrival)
+                    │ drained by the estimator thread
                     ▼
-    LatestSlot (capacity 1: a newer command replaces an unread one, counted as dropped)
-                    │
-    estimator thread: Estimator.update(L, newest tip force)
+    decode + validate + seq check of every sample  ──bad──► estimator/errors
+                    │ good: the newest command wins, older ones count as dropped
+                    ▼
+    Estimator.update(L, newest tip force)
                     ├─ needs > rated tension at equilibrium ──► errors, warm start restored
                     ├─► estimate/shape  (express, REAL_TIME, DROP)
-                    └─► Rerun logger slot (never blocks; see `service.viz`)
+                    └─► Rerun logger queue (never blocks; see `service.viz`)
 
-Tip-force messages only replace the newest force.  Nothing queues without bound:
-the slot holds one command, the force one value, the statistics fixed rings.
+Between commands the thread polls the rings: busily for `spin` s after an estimate (the
+core stays hot, nothing has to wake up), then every `IDLE_POLL` s.  Nothing queues
+without bound: the rings are fixed (`INPUT_RING`), the statistics fixed buffers.
 """
 
 from __future__ import annotations
@@ -65,34 +67,10 @@ class ServiceConfig:
         }
 
 
-class LatestSlot:
-    """A one-item mailbox: `put` replaces an unread item (counted in `dropped`), `take` waits."""
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._item: Any = None
-        self.dropped = 0
-
-    def put(self, item: Any) -> None:
-        with self._cond:
-            if self._item is not None:
-                self.dropped += 1
-            self._item = item
-            self._cond.notify()
-
-    def poll(self) -> Any:
-        """The newest item, or None at once if there is none."""
-        with self._cond:
-            item, self._item = self._item, None
-            return item
-
-    def take(self, timeout: float) -> Any:
-        """The newest item, or None after `timeout` s without one."""
-        with self._cond:
-            if self._item is None:
-                self._cond.wait(timeout)
-            item, self._item = self._item, None
-            return item
+#: samples each input ring holds (over a second at 1 kHz); only a stalled estimator fills it
+INPUT_RING = 2048
+#: poll period of the input rings while idle (s), and after a long idle (s)
+IDLE_POLL, IDLE_POLL_LONG, LONG_IDLE = 2e-4, 5e-3, 0.5
 
 
 class RollingStats:
@@ -125,7 +103,7 @@ class Service:
         self.params = config.params
         self.model = model_name(config.effects)
         self.estimator = Estimator(config.params, config.effects, max_iterations=config.max_iterations)
-        self._commands = LatestSlot()
+        self._commands_dropped = 0
         self._lock = threading.Lock()  # guards the force, the seq guard and the counters
         self._force: TipForce | None = None
         self._force_used = True
@@ -167,13 +145,14 @@ class Service:
         self._pong_pub = s.declare_publisher(
             k.pong, express=True, priority=zenoh.Priority.REAL_TIME,
             congestion_control=zenoh.CongestionControl.DROP)
+        self._command_ring = s.declare_subscriber(k.cable_lengths, zenoh.handlers.RingChannel(INPUT_RING))
+        self._force_ring = s.declare_subscriber(k.tip_force, zenoh.handlers.RingChannel(INPUT_RING))
         self._thread = threading.Thread(target=self._run, name="estimator", daemon=True)
         self._thread.start()
         self._declared = [
             self._shape_pub, self._error_pub, self._pong_pub,
             s.declare_subscriber(k.ping, self._on_ping),
-            s.declare_subscriber(k.cable_lengths, self._on_cable_lengths),
-            s.declare_subscriber(k.tip_force, self._on_tip_force),
+            self._command_ring, self._force_ring,
             s.declare_subscriber(k.markers, self._on_markers),
             s.declare_queryable(k.status, self._on_status),
         ]
@@ -247,22 +226,28 @@ class Service:
             return None
         return msg
 
-    def _on_cable_lengths(self, sample: zenoh.Sample) -> None:
-        arrived = time.perf_counter()
-        cmd = self._admit("cable_lengths", self.keys.cable_lengths, sample,
-                          schema.decode_cable_lengths)
-        if cmd is not None:
-            with self._lock:
-                self._last_command = (time.monotonic(), cmd.seq)
-            self._commands.put((cmd, arrived))
-
-    def _on_tip_force(self, sample: zenoh.Sample) -> None:
-        force = self._admit("tip_force", self.keys.tip_force, sample, schema.decode_tip_force)
-        if force is not None:
-            with self._lock:
-                if not self._force_used:
-                    self._forces_dropped += 1
-                self._force, self._force_used = force, False
+    def _drain_inputs(self) -> tuple[CableCommand, float] | None:
+        """Validate every sample waiting in the rings (errors for the bad ones); keep the
+        newest good force; return the newest good command and when it was taken, or None.
+        Good commands replaced by a newer one before they were estimated count as dropped."""
+        while (sample := self._force_ring.try_recv()) is not None:
+            force = self._admit("tip_force", self.keys.tip_force, sample, schema.decode_tip_force)
+            if force is not None:
+                with self._lock:
+                    if not self._force_used:
+                        self._forces_dropped += 1
+                    self._force, self._force_used = force, False
+        newest = None
+        while (sample := self._command_ring.try_recv()) is not None:
+            cmd = self._admit("cable_lengths", self.keys.cable_lengths, sample,
+                              schema.decode_cable_lengths)
+            if cmd is not None:
+                if newest is not None:
+                    self._commands_dropped += 1
+                newest = (cmd, time.perf_counter())
+                with self._lock:
+                    self._last_command = (time.monotonic(), cmd.seq)
+        return newest
 
     def _on_ping(self, sample: zenoh.Sample) -> None:
         """Bare Zenoh round trip for `hrm bench latency`: echo the payload on `pong`."""
@@ -277,19 +262,24 @@ class Service:
 
     # -- estimation (its own thread) ----------------------------------------------------------
     def _run(self) -> None:
-        """Estimate every command taken from the slot.  After an estimate the thread spins
-        (polls) for `config.spin` s before it blocks again: while commands stream in, the
-        core stays hot and no wake-up is paid (on this class of machine a tick after an
-        idle wait costs ~1.7x one after a busy one, and a thread wake-up ~70 µs)."""
+        """Estimate the newest command whenever one is waiting.  After an estimate the thread
+        polls busily for `config.spin` s: while commands stream in, the core stays hot and
+        nothing has to wake up (on this class of machine a tick after an idle wait costs
+        ~1.7x one after a busy one).  Idle, it polls every IDLE_POLL s (IDLE_POLL_LONG after
+        LONG_IDLE s without input)."""
         if self.config.spin > 0:
-            # let Zenoh's callback threads take the GIL from the spinning thread within 50 µs
+            # Zenoh's Python callbacks (queries, markers, pings) get the GIL within 50 µs
             sys.setswitchinterval(5e-5)
+        hot_until = idle_since = time.perf_counter()
         while not self._stop.is_set():
-            item = self._commands.take(timeout=0.1)
-            self._check_stale()
-            while item is not None:
+            item = self._drain_inputs()
+            now = time.perf_counter()
+            if item is not None:
                 self._estimate(*item)
-                item = self._next_while_spinning()
+                hot_until = idle_since = time.perf_counter() + self.config.spin
+            elif now >= hot_until:
+                self._check_stale()
+                time.sleep(IDLE_POLL if now - idle_since < LONG_IDLE else IDLE_POLL_LONG)
 
     def input_state(self) -> dict[str, Any]:
         """Freshness of the command stream: "waiting" (none yet), "fresh" or "stale".
@@ -320,15 +310,6 @@ class Service:
                 f"{self.config.stale_timeout} s); no estimates until one arrives",
                 self.keys.cable_lengths, st["last_seq"]))
         self._stale = st["stale"]
-
-    def _next_while_spinning(self) -> Any:
-        """A command that arrives within `config.spin` s, or None."""
-        deadline = time.perf_counter() + self.config.spin
-        while time.perf_counter() < deadline:
-            item = self._commands.poll()
-            if item is not None:
-                return item
-        return None
 
     def _estimate(self, cmd: CableCommand, arrived: float) -> None:
         with self._lock:
@@ -387,7 +368,7 @@ class Service:
             received = dict(self._received)
             rejected = dict(self._rejected)
             forces_dropped = self._forces_dropped
-        dropped = {"cable_lengths": self._commands.dropped, "tip_force": forces_dropped}
+        dropped = {"cable_lengths": self._commands_dropped, "tip_force": forces_dropped}
         return {
             "t": time.time(), "pid": os.getpid(), "uptime": time.time() - self._started,
             "keys": {name: getattr(self.keys, name) for name in (
