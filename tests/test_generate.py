@@ -6,6 +6,7 @@ import argparse
 import json
 
 import numpy as np
+from rrd import read_entities
 
 from clients import diagnose as diagnose_cli
 from clients import generate as generate_cli
@@ -64,7 +65,8 @@ def test_generate_then_diagnose_cli(tmp_path, capsys):
     assert rec.markers is not None and rec.T is not None
     out = tmp_path / "out"
     args = parser.parse_args(["diagnose", str(csv), "--report", str(out / "r.json"), "--quiet",
-                              "--plots", str(out), "--model-out", str(out / "fit.toml")])
+                              "--plots", str(out), "--model-out", str(out / "fit.toml"),
+                              "--rerun", str(out / "d.rrd")])
     out.mkdir()
     assert args.func(args) == 0
     report = json.loads((out / "r.json").read_text())
@@ -75,3 +77,6 @@ def test_generate_then_diagnose_cli(tmp_path, capsys):
     assert (out / "tip_error_vs_bend.png").exists() and (out / "hysteresis.png").exists()
     assert (out / "segment_residuals.png").exists()
     assert "verdict: pretension" in capsys.readouterr().out
+    shapes = read_entities(out / "d.rrd")  # measured, nominal and fitted shapes over time
+    assert {"/shape/measured", "/shape/nominal", "/shape/fitted"} <= set(shapes)
+    assert len(shapes["/shape/fitted"]) >= 1

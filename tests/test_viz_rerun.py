@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rerun as rr
+from rrd import column, read_entities
 
 from clients.sim import RobotPublisher
 from solver.cables import cable_lengths
@@ -15,18 +15,6 @@ from solver.kinematics import kinematic_angles
 from solver.params import RobotParams
 
 P = RobotParams()
-
-
-def read_entities(path: Path) -> dict[str, list]:
-    chunks = rr.chunk.RrdReader(str(path)).stream().to_chunks()
-    out: dict[str, list] = {}
-    for c in chunks:
-        out.setdefault(c.entity_path, []).append(c.to_record_batch())
-    return out
-
-
-def column(batches: list, name: str) -> list:
-    return [v for b in batches for v in b.column(b.schema.names.index(name)).to_pylist()]
 
 
 def test_rrd_holds_the_logged_entities_and_values(service_factory, client_factory,
