@@ -414,9 +414,10 @@ class Estimator:
             if not np.isfinite(trial_res):
                 degraded = True
                 break
-            if conservative:
-                # trust-region test on the energy: keep steps that achieve a fair share of the
-                # decrease the quadratic model promised, shrink the region otherwise
+            if conservative and trial_res > 0.5 * res:
+                # a step that did not halve the residual faces a trust-region test on the
+                # energy: keep it if it achieved a fair share of the decrease the quadratic
+                # model promised, shrink the region otherwise
                 if energy is None:
                     energy = potential_at(p, geo, L, F, self.effects)
                 trial_energy = potential_at(p, trial_geo, L, F, self.effects)
