@@ -4,12 +4,14 @@ Each SQP iteration linearises M(θ + δ) ≈ M + K·δ and solves, with OSQP,
 
     min_δ  ½ δᵀ H δ - Mᵀ δ     s.t.  max(-θ_max - θ, -Δ) <= δ <= min(θ_max - θ, Δ)
 
-with H = -½(K + Kᵀ) (the Hessian of the potential energy U) shifted to be positive
-definite, so every step descends U and the iteration settles on a stable
-equilibrium.  Joint limits are bounds, Δ a trust region; slack cables enter through
-their zero tension and stiffness.  OSQP is set up once per robot and afterwards only
-updated (values, never the sparsity) and warm-started from its previous primal and
-dual solution.
+with H = -½(K + Kᵀ) (the Hessian of the potential energy U), joints held by their
+stops decoupled, shifted to be positive definite, so every step descends U.  Joint
+limits are bounds, Δ a trust region (steps that do not halve the residual must earn a
+fair share of the promised energy decrease); slack cables enter through their zero
+tension and stiffness.  Under a load an equilibrium can be a saddle of U (buckling): it
+is left along its unstable mode, so the iteration settles on a stable equilibrium.
+OSQP is set up once per robot and afterwards only updated (values, never the
+sparsity) and warm-started from its previous primal and dual solution.
 
 `Estimator.update` is one control tick (a bounded number of iterations from the
 previous estimate); `solve_equilibrium` iterates to max |M| < 1e-9 N·m.
