@@ -74,8 +74,3 @@ def cable_lengths(p: RobotParams, theta: np.ndarray) -> np.ndarray:
 def cable_jacobian(p: RobotParams, theta: np.ndarray) -> np.ndarray:
     """∂l_j/∂θ_i as a (4, n) matrix, m/rad."""
     return span_terms(p, theta)[1].T
-
-
-def wrap_angles(theta: np.ndarray) -> np.ndarray:
-    """Wrap angle of every cable at joint i: |θ_i| (two holes of |θ_i|/2 each), (n,) rad."""
-    return np.abs(np.asarray(theta, dtype=float))

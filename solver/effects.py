@@ -132,9 +132,10 @@ def hole_count(n_joints: int) -> int:
 
 
 def friction_factors(
-    theta: np.ndarray, mu: float, slide: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Capstan factors exp(-μ E_ij) (n,4) of every span and cable and ∂E_ij/∂θ_m (n,n,4).
+    theta: np.ndarray, mu: float, slide: np.ndarray, with_derivative: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Capstan factors exp(-μ E_ij) (n,4) of every span and cable and ∂E_ij/∂θ_m (n,n,4)
+    (None unless `with_derivative`).
 
     Hole q (0..2n-2) wraps w_q = |θ_{q//2}|/2; span i lies beyond holes q <= 2i, so its
     exposure is E_ij = Σ_{q<=2i} s_qj·w_q with s_qj the cable's sliding direction at the
@@ -146,6 +147,8 @@ def friction_factors(
     s = np.broadcast_to(np.asarray(slide, dtype=float), (hole_count(n), 4))
     w = np.repeat(a / 2, 2)[: hole_count(n)]
     E = np.cumsum(s * w[:, None], axis=0)[0::2]
+    if not with_derivative:
+        return np.exp(-mu * E), None
     # hole q = 2m and 2m+1 wrap joint m: both lie before span i > m, only q = 2m before span m
     s_pad = np.vstack([s, np.zeros((1, 4))])
     both = (s_pad[0::2] + s_pad[1::2]) * (da / 2)[:, None]  # (n,4): joint m's two holes

@@ -348,7 +348,7 @@ class Estimator:
             self._slide, self._last_L = prev_slide, prev_L
             raise
         self._theta = theta
-        if self.effects.cable_friction > 0:
+        if self.effects.cable_friction > 0 and self.effects.cable_friction_slide == "holes":
             self._track_holes(self._geometry, terms.tensions)
         converged = res <= self.ok_tolerance and not self.unstable
         status = "degraded" if degraded else ("ok" if converged else "not_converged")

@@ -185,7 +185,7 @@ def combine_terms(
     mu = effects.cable_friction
     friction = mu > 0 and slide is not None and np.any(slide)
     if friction:
-        fac, dE = friction_factors(geo.theta, mu, slide)
+        fac, dE = friction_factors(geo.theta, mu, slide, with_stiffness)
         TG = T * fac * G  # T_ij·∂g_ij/∂θ_i
         M = -TG.sum(axis=1)
     else:
