@@ -29,64 +29,46 @@ def is_pan(n: int) -> np.ndarray:
     return mask
 
 
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
+_IDENTITY = np.eye(4).ravel()
+
+
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product a × b of (..., 3) arrays (a faster np.cross for small arrays)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a1 * b2 - a2 * b1
-    out[..., 1] = a2 * b0 - a0 * b2
-    out[..., 2] = a0 * b1 - a1 * b0
-    return out
+    return a.take(_NEXT, -1) * b.take(_PREV, -1) - a.take(_PREV, -1) * b.take(_NEXT, -1)
+
+
+def rolling_halves(axis: str, c: float, s: float, r: float, d: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two half-motions of a rolling joint about `axis` ("x" pan, "y" tilt) with
+    c = cos(θ/2), s = sin(θ/2): A = Rot(θ/2) and B = Tz(2r)·Rot(θ/2)·Tz(-d), 4x4 each,
+    so that U_{i-1}·A = the contact frame (origin o_i, z towards c_i) and U_{i-1}·A·B = U_i."""
+    if axis == "x":
+        R = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    else:
+        R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    A, B = np.eye(4), np.eye(4)
+    A[:3, :3] = B[:3, :3] = R
+    B[:3, 3] = (0.0, 0.0, 2 * r) - d * R[:, 2]
+    return A, B
 
 
 @lru_cache(maxsize=32)
-def _joint_layout(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Constants of an n-joint chain: transform coefficients for (1, cos θ, sin θ, t_x, t_z)
-    of a pan (5, 16) and a tilt (5, 16) joint, and per joint the column of R_{i-1} that is
-    the joint axis and the signed column that the half-angle tilts the z axis towards.
+def _chain_layout(n: int, r: float, d: float) -> np.ndarray:
+    """Per joint the coefficients (n, 3, 32) that map (1, cos(θ/2), sin(θ/2)) to the 16 + 16
+    entries of `rolling_halves` (A then B; both are affine in cos and sin); read-only."""
 
-    Rot_x(θ) = [[1,0,0],[0,c,-s],[0,s,c]] with offset (0, -t_x, t_z);
-    Rot_y(θ) = [[c,0,s],[0,1,0],[-s,0,c]] with offset (t_x, 0, t_z).
-    """
-    pan = np.zeros((5, 4, 4))
-    tilt = np.zeros((5, 4, 4))
-    for C in (pan, tilt):
-        C[0, 3, 3] = C[1, 2, 2] = C[4, 2, 3] = 1.0
-    pan[0, 0, 0] = pan[1, 1, 1] = pan[2, 2, 1] = 1.0
-    pan[2, 1, 2] = pan[3, 1, 3] = -1.0
-    tilt[1, 0, 0] = tilt[0, 1, 1] = tilt[2, 0, 2] = tilt[3, 0, 3] = 1.0
-    tilt[2, 2, 0] = -1.0
-    mask = is_pan(n)
-    axis_col = np.where(mask, 0, 1)
-    bend_col = np.where(mask, 1, 0)
-    bend_sign = np.where(mask, -1.0, 1.0)[:, None]
-    out = (pan.reshape(5, 16), tilt.reshape(5, 16), np.stack([axis_col, bend_col]), bend_sign)
-    for arr in out:
-        arr.setflags(write=False)
+    def coefficients(axis: str) -> np.ndarray:
+        f = [np.concatenate([m.ravel() for m in rolling_halves(axis, c, s, r, d)])
+             for c, s in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0))]
+        return np.stack([f[0], f[1] - f[0], f[2] - f[0]])
+
+    out = np.where(is_pan(n)[:, None, None], coefficients("x"), coefficients("y"))
+    out.setflags(write=False)
     return out
 
 
-def _joint_transforms(theta: np.ndarray, r: float, d: float) -> np.ndarray:
-    """Relative transforms U_{i-1} -> U_i, stacked after an identity: shape (n+1, 4, 4).
-
-    Rotation Rot_i(θ_i); translation Rot_i(θ_i/2)·(0,0,2r) - Rot_i(θ_i)·(0,0,d), whose
-    in-plane part is t_x = 2r·sin(θ/2) - d·sin θ and axial part t_z = 2r·cos(θ/2) - d·cos θ.
-    """
-    n = theta.shape[0]
-    c, s = np.cos(theta), np.sin(theta)
-    half = theta / 2
-    values = np.stack([np.ones(n), c, s, 2 * r * np.sin(half) - d * s, 2 * r * np.cos(half) - d * c], axis=1)
-    pan, tilt, _, _ = _joint_layout(n)
-    T = np.empty((n + 1, 16))
-    T[0] = np.eye(4).ravel()
-    T[1::2] = values[0::2] @ pan
-    T[2::2] = values[1::2] @ tilt
-    return T.reshape(n + 1, 4, 4)
-
-
 def _prefix_products(T: np.ndarray) -> np.ndarray:
-    """Cumulative products T_0·T_1·…·T_i of a stack of 4x4 transforms (log-depth scan)."""
+    """Cumulative products T_0·T_1·…·T_k of a stack of 4x4 transforms (log-depth scan)."""
     A = T.copy()
     shift = 1
     while shift < A.shape[0]:
@@ -124,23 +106,31 @@ class Frames:
 
 
 def forward_kinematics(p: RobotParams, theta: np.ndarray) -> Frames:
-    """Frames, contact points, markers and tip of configuration θ (rad), SPEC §2."""
+    """Frames, contact points, markers and tip of configuration θ (rad), SPEC §2.
+
+    One product-of-exponentials scan over the 2n half-motions I, A_1, B_1, …, A_n, B_n
+    (`rolling_halves`): the even prefixes are the frames {i_up}, the odd ones the contact
+    frames U_{i-1}·Rot_i(θ_i/2), whose origin is o_i and whose z axis points to c_i.
+    """
     theta = np.asarray(theta, dtype=float)
     n = p.n_joints
     if theta.shape != (n,):
         raise ValueError(f"joint angles must have shape ({n},), got {theta.shape}")
     r, d = p.rolling_radius, p.d
-    T_up = _prefix_products(_joint_transforms(theta, r, d))
-    R_up, o_up = T_up[:, :3, :3], T_up[:, :3, 3]
-    R_prev = R_up[:-1]
-    _, _, cols, bend_sign = _joint_layout(n)
-    idx = np.arange(n)
-    axes = R_prev[idx, :, cols[0]]
-    # c_i = o_i + R_{i-1}·Rot_i(θ_i/2)·(0,0,r): the local z axis tilted by θ_i/2
-    half = theta[:, None] / 2
-    contacts = o_up[:-1] + r * (
-        R_prev[idx, :, cols[1]] * (bend_sign * np.sin(half)) + R_prev[:, :, 2] * np.cos(half)
-    )
+    half = 0.5 * theta
+    trig = np.ones((n, 1, 3))
+    trig[:, 0, 1] = np.cos(half)
+    trig[:, 0, 2] = np.sin(half)
+    chain = np.empty((2 * n + 1, 16))
+    chain[0] = _IDENTITY
+    chain[1:] = (trig @ _chain_layout(n, r, d)).reshape(2 * n, 16)
+    P = _prefix_products(chain.reshape(2 * n + 1, 4, 4))
+    up, mid = P[0::2], P[1::2]
+    R_up, o_up = up[:, :3, :3], up[:, :3, 3]
+    axes = np.empty((n, 3))
+    axes[0::2] = mid[0::2, :3, 0]  # pan joints turn about their x axis,
+    axes[1::2] = mid[1::2, :3, 1]  # tilt joints about their y axis
+    contacts = mid[:, :3, 3] + r * mid[:, :3, 2]
     z_dist = R_up[1:, :, 2]
     markers = o_up[1:] + z_dist * (d - r)
     com = o_up[1:] + z_dist * (d + p.segment_height / 2 - r)

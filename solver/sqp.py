@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from scipy.linalg.lapack import dpotrf
 
 from .cables import span_terms
 from .effects import NOMINAL, Effects, hole_count, hole_paths, hole_slides, slide_after
@@ -37,6 +38,7 @@ from .statics import (
     check_vector,
     combine_terms,
     configuration_terms,
+    diagonal,
     potential_at,
 )
 
@@ -128,7 +130,8 @@ class _QP:
 
     def __init__(self, n: int) -> None:
         P = sp.csc_matrix(np.triu(np.ones((n, n))))
-        self.rows, self.cols = P.indices.copy(), np.repeat(np.arange(n), np.diff(P.indptr))
+        # flat indices into H of P's values in CSC order (row P.indices, column by indptr)
+        self._entries = P.indices + n * np.repeat(np.arange(n), np.diff(P.indptr))
         self.solver = osqp.OSQP()
         self.solver.setup(
             P, np.zeros(n), sp.identity(n, format="csc"), -np.ones(n), np.ones(n),
@@ -143,8 +146,10 @@ class _QP:
 
     def set_hessian(self, H: np.ndarray) -> None:
         """Load a positive definite H, scaled to unit mean diagonal; OSQP refactorises."""
-        self.scale = max(float(np.mean(np.diag(H))), 1e-12)
-        self._native.update_data_mat(P_x=H[self.rows, self.cols] / self.scale, P_i=None, A_x=None, A_i=None)
+        self.scale = max(float(H.trace()) / H.shape[0], 1e-12)
+        P_x = H.take(self._entries)
+        P_x /= self.scale
+        self._native.update_data_mat(P_x=P_x, P_i=None, A_x=None, A_i=None)
         self.hessian = H
 
     def solve(self, M: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
@@ -155,9 +160,9 @@ class _QP:
         if native.info.status_val not in _USABLE:
             return None
         x = native.solution.x
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return None
-        return np.clip(x, lo, hi)
+        return np.minimum(np.maximum(x, lo), hi)
 
 
 def joints_on_stops(moments: np.ndarray, theta: np.ndarray, limit: float) -> np.ndarray:
@@ -174,13 +179,15 @@ def convexified_hessian(H: np.ndarray, floor: float, held: np.ndarray) -> tuple[
         H = H.copy()
         H[held, :] = 0.0
         H[:, held] = 0.0
-        H[held, held] = max(float(np.trace(H)) / max(1, int((~held).sum())), floor)
-    try:
-        np.linalg.cholesky(H - floor * np.eye(H.shape[0]))
+        H[held, held] = max(float(H.trace()) / max(1, int((~held).sum())), floor)
+    shifted = H.copy()
+    diagonal(shifted)[:] -= floor
+    if dpotrf(shifted, overwrite_a=1, clean=0)[1] == 0:  # Cholesky of H - floor·I exists
         return H, False
-    except np.linalg.LinAlgError:
-        lam = np.linalg.eigvalsh(H)[0]
-        return H + (floor - lam) * np.eye(H.shape[0]), True
+    lam = np.linalg.eigvalsh(H)[0]
+    shifted = H.copy()
+    diagonal(shifted)[:] += floor - lam
+    return shifted, True
 
 
 def unstable_direction(K: np.ndarray, theta: np.ndarray, limit: float) -> np.ndarray | None:
@@ -373,7 +380,7 @@ class Estimator:
         conservative = frame == "base" and not self.effects.cable_friction
         energy = None  # U at θ, computed when a step first needs it
         radius = self.trust_radius
-        loaded = bool(np.any(F) or p.has_gravity)
+        loaded = bool(F.any() or p.has_gravity)
         it, degraded, shifted = 0, False, False
         self.unstable = False
         while it < budget:
@@ -400,7 +407,7 @@ class Estimator:
                 terms = self._terms(geo, L, F, frame)
             K = terms.stiffness
             H = -0.5 * (K + K.T)
-            floor = 1e-6 * max(float(np.trace(H)) / p.n_joints, 1e-9)
+            floor = 1e-6 * max(float(H.trace()) / p.n_joints, 1e-9)
             H, shifted = convexified_hessian(H, floor, joints_on_stops(terms.moments, theta, lim))
             self._qp.set_hessian(H)
             lo = np.maximum(-lim - theta, -radius)

@@ -36,7 +36,7 @@ def check_vector(name: str, value: object, size: int) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (size,):
         raise ValueError(f"{name} must have shape ({size},), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite, got {arr.tolist()}")
     return arr
 
@@ -183,7 +183,7 @@ def combine_terms(
     G = geo.dg
     T = np.maximum(0.0, p.pretension + p.k * (geo.lengths - L))
     mu = effects.cable_friction
-    friction = mu > 0 and slide is not None and np.any(slide)
+    friction = mu > 0 and slide is not None and np.asarray(slide).any()
     if friction:
         fac, dE = friction_factors(geo.theta, mu, slide, with_stiffness)
         TG = T * fac * G  # T_ij·∂g_ij/∂θ_i
