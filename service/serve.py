@@ -18,7 +18,9 @@ from .node import Service, ServiceConfig
 RERUN_HELP = (
     "Rerun sink for live visualisation: FILE.rrd (save to a file), 'spawn' (start a "
     "local viewer), 'connect' or 'connect=URL' (a running viewer, default "
-    "rerun+http://127.0.0.1:9876/proxy), 'serve' (host the web viewer), or 'off' (default)"
+    "rerun+http://127.0.0.1:9876/proxy), 'serve', 'serve=GRPC_PORT' or "
+    "'serve=GRPC_PORT,WEB_PORT' (host a gRPC server and the web viewer, default ports 9876 "
+    "and 9090; the URLs are printed), or 'off' (default)"
 )
 
 

@@ -22,8 +22,10 @@ Timelines: `time` (the command's message time t) and `seq` (its seq).
 from __future__ import annotations
 
 import collections
+import socket
 import threading
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 
@@ -34,13 +36,20 @@ from solver.sqp import kinematic_guess
 from .schema import CableCommand, MarkerObservation
 
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_GRPC_PORT = 9876                 # rerun's defaults for `serve`
+DEFAULT_WEB_PORT = 9090
 TRAIL_POINTS = 300
 LOW_COLOUR = np.array([60, 120, 255])
 HIGH_COLOUR = np.array([255, 60, 40])
 
 
 def open_recording(app_id: str, sink: str) -> Any:
-    """A rerun RecordingStream writing to `sink` (FILE.rrd, spawn, connect[=URL], serve)."""
+    """A rerun RecordingStream writing to `sink`.
+
+    FILE.rrd, spawn, connect[=URL], or serve[=GRPC_PORT[,WEB_PORT]]: a gRPC server (rerun
+    binds it on all interfaces, default port 9876) plus the web viewer over HTTP (default
+    9090). Ports are ints in 1-65535.
+    """
     import rerun as rr
 
     rec = rr.RecordingStream(app_id)
@@ -50,14 +59,43 @@ def open_recording(app_id: str, sink: str) -> Any:
         rec.spawn()
     elif sink == "connect" or sink.startswith("connect="):
         rec.connect_grpc(sink.partition("=")[2] or DEFAULT_VIEWER_URL)
-    elif sink == "serve":
-        url = rec.serve_grpc()
-        rr.serve_web_viewer(connect_to=url, open_browser=False)
+    elif sink == "serve" or sink.startswith("serve="):
+        grpc_port, web_port = serve_ports(sink)
+        check_port_free(grpc_port)     # rerun only logs an error when the gRPC port is taken
+        url = rec.serve_grpc(grpc_port=grpc_port)
+        rr.serve_web_viewer(web_port=web_port, connect_to=url, open_browser=False)
         print(f"rerun: web viewer serving {url}", flush=True)
+        print(f"rerun: open http://127.0.0.1:{web_port}/?url={quote(url, safe=':/')}", flush=True)
     else:
         raise ValueError(f"unknown Rerun sink {sink!r}: use FILE.rrd, spawn, connect[=URL], "
-                         "serve or off")
+                         "serve[=GRPC_PORT[,WEB_PORT]] or off")
     return rec
+
+
+def serve_ports(sink: str) -> tuple[int, int]:
+    """(gRPC port, web viewer port) of a `serve[=GRPC_PORT[,WEB_PORT]]` sink."""
+    spec = sink.partition("=")[2]
+    parts = spec.split(",") if spec else []
+    try:
+        ports = [int(x) for x in parts]
+    except ValueError:
+        ports = []
+    if len(parts) > 2 or len(ports) != len(parts) or not all(0 < x < 65536 for x in ports):
+        raise ValueError(f"bad Rerun sink {sink!r}: use serve, serve=GRPC_PORT or "
+                         "serve=GRPC_PORT,WEB_PORT (ports 1-65535)")
+    defaults = [DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT]
+    grpc_port, web_port = ports + defaults[len(ports):]
+    return grpc_port, web_port
+
+
+def check_port_free(port: int) -> None:
+    """Raise OSError when TCP `port` cannot be bound on all interfaces (as rerun binds it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError as e:
+            raise OSError(e.errno, f"Rerun gRPC port {port} is not free: {e.strerror}") from e
 
 
 def tension_colours(T: np.ndarray, rated: float) -> np.ndarray:

@@ -7,6 +7,7 @@ of its own; the service runs as `python -m service` in a child process.
 from __future__ import annotations
 
 import queue
+import signal
 import socket
 import subprocess
 import sys
@@ -175,3 +176,79 @@ def client_factory(endpoint: str) -> Iterator[Any]:
     yield factory
     for c in clients:
         c.close()
+
+
+def wait_port(port: int, timeout: float = 10.0) -> None:
+    """Until something accepts TCP connections on 127.0.0.1:`port`."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"nothing listens on 127.0.0.1:{port}") from None
+            time.sleep(0.02)
+
+
+def rerun_exe() -> Path:
+    """The `rerun` binary of rerun-sdk itself (not the .venv/bin wrapper, which would keep
+    signals from reaching it)."""
+    import rerun_cli
+
+    return Path(rerun_cli.__file__).parent / "rerun"
+
+
+class RerunSaver:
+    """The `rerun` CLI, headless, streaming every log message it receives to an .rrd file.
+
+    Without `url` it is a gRPC server on 127.0.0.1:`port` that SDKs connect to; with `url`
+    it also pulls from that gRPC server (its own server still listens on `port`, so that it
+    never takes rerun's default 9876).
+    """
+
+    def __init__(self, out: Path, port: int, log: Path, url: str | None = None) -> None:
+        self.out, self.port, self.log, self.url = out, port, log, url
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> RerunSaver:
+        cmd = [str(rerun_exe()), "--bind", "127.0.0.1", "--port", str(self.port),
+               "--save", str(self.out), *([self.url] if self.url else [])]
+        self._out = open(self.log, "a")
+        self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=subprocess.STDOUT)
+        try:
+            wait_port(self.port)
+        except TimeoutError:
+            self.stop()
+            raise
+        return self
+
+    def stop(self, timeout: float = 5.0) -> int:
+        """SIGINT (its Ctrl-C), wait, kill if it hangs; the exit code."""
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            rc = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait(timeout)
+        self._out.close()
+        return rc
+
+
+@pytest.fixture
+def rerun_saver(tmp_path: Path) -> Iterator[Any]:
+    """Start `rerun --save` processes (`factory(name, url=None)` -> RerunSaver on a free port,
+    listening once returned), all stopped at teardown."""
+    started: list[RerunSaver] = []
+
+    def factory(name: str, url: str | None = None) -> RerunSaver:
+        saver = RerunSaver(tmp_path / f"{name}.rrd", free_port(), tmp_path / f"{name}.log", url)
+        started.append(saver)
+        return saver.start()
+
+    yield factory
+    for saver in started:
+        if saver.proc is not None and saver.proc.poll() is None:
+            saver.stop()

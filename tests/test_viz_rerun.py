@@ -1,20 +1,110 @@
-"""The service's Rerun stream, read back from an .rrd file with rerun's own reader."""
+"""The service's Rerun stream, read back with rerun's own reader: from an .rrd file, from a
+gRPC server the service connects to (`connect=URL`) and from the gRPC server the service
+hosts (`serve`), whose web viewer is checked over HTTP.
+
+`spawn` is not tested: it starts the desktop viewer, which needs a display.
+"""
 
 from __future__ import annotations
 
 import math
+import re
+import socket
 import time
+import urllib.request
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from rrd import column, read_entities
+import pytest
+from conftest import free_port
+from rrd import column, read_entities, wait_entities
 
 from clients.sim import RobotPublisher
+from service.viz import serve_ports
 from solver.cables import cable_lengths
 from solver.kinematics import kinematic_angles
 from solver.params import RobotParams
 
 P = RobotParams()
+ENTITIES = ("/robot/segments", "/robot/backbone", "/robot/cables", "/robot/markers",
+            "/robot/tip", "/robot/tip_trail", "/robot/kinematic", "/robot/measured/markers",
+            "/robot/measured/tip", "/series/tension/0", "/series/tension/3",
+            "/series/measured_tension/0", "/series/moment_residual", "/series/solve_time",
+            "/series/latency", "/series/iterations")
+
+
+def drive(c: Any, n: int) -> list[dict]:
+    """Publish `n` commands (force, lengths with tensions, markers every 10th), the shapes."""
+    pub = RobotPublisher(c.session, "test")
+    time.sleep(0.2)
+    shapes = []
+    for k in range(n):
+        pub.force(np.array([0.0, -0.01 * k, 0.0]), only_changes=False)
+        pub.lengths(cable_lengths(P, kinematic_angles(P, math.radians(2 * k), 0.0)),
+                    T=np.full(4, 5.0))
+        shapes.append(c.next_shape())
+        if k % 10 == 0:
+            pub.markers(np.array(shapes[-1]["tip_position"]), np.array(shapes[-1]["markers"]))
+        time.sleep(0.02)
+    return shapes
+
+
+def check_stream(ent: dict[str, list], shapes: list[dict]) -> None:
+    """Every entity logged, every estimate in the series, the last estimate drawn in 3-D."""
+    for path in ENTITIES:
+        assert path in ent, path
+    n = len(shapes)
+    # the time series keep every estimate, with the values that were published
+    t0 = [v[0] for v in column(ent["/series/tension/0"], "Scalars:scalars")]
+    seq = column(ent["/series/tension/0"], "seq")
+    assert seq == list(range(n))
+    np.testing.assert_allclose(t0, [s["tensions"][0] for s in shapes], rtol=1e-12)
+    solve = [v[0] for v in column(ent["/series/solve_time"], "Scalars:scalars")]
+    assert column(ent["/series/solve_time"], "seq") == list(range(n))
+    np.testing.assert_allclose(solve, [s["solve_time"] for s in shapes], rtol=1e-12)
+    # the last 3-D frame is the last estimate: its tip and its ten markers
+    tips = column(ent["/robot/tip"], "Points3D:positions")
+    np.testing.assert_allclose(tips[-1][0], shapes[-1]["tip_position"], atol=1e-6)
+    markers = column(ent["/robot/markers"], "Points3D:positions")
+    assert len(markers[-1]) == P.n_joints
+    backbone = column(ent["/robot/backbone"], "LineStrips3D:strips")
+    assert len(backbone[-1]) == 1 and len(backbone[-1][0]) == P.n_joints + 2
+    cables = column(ent["/robot/cables"], "LineStrips3D:strips")
+    assert len(cables[-1]) == 4 and len(cables[-1][0]) == 2 * P.n_joints
+    segments = column(ent["/robot/segments"], "Cylinders3D:centers")
+    assert len(segments[-1]) == P.n_joints + 1
+    # decimated: fewer 3-D frames than estimates
+    assert 1 <= len(tips) <= n
+
+
+def received_all(shapes: list[dict]) -> Any:
+    """For `wait_entities`: every series row and the last 3-D frame have arrived."""
+    def done(ent: dict[str, list]) -> bool:
+        if not all(path in ent for path in ENTITIES):
+            return False
+        if len(column(ent["/series/solve_time"], "seq")) < len(shapes):
+            return False
+        tip = column(ent["/robot/tip"], "Points3D:positions")[-1][0]
+        return bool(np.allclose(tip, shapes[-1]["tip_position"], atol=1e-6))
+    return done
+
+
+def printed(svc: Any, pattern: str, timeout: float = 10.0) -> str:
+    """The first group of `pattern` in the service's output, once it is printed."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = re.search(pattern, svc.output())
+        if m:
+            return m.group(1)
+        time.sleep(0.05)
+    raise AssertionError(f"{pattern!r} not printed:\n{svc.output()}")
+
+
+def http_get(url: str) -> tuple[int, str, bytes]:
+    """Status, content type and the first 64 kB of the body."""
+    with urllib.request.urlopen(url, timeout=5.0) as r:
+        return r.status, r.headers.get("content-type", ""), r.read(1 << 16)
 
 
 def test_rrd_holds_the_logged_entities_and_values(service_factory, client_factory,
@@ -23,40 +113,83 @@ def test_rrd_holds_the_logged_entities_and_values(service_factory, client_factor
     svc = service_factory("--rerun", str(rrd))
     c = client_factory()
     c.wait_ready()
-    pub = RobotPublisher(c.session, "test")
-    time.sleep(0.2)
-    shapes = []
-    for k in range(40):
-        pub.force(np.array([0.0, -0.01 * k, 0.0]), only_changes=False)
-        pub.lengths(cable_lengths(P, kinematic_angles(P, math.radians(2 * k), 0.0)),
-                    T=np.full(4, 5.0))
-        shapes.append(c.next_shape())
-        if k % 10 == 0:
-            pub.markers(np.array(shapes[-1]["tip_position"]), np.array(shapes[-1]["markers"]))
-        time.sleep(0.02)
+    shapes = drive(c, 40)
     assert svc.stop() == 0
-    ent = read_entities(rrd)
-    for path in ("/robot/segments", "/robot/backbone", "/robot/cables", "/robot/markers",
-                 "/robot/tip", "/robot/tip_trail", "/robot/kinematic", "/robot/measured/markers",
-                 "/robot/measured/tip", "/series/tension/0", "/series/tension/3",
-                 "/series/measured_tension/0", "/series/moment_residual",
-                 "/series/solve_time", "/series/latency"):
-        assert path in ent, path
-    # the time series keep every estimate, with the values that were published
-    t0 = [v[0] for v in column(ent["/series/tension/0"], "Scalars:scalars")]
-    seq = column(ent["/series/tension/0"], "seq")
-    assert seq == list(range(40))
-    np.testing.assert_allclose(t0, [s["tensions"][0] for s in shapes], rtol=1e-12)
-    solve = [v[0] for v in column(ent["/series/solve_time"], "Scalars:scalars")]
-    np.testing.assert_allclose(solve, [s["solve_time"] for s in shapes], rtol=1e-12)
-    # the last 3-D frame is the last estimate: its tip and its ten markers
-    tips = column(ent["/robot/tip"], "Points3D:positions")
-    np.testing.assert_allclose(tips[-1][0], shapes[-1]["tip_position"], atol=1e-6)
-    markers = column(ent["/robot/markers"], "Points3D:positions")
-    assert len(markers[-1]) == P.n_joints
-    cables = column(ent["/robot/cables"], "LineStrips3D:strips")
-    assert len(cables[-1]) == 4 and len(cables[-1][0]) == 2 * P.n_joints
-    segments = column(ent["/robot/segments"], "Cylinders3D:centers")
-    assert len(segments[-1]) == P.n_joints + 1
-    # decimated: fewer 3-D frames than estimates
-    assert 1 <= len(tips) <= 40
+    check_stream(read_entities(rrd), shapes)
+
+
+def test_connect_streams_to_a_running_grpc_server(service_factory, client_factory,
+                                                  rerun_saver) -> None:
+    # a headless `rerun` gRPC server on its own port, saving what it receives
+    server = rerun_saver("received")
+    svc = service_factory("--rerun", f"connect=rerun+http://127.0.0.1:{server.port}/proxy")
+    c = client_factory()
+    c.wait_ready()
+    shapes = drive(c, 20)
+    assert svc.stop() == 0          # flushes and disconnects the gRPC sink
+    ent = wait_entities(server.out, received_all(shapes))
+    server.stop()
+    check_stream(ent, shapes)
+
+
+def test_serve_hosts_a_grpc_server_and_the_web_viewer(service_factory, client_factory,
+                                                      rerun_saver) -> None:
+    grpc_port, web_port = free_port(), free_port()
+    while web_port == grpc_port:
+        web_port = free_port()
+    svc = service_factory("--rerun", f"serve={grpc_port},{web_port}")
+    c = client_factory()
+    c.wait_ready()
+    url = printed(svc, r"rerun: web viewer serving (\S+)")
+    assert url == f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+    viewer = printed(svc, r"rerun: open (\S+)")
+    assert viewer == f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp://127.0.0.1:{grpc_port}/proxy"
+    # the web viewer: its page, the page's script and its Wasm module
+    status, kind, page = http_get(viewer)
+    assert status == 200 and kind.startswith("text/html") and b"<title>Rerun Viewer</title>" in page
+    assert b'src="re_viewer.js"' in page and b'fetch("./re_viewer_bg.wasm")' in page
+    status, kind, js = http_get(f"http://127.0.0.1:{web_port}/re_viewer.js")
+    assert status == 200 and kind == "text/javascript" and b"wasm_bindgen" in js
+    status, kind, wasm = http_get(f"http://127.0.0.1:{web_port}/re_viewer_bg.wasm")
+    assert status == 200 and kind == "application/wasm" and wasm[:4] == b"\0asm"
+    # a browser on that page may call the gRPC-web endpoint (CORS preflight), a stranger not
+    origin = f"http://127.0.0.1:{web_port}"
+    for who, allowed in ((origin, origin), ("http://elsewhere.example", None)):
+        req = urllib.request.Request(
+            f"http://127.0.0.1:{grpc_port}/rerun.sdk_comms.v1alpha1.MessageProxyService/ReadMessages",
+            method="OPTIONS", headers={"Origin": who, "Access-Control-Request-Method": "POST",
+                                       "Access-Control-Request-Headers": "content-type,x-grpc-web"})
+        with urllib.request.urlopen(req, timeout=5.0) as r:
+            assert r.headers.get("access-control-allow-origin") == allowed, who
+    # the estimates, pulled from the printed gRPC URL by a viewer that connects late
+    shapes = drive(c, 20)
+    client = rerun_saver("pulled", url=url)
+    ent = wait_entities(client.out, received_all(shapes))
+    client.stop()
+    assert svc.stop() == 0
+    check_stream(ent, shapes)
+
+
+def test_serve_ports_parse() -> None:
+    assert serve_ports("serve") == (9876, 9090)             # rerun's defaults
+    assert serve_ports("serve=5000") == (5000, 9090)
+    assert serve_ports("serve=5000,5001") == (5000, 5001)
+    for bad in ("serve=x", "serve=0", "serve=70000", "serve=1,", "serve=1,2,3", "serve=1:2"):
+        with pytest.raises(ValueError, match="bad Rerun sink"):
+            serve_ports(bad)
+
+
+def test_serve_refuses_a_bad_port(service_factory) -> None:
+    svc = service_factory("--rerun", "serve=x")
+    assert svc.proc is not None and svc.proc.wait(20.0) != 0
+    assert "bad Rerun sink 'serve=x'" in svc.output()
+
+
+def test_serve_refuses_a_taken_grpc_port(service_factory) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        svc = service_factory("--rerun", f"serve={port},{free_port()}")
+        assert svc.proc is not None and svc.proc.wait(20.0) != 0
+    assert f"Rerun gRPC port {port} is not free" in svc.output()
