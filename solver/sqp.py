@@ -40,6 +40,7 @@ from .statics import (
     configuration_terms,
     diagonal,
     potential_at,
+    with_stiffness_terms,
 )
 
 #: max |M| (N·m) below which `solve_equilibrium` stops.
@@ -316,6 +317,12 @@ class Estimator:
         """Statics of the model this estimator runs, at the configuration of `geo`."""
         return combine_terms(self.params, geo, L, F, frame, self.effects, self._slide, with_stiffness)
 
+    def _stiffened(self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str) -> StaticsTerms:
+        """`terms` at `geo` with the stiffness K added (when not there yet)."""
+        if terms.stiffness is not None:
+            return terms
+        return with_stiffness_terms(self.params, geo, terms, F, frame, self.effects, self._slide)
+
     def update(
         self,
         L: np.ndarray,
@@ -389,8 +396,7 @@ class Estimator:
                 # Hessian vouches for stability unless it needed a shift or there was none
                 if not loaded or (it > 0 and not shifted):
                     break
-                if terms.stiffness is None:
-                    terms = self._terms(geo, L, F, frame)
+                terms = self._stiffened(geo, terms, F, frame)
                 v = unstable_direction(terms.stiffness, theta, lim)
                 if v is None:
                     break
@@ -403,8 +409,7 @@ class Estimator:
                 energy = None
                 continue
             it += 1
-            if terms.stiffness is None:
-                terms = self._terms(geo, L, F, frame)
+            terms = self._stiffened(geo, terms, F, frame)
             K = terms.stiffness
             H = -0.5 * (K + K.T)
             floor = 1e-6 * max(float(H.trace()) / p.n_joints, 1e-9)

@@ -182,39 +182,56 @@ def combine_terms(
     in `frame`: the cheap, per-input part of the statics."""
     G = geo.dg
     T = np.maximum(0.0, p.pretension + p.k * (geo.lengths - L))
-    mu = effects.cable_friction
-    friction = mu > 0 and slide is not None and np.asarray(slide).any()
-    if friction:
-        fac, dE = friction_factors(geo.theta, mu, slide, with_stiffness)
-        TG = T * fac * G  # T_ij·∂g_ij/∂θ_i
-        M = -TG.sum(axis=1)
+    if _has_friction(effects, slide):
+        fac = friction_factors(geo.theta, effects.cable_friction, slide, False)[0]
+        M = -(T * fac * G).sum(axis=1)
     else:
         M = -G @ T
     fk = geo.frames
-    F_base = fk.tip_rotation @ F if frame == "tip" else F
-    M += geo.tip_jacobian @ F_base
+    M += geo.tip_jacobian @ (fk.tip_rotation @ F if frame == "tip" else F)
     if geo.gravity is not None:
         M += geo.gravity[0]
     if effects.joint_stiffness:
         M -= effects.joint_stiffness * geo.theta
-    if not with_stiffness:
-        return StaticsTerms(M, None, T, fk)
+    terms = StaticsTerms(M, None, T, fk)
+    return with_stiffness_terms(p, geo, terms, F, frame, effects, slide) if with_stiffness else terms
+
+
+def _has_friction(effects: Effects, slide: np.ndarray | None) -> bool:
+    return effects.cable_friction > 0 and slide is not None and bool(np.asarray(slide).any())
+
+
+def with_stiffness_terms(
+    p: RobotParams,
+    geo: Geometry,
+    terms: StaticsTerms,
+    F: np.ndarray,
+    frame: str = "base",
+    effects: Effects = NOMINAL,
+    slide: np.ndarray | None = None,
+) -> StaticsTerms:
+    """`terms` (from `combine_terms` at `geo` for the same inputs) with K = ∂M/∂θ added."""
+    G, T, fk = geo.dg, terms.tensions, geo.frames
     dT = p.k * (T > 0)  # ∂T_j/∂l_j
-    if friction:
+    if _has_friction(effects, slide):
+        mu = effects.cable_friction
+        fac, dE = friction_factors(geo.theta, mu, slide, True)
         K = -(fac * G * dT) @ G.T
         diagonal(K)[:] -= (T * fac * geo.d2g).sum(axis=1)
-        K += mu * np.einsum("ij,imj->im", TG, dE)
+        K += mu * np.einsum("ij,imj->im", T * fac * G, dE)  # T_ij·∂g_ij/∂θ_i · ∂E_ij/∂θ_m
     else:
         K = -(G * dT) @ G.T
         diagonal(K)[:] -= geo.d2g @ T
-    K += tip_force_stiffness(geo, F_base)
-    if frame == "tip":
-        K += cross(F_base, geo.tip_jacobian) @ fk.axes.T
+    F_base = fk.tip_rotation @ F if frame == "tip" else F
+    if F_base.any():
+        K += tip_force_stiffness(geo, F_base)
+        if frame == "tip":
+            K += cross(F_base, geo.tip_jacobian) @ fk.axes.T
     if geo.gravity is not None:
         K += geo.gravity[1]
     if effects.joint_stiffness:
         diagonal(K)[:] -= effects.joint_stiffness
-    return StaticsTerms(M, K, T, fk)
+    return StaticsTerms(terms.moments, K, T, fk)
 
 
 def moments_and_stiffness(
