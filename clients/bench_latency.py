@@ -11,6 +11,11 @@ then from this process
 
 It prints p50/p90/p99/max (µs), throughput, dropped (the service's conflation count)
 and lost counts, and p50 / ping p50 ("ratio") and (p50 - ping p50) / ping p50 ("added").
+A second table splits each latency into its legs from the timestamps the messages carry
+(both processes read the same wall clock): "out" from the command's t to the start of its
+solve (the hop in, decoding, any wait behind the previous tick), "solve" (the estimate's
+solve_time) and "back" from the estimate's t to its receipt (encoding, the hop back, the
+client's callback).
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from service.config import ZenohOptions
 from solver.params import RobotParams
 
 PING_PAYLOAD = bytes(64)
+LEGS = ("out", "solve", "back")
 
 
 def start_service(endpoint: str, robot: str, args: list[str]) -> subprocess.Popen:
@@ -66,14 +72,19 @@ class Probe:
 
     def __init__(self, session: zenoh.Session, keys: schema.Keys) -> None:
         self.arrivals: dict[int, float] = {}
+        #: per command seq: (out, solve, back) legs of its latency (s), see the module doc
+        self.legs: dict[int, tuple[float, float, float]] = {}
         self.pong = threading.Event()
         self._subs = [session.declare_subscriber(keys.shape, self._on_shape),
                       session.declare_subscriber(keys.pong, lambda s: self.pong.set())]
 
     def _on_shape(self, sample: zenoh.Sample) -> None:
-        now = time.perf_counter()
+        now, wall = time.perf_counter(), time.time()
         shape = schema.decode_map(sample.payload.to_bytes())
-        self.arrivals[shape["input_seq"]["cable_lengths"]] = now
+        seq = shape["input_seq"]["cable_lengths"]
+        self.arrivals[seq] = now
+        solve = shape["solve_time"]
+        self.legs[seq] = (shape["t"] - solve - shape["input_t"], solve, wall - shape["t"])
 
     def close(self) -> None:
         for s in self._subs:
@@ -120,11 +131,14 @@ def run_rate(session: zenoh.Session, pub: RobotPublisher, probe: Probe, L: np.nd
     elapsed = time.perf_counter() - t0
     time.sleep(0.3)  # the last estimates
     after = query_status(session, keys)["counters"]
-    lat = np.array([probe.arrivals[s] - t for s, t in sends.items() if s in probe.arrivals])
+    got = [s for s in sends if s in probe.arrivals]
+    lat = np.array([probe.arrivals[s] - sends[s] for s in got])
+    legs = np.array([probe.legs[s] for s in got]).reshape(-1, 3)
     dropped = after["dropped_by_key"]["cable_lengths"] - before["dropped_by_key"]["cable_lengths"]
     return {"rate": rate, "sent": n, "send_rate": n / elapsed, "estimated": int(lat.size),
             "throughput": lat.size / elapsed, "dropped": int(dropped),
-            "lost": int(n - lat.size - dropped), **percentiles(lat)}
+            "lost": int(n - lat.size - dropped), **percentiles(lat),
+            "legs": {name: percentiles(legs[:, k]) for k, name in enumerate(LEGS)}}
 
 
 def format_table(ping: dict[str, float], rows: list[dict[str, Any]]) -> str:
@@ -142,7 +156,13 @@ def format_table(ping: dict[str, float], rows: list[dict[str, Any]]) -> str:
             f"{r['rate']:>8.0f} {r['sent']:>6d} {r['estimated']:>6d} {r['dropped']:>7d} "
             f"{r['lost']:>5d} {r['throughput']:>8.0f} {r['p50'] * us:>7.0f} {r['p90'] * us:>7.0f} "
             f"{r['p99'] * us:>7.0f} {r['max'] * us:>8.0f} {ratio:>6.2f} {ratio - 1:>6.2f}")
-    lines.append("ratio = p50 / ping p50; added = (p50 - ping p50) / ping p50")
+    lines += ["ratio = p50 / ping p50; added = (p50 - ping p50) / ping p50", "",
+              "legs of the latency, p50 / p99 µs (out: hop in + wait; back: hop back + callback)",
+              f"{'rate Hz':>8} " + " ".join(f"{name:>15}" for name in LEGS)]
+    for r in rows:
+        cells = [f"{r['legs'][name]['p50'] * us:>7.0f} / {r['legs'][name]['p99'] * us:<5.0f}"
+                 for name in LEGS]
+        lines.append(f"{r['rate']:>8.0f} " + " ".join(cells))
     return "\n".join(lines)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -16,6 +17,7 @@ from clients.recording import read_recording, write_recording
 from clients.sim import LOAD_GRAMS, RobotPublisher, trajectory
 from clients.trajectories import command_at
 from solver.params import RobotParams
+from tests.conftest import free_port
 
 P = RobotParams()
 
@@ -127,3 +129,24 @@ def test_status_lists_the_live_estimator(service_factory, client_factory, endpoi
     none = subprocess.run([sys.executable, "-m", "clients.cli", "status", "nobody", "--connect",
                            endpoint, "--timeout", "0.5"], capture_output=True, text=True, timeout=30)
     assert none.returncode == 1 and "no estimator answered" in none.stdout
+
+
+def test_bench_latency_measures_the_service_and_splits_its_legs(tmp_path: Path) -> None:
+    """A short `hrm bench latency` run: every command is estimated or counted, the legs come
+    from the messages' own timestamps and add up to no more than the end-to-end latency."""
+    out = tmp_path / "bench.json"
+    run = subprocess.run(
+        [sys.executable, "-m", "clients.cli", "bench", "latency", "--rates", "200",
+         "--duration", "0.5", "--pings", "50", "--port", str(free_port()), "--json", str(out)],
+        capture_output=True, text=True, timeout=90)
+    assert run.returncode == 0, run.stderr
+    assert "legs of the latency" in run.stdout
+    res = json.loads(out.read_text())
+    (row,) = res["rates"]
+    assert row["sent"] == 100 and row["estimated"] + row["dropped"] + row["lost"] == row["sent"]
+    assert row["estimated"] >= 90
+    assert 0 < res["ping"]["p50"] < row["p50"]
+    legs = row["legs"]
+    assert all(legs[k]["p50"] > 0 for k in ("out", "solve", "back"))
+    # the legs are parts of one path: their medians cannot add up to more than the whole's p90
+    assert sum(legs[k]["p50"] for k in ("out", "solve", "back")) < row["p90"]
