@@ -13,10 +13,12 @@ Data flow per cable-length message:
                     ├─► estimate/shape  (express, REAL_TIME, DROP)
                     └─► Rerun logger queue (never blocks; see `service.viz`)
 
-Between commands the thread polls the rings: busily (yielding the core on each empty poll)
-for `spin` s after an estimate (the core stays hot, nothing has to wake up), then every
-`IDLE_POLL` s.  Nothing queues without bound: the rings are fixed (`INPUT_RING`), the
-statistics fixed buffers.
+Between commands the thread polls the command ring busily (yielding the core on each empty
+poll) for `spin` s after an estimate, so the core stays hot while commands stream; then it
+blocks in the ring's `recv` (no CPU, the GIL released) until the next command wakes it.
+A watchdog thread validates tip forces that arrive while no command does and flags stale
+input.  Nothing queues without bound: the rings are fixed (`INPUT_RING`), the statistics
+fixed buffers.
 """
 
 from __future__ import annotations
@@ -70,8 +72,8 @@ class ServiceConfig:
 
 #: samples each input ring holds (over a second at 1 kHz); only a stalled estimator fills it
 INPUT_RING = 2048
-#: poll period of the input rings while idle (s), and after a long idle (s)
-IDLE_POLL, IDLE_POLL_LONG, LONG_IDLE = 2e-4, 5e-3, 0.5
+#: period of the watchdog: idle tip forces validated, stale input flagged (s)
+WATCH_PERIOD = 0.02
 
 
 class RollingStats:
@@ -106,6 +108,7 @@ class Service:
         self.estimator = Estimator(config.params, config.effects, max_iterations=config.max_iterations)
         self._commands_dropped = 0
         self._lock = threading.Lock()  # guards the force, the seq guard and the counters
+        self._force_lock = threading.Lock()  # one drainer of the force ring at a time, in order
         self._force: TipForce | None = None
         self._force_used = True
         self._seq = schema.SeqGuard(config.seq_timeout)
@@ -123,6 +126,7 @@ class Service:
         self._stop = threading.Event()
         self._started = time.time()
         self._thread: threading.Thread | None = None
+        self._watchdog: threading.Thread | None = None
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self.viz = None
@@ -150,6 +154,8 @@ class Service:
         self._force_ring = s.declare_subscriber(k.tip_force, zenoh.handlers.RingChannel(INPUT_RING))
         self._thread = threading.Thread(target=self._run, name="estimator", daemon=True)
         self._thread.start()
+        self._watchdog = threading.Thread(target=self._watch, name="watchdog", daemon=True)
+        self._watchdog.start()
         self._declared = [
             self._shape_pub, self._error_pub, self._pong_pub,
             s.declare_subscriber(k.ping, self._on_ping),
@@ -181,8 +187,13 @@ class Service:
         """Stop estimating, withdraw the token and declarations, close Zenoh, flush Rerun."""
         self._stop.set()
         if self._thread is not None:
+            self._command_ring.undeclare()  # wakes the estimator thread out of `recv`
+            self._declared.remove(self._command_ring)
             self._thread.join(timeout=5.0)
             self._thread = None
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=5.0)
+            self._watchdog = None
         if self._election is not None:
             self._election.close()  # a standby elsewhere takes over now
         if self._alive is not None:
@@ -227,19 +238,25 @@ class Service:
             return None
         return msg
 
-    def _drain_inputs(self) -> tuple[CableCommand, float] | None:
-        """Validate every sample waiting in the rings (errors for the bad ones); keep the
-        newest good force; return the newest good command and when it was taken, or None.
-        Good commands replaced by a newer one before they were estimated count as dropped."""
-        while (sample := self._force_ring.try_recv()) is not None:
-            force = self._admit("tip_force", self.keys.tip_force, sample, schema.decode_tip_force)
-            if force is not None:
-                with self._lock:
-                    if not self._force_used:
-                        self._forces_dropped += 1
-                    self._force, self._force_used = force, False
+    def _drain_forces(self) -> None:
+        """Validate every tip force waiting in its ring (errors for the bad ones) and keep the
+        newest good one; a good force replaced before an estimate used it counts as dropped."""
+        with self._force_lock:
+            while (sample := self._force_ring.try_recv()) is not None:
+                force = self._admit("tip_force", self.keys.tip_force, sample, schema.decode_tip_force)
+                if force is not None:
+                    with self._lock:
+                        if not self._force_used:
+                            self._forces_dropped += 1
+                        self._force, self._force_used = force, False
+
+    def _drain_inputs(self, sample: zenoh.Sample | None) -> tuple[CableCommand, float] | None:
+        """Validate `sample` and every command and force waiting in the rings (errors for the
+        bad ones); return the newest good command and when it was taken, or None.  Good
+        commands replaced by a newer one before they were estimated count as dropped."""
+        self._drain_forces()
         newest = None
-        while (sample := self._command_ring.try_recv()) is not None:
+        while sample is not None:
             cmd = self._admit("cable_lengths", self.keys.cable_lengths, sample,
                               schema.decode_cable_lengths)
             if cmd is not None:
@@ -248,6 +265,7 @@ class Service:
                 newest = (cmd, time.perf_counter())
                 with self._lock:
                     self._last_command = (time.monotonic(), cmd.seq)
+            sample = self._command_ring.handler.try_recv()
         return newest
 
     def _on_ping(self, sample: zenoh.Sample) -> None:
@@ -267,24 +285,36 @@ class Service:
         polls busily for `config.spin` s: while commands stream in, the core stays hot and
         nothing has to wake up (on this class of machine a tick after an idle wait costs
         ~1.7x one after a busy one).  Each empty poll yields the core (sched_yield), so the
-        Zenoh I/O threads that feed the rings, and the processes around, never wait behind
-        the spin (at 1 kHz on 2 cores this cut the p99 latency by about a fifth).  Idle, it
-        polls every IDLE_POLL s (IDLE_POLL_LONG after LONG_IDLE s without input)."""
+        Zenoh I/O threads that feed the ring, and the processes around, never wait behind
+        the spin (at 1 kHz on 2 cores this cut the p99 latency by about a fifth).  Then it
+        blocks in `recv` until a command arrives or `close()` undeclares the ring."""
         if self.config.spin > 0:
             # Zenoh's Python callbacks (queries, markers, pings) get the GIL within 50 µs
             sys.setswitchinterval(5e-5)
-        hot_until = idle_since = time.perf_counter()
+        hot_until = 0.0
+        ring = self._command_ring.handler  # not the subscriber, which `close()` must undeclare
         while not self._stop.is_set():
-            item = self._drain_inputs()
-            now = time.perf_counter()
+            if time.perf_counter() < hot_until:
+                sample = ring.try_recv()
+                if sample is None:
+                    os.sched_yield()  # hot, yet any runnable thread on this core goes first
+                    continue
+            else:
+                try:
+                    sample = ring.recv()
+                except zenoh.ZError:  # the ring was undeclared: shutting down
+                    return
+            item = self._drain_inputs(sample)
             if item is not None:
                 self._estimate(*item)
-                hot_until = idle_since = time.perf_counter() + self.config.spin
-            elif now < hot_until:
-                os.sched_yield()  # hot, yet any runnable thread on this core goes first
-            else:
-                self._check_stale()
-                time.sleep(IDLE_POLL if now - idle_since < LONG_IDLE else IDLE_POLL_LONG)
+                hot_until = time.perf_counter() + self.config.spin
+
+    def _watch(self) -> None:
+        """Every WATCH_PERIOD s: validate tip forces sent while no command comes (so their
+        errors are not held back) and flag stale input."""
+        while not self._stop.wait(WATCH_PERIOD):
+            self._drain_forces()
+            self._check_stale()
 
     def input_state(self) -> dict[str, Any]:
         """Freshness of the command stream: "waiting" (none yet), "fresh" or "stale".

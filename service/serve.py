@@ -42,9 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="after this many seconds without input on a key, a seq may start "
                              "again from any value (a restarted publisher) (default: %(default)s)")
     parser.add_argument("--spin", type=float, default=0.002, metavar="S",
-                        help="after an estimate, poll for the next command this long before "
-                             "sleeping: keeps the core hot while commands stream in, at the "
-                             "price of a busy core; 0 = always sleep (default: %(default)s)")
+                        help="after an estimate, poll for the next command this long (yielding "
+                             "the core to any other runnable thread) before blocking until one "
+                             "arrives: keeps the core hot while commands stream in, at the price "
+                             "of a busy core; 0 = always block (default: %(default)s)")
     parser.add_argument("--stale-timeout", type=float, default=0.5, metavar="S",
                         help="after this many seconds without a cable command the input is "
                              "flagged stale (status `input.state`, one message on errors) "
