@@ -177,6 +177,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--pings", type=int, default=2000, help="ping-pong round trips (default: 2000)")
     p.add_argument("--iterations", type=int, default=2,
                    help="the service's SQP iterations per tick (default: %(default)s)")
+    p.add_argument("--spin", type=float, default=None, metavar="S",
+                   help="the service's hot-poll time after an estimate (`hrm serve --spin`; "
+                        "default: the service's own)")
     p.add_argument("--port", type=int, default=7451,
                    help="loopback port of the service this benchmark starts (default: 7451)")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
@@ -188,8 +191,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     endpoint = args.connect or f"tcp/127.0.0.1:{args.port}"
-    proc = None if args.connect else start_service(
-        endpoint, args.robot, ["--iterations", str(args.iterations)])
+    service_args = ["--iterations", str(args.iterations)]
+    if args.spin is not None:
+        service_args += ["--spin", str(args.spin)]
+    proc = None if args.connect else start_service(endpoint, args.robot, service_args)
     keys = schema.Keys(args.robot)
     try:
         with ZenohOptions(mode="peer", connect=(endpoint,)).open() as session:
@@ -206,8 +211,9 @@ def run(args: argparse.Namespace) -> int:
         if proc is not None:
             proc.terminate()
             proc.wait(10)
+    spin = "" if args.spin is None else f", --spin {args.spin:g} s"
     print(f"hrm bench latency: service in its own process at {endpoint}, "
-          f"{args.iterations} SQP iterations per tick, {os.cpu_count()} cores")
+          f"{args.iterations} SQP iterations per tick{spin}, {os.cpu_count()} cores")
     print(format_table(ping, rows))
     if args.json:
         with open(args.json, "w") as fh:
