@@ -73,7 +73,7 @@ class ServiceConfig:
 #: samples each input ring holds (over a second at 1 kHz); only a stalled estimator fills it
 INPUT_RING = 2048
 #: period of the watchdog: idle tip forces validated, stale input flagged (s)
-WATCH_PERIOD = 0.02
+WATCH_PERIOD = 0.1
 
 
 class RollingStats:
