@@ -40,6 +40,7 @@ from .statics import (
     configuration_terms,
     diagonal,
     potential_at,
+    tension_switch,
     with_stiffness_terms,
 )
 
@@ -51,6 +52,9 @@ TICK_TOLERANCE = 1e-6
 LIMIT_SLACK = 1e-9
 #: largest joint move (rad) of the step that leaves an unstable equilibrium (buckling).
 ESCAPE_STEP = 0.02
+#: QP solves per SQP step at most, re-modelling the cables that the step takes across the
+#: slack/taut kink of their tension (an active-set iteration on max(0, ·)).
+ACTIVE_SET_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -410,17 +414,11 @@ class Estimator:
                 continue
             it += 1
             terms = self._stiffened(geo, terms, F, frame)
-            K = terms.stiffness
-            H = -0.5 * (K + K.T)
-            floor = 1e-6 * max(float(H.trace()) / p.n_joints, 1e-9)
-            H, shifted = convexified_hessian(H, floor, joints_on_stops(terms.moments, theta, lim))
-            self._qp.set_hessian(H)
-            lo = np.maximum(-lim - theta, -radius)
-            hi = np.minimum(lim - theta, radius)
-            step = self._qp.solve(terms.moments, lo, hi)
-            if step is None:
+            found = self._step(geo, terms, L, theta, radius)
+            if found is None:
                 degraded = True
                 break
+            step, model_moments, H, shifted = found
             trial = theta + step
             trial_geo = configuration_terms(p, trial)
             trial_terms = self._terms(trial_geo, L, F, frame, with_stiffness=False)
@@ -435,7 +433,7 @@ class Estimator:
                 if energy is None:
                     energy = potential_at(p, geo, L, F, self.effects)
                 trial_energy = potential_at(p, trial_geo, L, F, self.effects)
-                promised = float(terms.moments @ step - 0.5 * step @ H @ step)
+                promised = float(model_moments @ step - 0.5 * step @ H @ step)
                 noise = 1e-13 * (abs(energy) + 1e-12)  # round-off in U
                 if energy - trial_energy < 0.1 * promised - noise:
                     radius = max(float(np.abs(step).max()) / 4, 1e-6)
@@ -445,6 +443,40 @@ class Estimator:
             self.unstable = False
         self._geometry = geo
         return theta, terms, res, it, degraded
+
+    def _step(
+        self, geo: Geometry, terms: StaticsTerms, L: np.ndarray, theta: np.ndarray, radius: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool] | None:
+        """The QP step δ from θ and the model it minimised: (δ, model M, convexified H,
+        whether H needed a shift), or None if OSQP failed.
+
+        A cable whose linearised tension T_pre + k(l + Gᵀδ - L) changes sign over the step
+        is re-modelled on the side of the kink it ends on (`tension_switch`) and the QP
+        solved again, at most ACTIVE_SET_ROUNDS times: otherwise a slack cable that the step
+        makes taut is missing from H, the step overshoots and the energy test rejects it.
+        """
+        p = self.params
+        lim = p.joint_limit
+        lo = np.maximum(-lim - theta, -radius)
+        hi = np.minimum(lim - theta, radius)
+        M, K = terms.moments, terms.stiffness
+        T_lin = p.pretension + p.k * (geo.lengths - L)
+        taut = terms.tensions > 0
+        for _ in range(ACTIVE_SET_ROUNDS):
+            H = -0.5 * (K + K.T)
+            floor = 1e-6 * max(float(H.trace()) / p.n_joints, 1e-9)
+            H, shifted = convexified_hessian(H, floor, joints_on_stops(M, theta, lim))
+            self._qp.set_hessian(H)
+            step = self._qp.solve(M, lo, hi)
+            if step is None:
+                return None
+            ends_taut = T_lin + p.k * (step @ geo.dg) > 0
+            if np.array_equal(ends_taut, taut):
+                break
+            taut = ends_taut
+            dM, dK = tension_switch(p, geo, terms, L, taut, self.effects, self._slide)
+            M, K = terms.moments + dM, terms.stiffness + dK
+        return step, M, H, shifted
 
 
 def solve_equilibrium(

@@ -234,6 +234,37 @@ def with_stiffness_terms(
     return StaticsTerms(terms.moments, K, T, fk)
 
 
+def tension_switch(
+    p: RobotParams,
+    geo: Geometry,
+    terms: StaticsTerms,
+    L: np.ndarray,
+    taut: np.ndarray,
+    effects: Effects = NOMINAL,
+    slide: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(ΔM, ΔK) (n,) N·m and (n,n) N·m/rad that turn `terms` at `geo` into the moments and
+    Jacobian of the springs taken on the other side of their kink: cables in the mask
+    `taut` (4,) carry T = T_pre + k(l - L) (negative while slack), the others none.
+
+    The tension max(0, ·) is piecewise linear; a step that makes a slack cable taut (or a
+    taut one slack) is modelled on the piece it ends on (an active-set step)."""
+    T_model = np.where(taut, p.pretension + p.k * (geo.lengths - L), 0.0)
+    dT = T_model - terms.tensions
+    switched = taut.astype(float) - (terms.tensions > 0)
+    C, arc = geo.dg, geo.d2g  # ∂M/∂T_j and its own-joint derivative, per span
+    friction = _has_friction(effects, slide)
+    if friction:
+        fac, dE = friction_factors(geo.theta, effects.cable_friction, slide, True)
+        C, arc = fac * C, fac * arc
+    dM = -C @ dT
+    dK = -p.k * (C * switched) @ geo.dg.T
+    diagonal(dK)[:] -= arc @ dT
+    if friction:
+        dK += effects.cable_friction * np.einsum("ij,imj->im", C * dT, dE)
+    return dM, dK
+
+
 def moments_and_stiffness(
     p: RobotParams,
     theta: np.ndarray,

@@ -178,3 +178,17 @@ def test_baselines():
     sl = slsqp_equilibrium(P, L, np.array([0, 0.3, 0]))
     assert np.linalg.norm(sl.tip - ref.tip) < 1e-5  # SLSQP on the non-smooth Σ|M| stalls near 1 µm
     assert np.linalg.norm(forward_kinematics(P, kin).tip - ref.tip) > 1e-3  # kinematic model is off
+
+
+def test_one_step_crosses_the_slack_taut_kink_of_a_cable():
+    """Sweeping 0 → 90° → 0 in pan at 1 kHz the paid-out cable goes slack and taut again; with a
+    budget of one SQP step per tick every tick still converges, because the step is modelled
+    on the side of the tension kink it ends on (an active-set step on max(0, ·))."""
+    est = Estimator(P, max_iterations=1)
+    slack_ticks = 0
+    for k in range(2001):
+        s = 0.5 - 0.5 * np.cos(2 * np.pi * k / 2000)
+        e = est.update(kinematic_command(P, 90 * s))
+        assert e.status == "ok", (k, e.moment_residual)
+        slack_ticks += bool(e.tensions.min() == 0.0)
+    assert 0 < slack_ticks < 2000  # the sweep does cross the kink

@@ -14,6 +14,7 @@ from solver import (
     moments_and_stiffness,
     potential_energy,
 )
+from solver.statics import combine_terms, configuration_terms, tension_switch
 
 RNG = np.random.default_rng(11)
 H = 1e-6
@@ -79,6 +80,57 @@ def test_stiffness_matches_finite_differences(p, frame, effects, slide):
         theta, L, F = random_case(p, slack)
         K = moments_and_stiffness(p, theta, L, F, frame, effects, slide).stiffness
         assert np.abs(K - fd_stiffness(p, theta, L, F, frame, effects, slide)).max() < 1e-8
+
+
+def switched_model(p, theta, L, F, effects, slide, taut):
+    """M and K of the springs re-modelled with the cables in `taut` taut (statics.tension_switch)."""
+    geo = configuration_terms(p, theta)
+    terms = combine_terms(p, geo, L, F, "base", effects, slide)
+    dM, dK = tension_switch(p, geo, terms, L, taut, effects, slide)
+    return terms.moments + dM, terms.stiffness + dK
+
+
+@pytest.mark.parametrize(
+    ("effects", "slide"),
+    [(Effects(), None), (Effects(cable_friction=0.15), np.array([1.0, -1.0, 0.0, 1.0]))],
+    ids=["frictionless", "friction"],
+)
+@pytest.mark.parametrize("taut", [(True, True, True, True), (True, True, False, True)],
+                         ids=["slack-made-taut", "slack-made-taut-taut-made-slack"])
+def test_tension_switch_is_the_other_piece_of_the_spring_law(effects, slide, taut):
+    """The re-modelled moments are those of T = T_pre + k(l - L) on the cables in `taut`
+    (negative on the slack one) and nothing on the others, and their K matches finite
+    differences."""
+    p = RobotParams()
+    taut = np.array(taut)
+    theta, L, F = random_case(p, slack=True)
+    assert cable_tensions(p, theta, L)[1] == 0.0
+    M, K = switched_model(p, theta, L, F, effects, slide, taut)
+    T_model = np.where(taut, p.pretension + p.k * (cable_lengths(p, theta) - L), 0.0)
+    assert T_model[1] < 0
+    # M differs from the real model's by the moment of the changed tensions alone
+    change = M - moments_and_stiffness(p, theta, L, F, "base", effects, slide).moments
+    arms = cable_moment_arms(p, theta, effects, slide)
+    assert np.abs(change + arms @ (T_model - cable_tensions(p, theta, L))).max() < 1e-9
+    n = p.n_joints
+    K_fd = np.zeros((n, n))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = H
+        K_fd[:, i] = (switched_model(p, theta + e, L, F, effects, slide, taut)[0]
+                      - switched_model(p, theta - e, L, F, effects, slide, taut)[0]) / (2 * H)
+    assert np.abs(K - K_fd).max() < 1e-8
+
+
+def cable_moment_arms(p, theta, effects, slide):
+    """-∂M_i/∂T_j (n, 4) m of the real model: the moment per newton of each cable's tension,
+    from raising that tension by 1 mN (shortening its command by 1 mN / k) on a taut robot."""
+    L = cable_lengths(p, theta)  # every cable at its pretension
+    F, h = np.zeros(3), 1e-3
+    M0 = joint_moments(p, theta, L, F, "base", effects, slide)
+    return -np.column_stack([
+        (joint_moments(p, theta, L - h / p.k * np.eye(4)[j], F, "base", effects, slide) - M0) / h
+        for j in range(4)])
 
 
 def test_tip_frame_force_is_the_base_force_rotated():
