@@ -162,7 +162,7 @@ def format_table(ping: dict[str, float], rows: list[dict[str, Any]]) -> str:
     for r in rows:
         cells = [f"{r['legs'][name]['p50'] * us:>7.0f} / {r['legs'][name]['p99'] * us:<5.0f}"
                  for name in LEGS]
-        lines.append(f"{r['rate']:>8.0f} " + " ".join(cells))
+        lines.append((f"{r['rate']:>8.0f} " + " ".join(cells)).rstrip())
     return "\n".join(lines)
 
 
