@@ -24,7 +24,8 @@ def router_options(args: argparse.Namespace) -> ZenohOptions:
     listen = tuple(args.listen)
     if not listen and not args.zenoh_config:
         listen = (DEFAULT_ROUTER_ENDPOINT,)
-    return ZenohOptions("router", listen, tuple(args.connect), args.zenoh_config, args.multicast)
+    return ZenohOptions("router", listen, tuple(args.connect), args.zenoh_config, args.multicast,
+                        args.lease)
 
 
 def run(args: argparse.Namespace) -> int:

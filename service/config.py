@@ -5,6 +5,11 @@ The embedded default needs no router: the service listens in peer mode on
 off so nothing leaves 127.0.0.1.  `--mode client --connect tcp/HOST:PORT` talks
 through a Zenoh router instead; `--zenoh-config FILE` hands a JSON5 file to Zenoh
 as is (explicit `--mode/--listen/--connect` options still override it).
+
+Every session advertises a link lease of `DEFAULT_LEASE` (Zenoh's own default is 10 s):
+the other side drops a link that sent nothing (not even a keep-alive, every lease/4) for
+that long, so a host that vanishes without closing its connections (power, cable,
+partition) loses its liveliness tokens, and a standby estimator takes over, within it.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from solver.effects import Effects
 
 #: where the service listens, and clients connect, when nothing else is said.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7450"
+#: link lease (s) every session advertises unless told otherwise (Zenoh's default: 10 s)
+DEFAULT_LEASE = 2.0
 MODES = ("peer", "client", "router")
 
 
@@ -31,6 +38,8 @@ class ZenohOptions:
     connect: tuple[str, ...] = ()
     config_file: str | None = None
     multicast: bool = False
+    #: link lease (s); None: DEFAULT_LEASE, or the file's own when a config file is given
+    lease: float | None = None
 
     def build(self) -> zenoh.Config:
         """The zenoh.Config: the file (if any), then these options on top."""
@@ -48,7 +57,19 @@ class ZenohOptions:
                 {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}))
         if self.config_file is None or self.multicast:
             conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        lease = self.effective_lease
+        if lease is not None:
+            if not 0.1 <= lease <= 3600:
+                raise ValueError(f"zenoh lease must be between 0.1 and 3600 s, got {lease}")
+            conf.insert_json5("transport/link/tx/lease", json.dumps(round(lease * 1000)))
         return conf
+
+    @property
+    def effective_lease(self) -> float | None:
+        """The link lease (s) this session advertises; None: the config file's own."""
+        if self.lease is not None:
+            return self.lease
+        return DEFAULT_LEASE if self.config_file is None else None
 
     def open(self) -> zenoh.Session:
         """Open a session with this configuration."""
@@ -70,6 +91,10 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
                    help="Zenoh JSON5 configuration file, passed to Zenoh as is")
     g.add_argument("--multicast", action="store_true",
                    help="enable multicast scouting (off by default so traffic stays on loopback)")
+    g.add_argument("--lease", type=float, default=None, metavar="S",
+                   help="link lease: the other side drops this session after S s without even a "
+                        f"keep-alive (a vanished host; for an estimator, when a standby takes "
+                        f"over) (default: {DEFAULT_LEASE:g}, or the --zenoh-config file's)")
 
 
 def zenoh_options(args: argparse.Namespace, role: str) -> ZenohOptions:
@@ -83,7 +108,7 @@ def zenoh_options(args: argparse.Namespace, role: str) -> ZenohOptions:
             connect = (DEFAULT_ENDPOINT,)
     if mode is None and not args.zenoh_config:
         mode = "peer"
-    return ZenohOptions(mode, listen, connect, args.zenoh_config, args.multicast)
+    return ZenohOptions(mode, listen, connect, args.zenoh_config, args.multicast, args.lease)
 
 
 def model_name(effects: Effects) -> str:

@@ -66,7 +66,8 @@ class ServiceConfig:
             "rerun": self.rerun, "viz_rate": self.viz_rate, "seq_timeout": self.seq_timeout,
             "spin": self.spin, "stale_timeout": self.stale_timeout,
             "zenoh": {"mode": z.mode, "listen": list(z.listen), "connect": list(z.connect),
-                      "config_file": z.config_file, "multicast": z.multicast},
+                      "config_file": z.config_file, "multicast": z.multicast,
+                      "lease": z.effective_lease},
         }
 
 

@@ -111,7 +111,12 @@ c.close()
 """
 
 
-def test_fleet_across_namespaces(hosts: dict[str, str], tmp_path) -> None:
+@pytest.mark.parametrize("loss", ["kill", "partition"])
+def test_fleet_across_namespaces(hosts: dict[str, str], tmp_path, loss: str) -> None:
+    """The active estimator's host is lost, by `kill -9` (its connections reset at once) or
+    by cutting its network link (nothing is closed: the router notices only when the
+    link's lease runs out, `service.config.DEFAULT_LEASE`); the standby takes over and
+    the robot's next commands are estimated."""
     router_ep = f"tcp/{LINKS['service']}.1:{PORT}"
     procs = [in_ns(hosts["router"], "-m", "clients.router", *[
         a for net in LINKS.values() for a in ("--listen", f"tcp/{net}.1:{PORT}")],
@@ -139,7 +144,10 @@ def test_fleet_across_namespaces(hosts: dict[str, str], tmp_path) -> None:
             if line.startswith("READY"):
                 break
         assert lines and lines[-1].startswith("READY"), "".join(lines)
-        active.kill()  # kill -9 of the active estimator on its host
+        if loss == "kill":
+            active.kill()  # kill -9 of the active estimator on its host
+        else:  # the estimator's host drops off the network, its process still running
+            ip("-n", hosts["service"], "link", "set", f"{PREFIX}se1", "down")
         robot.stdin.write("go\n")
         robot.stdin.flush()
         out, _ = robot.communicate(timeout=60)
@@ -151,6 +159,9 @@ def test_fleet_across_namespaces(hosts: dict[str, str], tmp_path) -> None:
         assert {r[2][0] for r in report["fleet"]} == {router_ep, f"tcp/{LINKS['standby']}.1:{PORT}"}
         assert report["estimated"] == 10
         assert report["after"] == [True, "ok"]
+        # a reset connection is seen at once; a silent one within the 2 s lease (plus the
+        # status query's own second), where Zenoh's default 10 s lease would take 10 s
+        assert report["takeover_s"] < (1.5 if loss == "kill" else 4.5)
     finally:
         for p in procs:
             if p.poll() is None:
