@@ -5,6 +5,10 @@ A router (in this process) runs `examples/zenoh/router.json5`; the service runs
 `robot.json5` / `viewer.json5` or variants without credentials or without TLS.  The
 certificates are made per test by `hrm certs` (openssl CLI): a throw-away CA and
 CA-signed leaves.  Only the endpoints are replaced (the test's own loopback port).
+
+Mutual TLS runs `examples/zenoh/mtls/` the same way: every session presents its own leaf
+(CN = role), the router refuses sessions without a certificate of the CA, and access
+control goes by the certificate's common name.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from clients.certs import make_certs, openssl_available
+from clients.certs import DEFAULT_CLIENTS, make_certs, openssl_available
 from service import schema
 from service.config import ZenohOptions
 from tests.conftest import ROOT, Client, free_port
@@ -36,7 +40,8 @@ pytestmark = pytest.mark.skipif(not openssl_available(),
 def secure(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     """A TLS + usrpwd + ACL router on a free port, run from a copy of examples/zenoh."""
     for f in EXAMPLES.iterdir():
-        shutil.copy(f, tmp_path / f.name)
+        if f.is_file():
+            shutil.copy(f, tmp_path / f.name)
     make_certs(tmp_path / "certs")
     monkeypatch.chdir(tmp_path)  # the example configs use paths relative to the cwd
     ep = f"tls/127.0.0.1:{free_port()}"
@@ -199,3 +204,162 @@ def test_tls_link_carries_no_plaintext(secure) -> None:
         tapped = _send_through_tap(plain, ZenohOptions("client"),
                                    ZenohOptions("client", connect=(plain,)))
     assert MARKER in tapped
+
+
+# --- mutual TLS (examples/zenoh/mtls): certificates instead of passwords, ACL by common name ---
+
+MTLS = EXAMPLES / "mtls"
+#: a leaf of the fleet's own CA whose CN no access-control subject lists
+INTRUDER = "intruder"
+REFUSED = "Unable to connect"
+
+
+@pytest.fixture
+def mtls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """The mutual-TLS router of examples/zenoh/mtls on a free port, run from a copy of that directory.
+
+    The certificates are those of `hrm certs certs --client estimator --client robot --client
+    viewer --client intruder`; `intruder.json5` is robot.json5 presenting the intruder leaf.
+    """
+    for f in MTLS.iterdir():
+        shutil.copy(f, tmp_path / f.name)
+    make_certs(tmp_path / "certs", clients=(*DEFAULT_CLIENTS, INTRUDER))
+    monkeypatch.chdir(tmp_path)
+    rewrite(tmp_path, "robot", INTRUDER, replace=("certs/robot.", f"certs/{INTRUDER}."))
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = ZenohOptions("router", listen=(ep,), config_file="router.json5").open()
+    yield tmp_path, ep
+    router.close()
+
+
+def rewrite(tmp: Path, src: str, dst: str, drop: tuple[str, ...] = (),
+            replace: tuple[str, str] | None = None) -> None:
+    """{dst}.json5: {src}.json5 without the lines containing any of `drop`, `replace` applied."""
+    lines = [ln for ln in (tmp / f"{src}.json5").read_text().splitlines()
+             if not any(d in ln for d in drop)]
+    text = "\n".join(lines)
+    if replace is not None:
+        assert replace[0] in text
+        text = text.replace(*replace)
+    (tmp / f"{dst}.json5").write_text(text)
+
+
+def tls_only_router(tmp: Path) -> tuple[zenoh.Session, str]:
+    """The mTLS router.json5 without `enable_mtls` (plain server-side TLS) on another free port."""
+    rewrite(tmp, "router", "router-tls-only", drop=("enable_mtls",))
+    ep = f"tls/127.0.0.1:{free_port()}"
+    return ZenohOptions("router", listen=(ep,), config_file="router-tls-only.json5").open(), ep
+
+
+def test_mtls_estimator_and_robot_exchange_commands_and_estimates(mtls, service_factory) -> None:
+    """The service (`--zenoh-config estimator.json5`) and a robot, each with its own leaf."""
+    tmp, ep = mtls
+    svc = service_factory("--mode", "client", "--connect", ep, "--zenoh-config", "estimator.json5",
+                          "--stale-timeout", "10", robot=ROBOT, listen=False, cwd=tmp)
+    robot = Client(ep, ROBOT, role("robot", ep))
+    viewer = Client(ep, ROBOT, role("viewer", ep))
+    commands: queue.Queue = queue.Queue()  # what `hrm record` as viewer would see of the inputs
+    sub = viewer.session.declare_subscriber(
+        viewer.keys.cable_lengths, lambda s: commands.put(schema.decode_cable_lengths(s.payload.to_bytes())))
+    try:
+        st = robot.wait_ready()  # the status queryable answers through the router
+        assert st["counters"]["received"] == 0
+        fseq = robot.send_force([0.0, 0.2, 0.0])
+        time.sleep(0.1)
+        for bx in (30.0, 45.0):
+            seq = robot.send_lengths(command(bx))
+            shape = robot.next_shape()
+            assert shape["input_seq"] == {"cable_lengths": seq, "tip_force": fseq}
+            assert viewer.next_shape()["input_seq"]["cable_lengths"] == seq
+            assert commands.get(timeout=2.0).seq == seq
+        assert robot.alive()
+        c = robot.status()["counters"]
+        assert c["received_by_key"] == {"cable_lengths": 2, "tip_force": 1, "markers": 0}
+        assert c["rejected"] == 0
+        assert robot.errors.empty() and viewer.errors.empty()
+    finally:
+        sub.undeclare()
+        robot.close()
+        viewer.close()
+    assert svc.stop() == 0
+
+
+def test_mtls_client_without_certificate_is_refused(mtls) -> None:
+    """robot.json5 without its certificate: refused by the mTLS router, accepted by plain TLS."""
+    tmp, ep = mtls
+    rewrite(tmp, "robot", "nocert", drop=("enable_mtls", "connect_certificate", "connect_private_key"))
+    with pytest.raises(zenoh.ZError, match=REFUSED):
+        role("nocert", ep).open()
+    # the same client is fine where client certificates are not required: the refusal is mTLS's
+    router, plain_ep = tls_only_router(tmp)
+    try:
+        role("nocert", plain_ep).open().close()
+    finally:
+        router.close()
+
+
+def test_mtls_certificate_of_another_ca_is_refused(mtls) -> None:
+    """A `robot` leaf (same CN) signed by another CA: refused, although it trusts the router."""
+    tmp, ep = mtls
+    make_certs(tmp / "rogue")
+    rewrite(tmp, "robot", "rogue", replace=("certs/robot.", "rogue/robot."))
+    assert (tmp / "rogue" / "ca.pem").read_bytes() != (tmp / "certs" / "ca.pem").read_bytes()
+    with pytest.raises(zenoh.ZError, match=REFUSED):
+        role("rogue", ep).open()
+    router, plain_ep = tls_only_router(tmp)
+    try:
+        role("rogue", plain_ep).open().close()
+    finally:
+        router.close()
+
+
+def test_mtls_unlisted_common_name_cannot_command_the_estimator(mtls, service_factory) -> None:
+    """A valid leaf of the CA with CN `intruder` connects, but its inputs never reach the service,
+    nor do the `viewer`'s; it receives no estimate either.  The robot's do, before and after."""
+    tmp, ep = mtls
+    svc = service_factory("--mode", "client", "--connect", ep, "--zenoh-config", "estimator.json5",
+                          "--stale-timeout", "10", robot=ROBOT, listen=False, cwd=tmp)
+    robot = Client(ep, ROBOT, role("robot", ep))
+    viewer = Client(ep, ROBOT, role("viewer", ep))
+    intruder = Client(ep, ROBOT, role(INTRUDER, ep))  # TLS succeeds: the CN is what is refused
+    try:
+        robot.wait_ready()
+        seq = robot.send_lengths(command(30.0))
+        assert robot.next_shape()["input_seq"] == {"cable_lengths": seq, "tip_force": -1}
+        assert intruder.status(timeout=0.5) is None  # no status for an unlisted CN
+        for i, c in enumerate((intruder, viewer)):
+            c.send_lengths(command(80.0), seq=1000 + i)
+            c.send_force([0.0, 1.0, 0.0], seq=1000 + i)
+        time.sleep(0.5)
+        seq = robot.send_lengths(command(40.0))
+        assert robot.next_shape()["input_seq"] == {"cable_lengths": seq, "tip_force": -1}
+        c = robot.status()["counters"]
+        assert c["received_by_key"] == {"cable_lengths": 2, "tip_force": 0, "markers": 0}
+        assert c["rejected"] == 0
+        assert [s["input_seq"]["cable_lengths"] for s in drain(viewer.shapes)] == [0, 1]
+        assert drain(intruder.shapes) == [] and intruder.errors.empty()
+    finally:
+        for c in (robot, viewer, intruder):
+            c.close()
+    assert svc.stop() == 0
+
+
+@pytest.mark.parametrize(("key", "allowed"), [(schema.Keys(ROBOT).shape, "estimator"),
+                                               (schema.Keys(ROBOT).cable_lengths, "robot")])
+def test_mtls_publish_rights_follow_the_certificate_cn(mtls, key: str, allowed: str) -> None:
+    """Every certificate puts on `key`; a viewer session sees only the one whose CN may."""
+    _tmp, ep = mtls
+    seen: queue.Queue = queue.Queue()
+    sessions = {n: role(n, ep).open() for n in (*DEFAULT_CLIENTS, INTRUDER)}
+    watcher = role("viewer", ep).open()
+    try:
+        sub = watcher.declare_subscriber(key, lambda s: seen.put(s.payload.to_bytes()))
+        time.sleep(0.3)
+        for name, s in sessions.items():
+            s.put(key, name.encode())
+        time.sleep(0.5)
+        assert drain(seen) == [allowed.encode()]
+        sub.undeclare()
+    finally:
+        for s in (*sessions.values(), watcher):
+            s.close()
