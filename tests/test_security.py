@@ -69,13 +69,17 @@ def test_only_authenticated_clients_reach_the_estimator(secure, service_factory)
                           robot=ROBOT, listen=False, cwd=tmp)
     robot = Client(ep, ROBOT, role("robot", ep))
     viewer = Client(ep, ROBOT, role("viewer", ep))
+    traffic: queue.Queue = queue.Queue()  # what `hrm record` as viewer subscribes to
+    sub = viewer.session.declare_subscriber(viewer.keys.all, lambda s: traffic.put(str(s.key_expr)))
     try:
         st = robot.wait_ready()
         assert st["counters"]["received"] == 0
-        # the authenticated robot is estimated, and the viewer may watch
+        # the authenticated robot is estimated, and the viewer may watch (inputs included)
         seq = robot.send_lengths(command(30.0))
         assert robot.next_shape()["input_seq"]["cable_lengths"] == seq
         assert viewer.next_shape()["input_seq"]["cable_lengths"] == seq
+        time.sleep(0.2)
+        assert {robot.keys.cable_lengths, robot.keys.shape} <= set(drain(traffic))
 
         # intruders: no credentials, a wrong password, no TLS (plain TCP to the TLS port)
         (tmp / "wrongpw.json5").write_text(
@@ -105,6 +109,7 @@ def test_only_authenticated_clients_reach_the_estimator(secure, service_factory)
         assert [x["input_seq"]["cable_lengths"] for x in drain(viewer.shapes)] == [seq]
         assert robot.errors.empty() and viewer.errors.empty()
     finally:
+        sub.undeclare()
         robot.close()
         viewer.close()
     assert svc.stop() == 0
