@@ -31,6 +31,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def stop_process(proc: subprocess.Popen, sig: int, timeout: float) -> int:
+    """Send `sig` (unless the process has ended), wait up to `timeout` s, kill if it hangs;
+    the exit code."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait(timeout)
+
+
 class ServiceProcess:
     """`python -m service` listening on its own loopback port."""
 
@@ -58,12 +70,7 @@ class ServiceProcess:
     def stop(self, timeout: float = 10.0) -> int:
         """SIGTERM, wait, return the exit code (kill if it hangs)."""
         assert self.proc is not None
-        self.proc.terminate()
-        try:
-            rc = self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            rc = self.proc.wait(timeout)
+        rc = stop_process(self.proc, signal.SIGTERM, timeout)
         self._out.close()
         return rc
 
@@ -226,13 +233,7 @@ class RerunSaver:
     def stop(self, timeout: float = 5.0) -> int:
         """SIGINT (its Ctrl-C), wait, kill if it hangs; the exit code."""
         assert self.proc is not None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        try:
-            rc = self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            rc = self.proc.wait(timeout)
+        rc = stop_process(self.proc, signal.SIGINT, timeout)
         self._out.close()
         return rc
 
