@@ -62,6 +62,13 @@ def variant(tmp: Path, name: str, drop: str, ep: str) -> ZenohOptions:
     return role(name, ep)
 
 
+def assert_received_only(client: Client, cable_lengths: int, tip_force: int) -> None:
+    """The service's counters: exactly these inputs reached it, none of them rejected."""
+    c = client.status()["counters"]
+    assert c["received_by_key"] == {"cable_lengths": cable_lengths, "tip_force": tip_force, "markers": 0}
+    assert c["rejected"] == 0
+
+
 def test_only_authenticated_clients_reach_the_estimator(secure, service_factory) -> None:
     tmp, ep = secure
     svc = service_factory("--mode", "client", "--connect", ep, "--zenoh-config", "estimator.json5",
@@ -102,9 +109,7 @@ def test_only_authenticated_clients_reach_the_estimator(secure, service_factory)
         shape = robot.next_shape()
         assert shape["input_seq"] == {"cable_lengths": seq, "tip_force": -1}
         # nothing else reached the estimator: 2 robot commands, no force, nothing rejected
-        c = robot.status()["counters"]
-        assert c["received_by_key"] == {"cable_lengths": 2, "tip_force": 0, "markers": 0}
-        assert c["rejected"] == 0
+        assert_received_only(robot, cable_lengths=2, tip_force=0)
         # the viewer saw exactly the two real estimates (spoofs are covered below)
         assert [x["input_seq"]["cable_lengths"] for x in drain(viewer.shapes)] == [seq]
         assert robot.errors.empty() and viewer.errors.empty()
@@ -278,9 +283,7 @@ def test_mtls_estimator_and_robot_exchange_commands_and_estimates(mtls, service_
             assert viewer.next_shape()["input_seq"]["cable_lengths"] == seq
             assert commands.get(timeout=2.0).seq == seq
         assert robot.alive()
-        c = robot.status()["counters"]
-        assert c["received_by_key"] == {"cable_lengths": 2, "tip_force": 1, "markers": 0}
-        assert c["rejected"] == 0
+        assert_received_only(robot, cable_lengths=2, tip_force=1)
         assert robot.errors.empty() and viewer.errors.empty()
     finally:
         sub.undeclare()
@@ -338,9 +341,7 @@ def test_mtls_unlisted_common_name_cannot_command_the_estimator(mtls, service_fa
         time.sleep(0.5)
         seq = robot.send_lengths(command(40.0))
         assert robot.next_shape()["input_seq"] == {"cable_lengths": seq, "tip_force": -1}
-        c = robot.status()["counters"]
-        assert c["received_by_key"] == {"cable_lengths": 2, "tip_force": 0, "markers": 0}
-        assert c["rejected"] == 0
+        assert_received_only(robot, cable_lengths=2, tip_force=0)
         assert [s["input_seq"]["cable_lengths"] for s in drain(viewer.shapes)] == [0, 1]
         assert drain(intruder.shapes) == [] and intruder.errors.empty()
     finally:
