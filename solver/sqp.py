@@ -217,8 +217,10 @@ def unstable_direction(K: np.ndarray, theta: np.ndarray, limit: float) -> np.nda
 class Estimator:
     """Real-time equilibrium tracker: warm-started SQP with a per-tick iteration budget.
 
-    State is the previous estimate θ (the warm start), the trust radius, the OSQP
-    workspace and, with friction on, each cable's last sliding direction.
+    State is the previous estimate θ (the warm start), the trust radius (shrunk by a
+    rejected step, doubled by an accepted one up to `trust_radius`, and carried to the next
+    tick, so that a budget of one step per tick still converges), the OSQP workspace and,
+    with friction on, each cable's last sliding direction.
     """
 
     def __init__(
@@ -274,6 +276,7 @@ class Estimator:
         self._theta = theta0
         self._geometry = None
         self._last_L = None
+        self._radius = self.trust_radius
         per_hole = self.effects.cable_friction_slide == "holes"
         self._slide = np.zeros((hole_count(self.params.n_joints), 4) if per_hole else 4)
         self._holes: tuple[np.ndarray, np.ndarray] | None = None
@@ -390,7 +393,7 @@ class Estimator:
             raise ValueError("the model is not finite at the warm start")
         conservative = frame == "base" and not self.effects.cable_friction
         energy = None  # U at θ, computed when a step first needs it
-        radius = self.trust_radius
+        radius = self._radius
         loaded = bool(F.any() or p.has_gravity)
         it, degraded, shifted = 0, False, False
         self.unstable = False
@@ -440,8 +443,10 @@ class Estimator:
                     continue
                 energy = trial_energy
             theta, geo, terms, res = trial, trial_geo, trial_terms, trial_res
+            radius = min(2 * radius, self.trust_radius)
             self.unstable = False
         self._geometry = geo
+        self._radius = radius
         return theta, terms, res, it, degraded
 
     def _step(

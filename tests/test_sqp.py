@@ -192,3 +192,19 @@ def test_one_step_crosses_the_slack_taut_kink_of_a_cable():
         assert e.status == "ok", (k, e.moment_residual)
         slack_ticks += bool(e.tensions.min() == 0.0)
     assert 0 < slack_ticks < 2000  # the sweep does cross the kink
+
+
+def test_one_step_per_tick_converges_under_load():
+    """With a budget of one SQP step per tick, a held command under a compressive tip load
+    converges: the trust radius that a rejected step shrank is carried to the next tick
+    (with the radius reset every tick the same step was rejected forever, at 0.03 N·m)."""
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        est = Estimator(P, max_iterations=1)
+        bx, by = rng.uniform(-90, 90, 2)
+        F = rng.normal(0, 0.5, 3)
+        F[2] = -abs(rng.uniform(0, 4))
+        L = kinematic_command(P, bx, by)
+        for _ in range(60):
+            e = est.update(L, F)
+        assert e.status == "ok", (bx, by, F, e.moment_residual)
