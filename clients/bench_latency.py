@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import threading
@@ -180,6 +181,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--spin", type=float, default=None, metavar="S",
                    help="the service's hot-poll time after an estimate (`hrm serve --spin`; "
                         "default: the service's own)")
+    p.add_argument("--rerun", default=None, metavar="SINK",
+                   help="the service's Rerun sink (`hrm serve --rerun`, e.g. bench.rrd), to "
+                        "measure with live visualisation on (default: off)")
+    p.add_argument("--serve-args", default="", metavar="ARGS",
+                   help="more `hrm serve` options for the service, as one string, e.g. "
+                        "'--viz-rate 10 --stale-timeout 1'")
     p.add_argument("--port", type=int, default=7451,
                    help="loopback port of the service this benchmark starts (default: 7451)")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
@@ -194,6 +201,10 @@ def run(args: argparse.Namespace) -> int:
     service_args = ["--iterations", str(args.iterations)]
     if args.spin is not None:
         service_args += ["--spin", str(args.spin)]
+    service_args += shlex.split(args.serve_args)
+    if args.rerun is not None:
+        service_args += ["--rerun", os.path.abspath(args.rerun) if args.rerun.endswith(".rrd")
+                         else args.rerun]
     proc = None if args.connect else start_service(endpoint, args.robot, service_args)
     keys = schema.Keys(args.robot)
     try:
@@ -212,6 +223,7 @@ def run(args: argparse.Namespace) -> int:
             proc.terminate()
             proc.wait(10)
     spin = "" if args.spin is None else f", --spin {args.spin:g} s"
+    spin += "" if args.rerun is None else f", Rerun to {args.rerun}"
     print(f"hrm bench latency: service in its own process at {endpoint}, "
           f"{args.iterations} SQP iterations per tick{spin}, {os.cpu_count()} cores")
     print(format_table(ping, rows))

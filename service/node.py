@@ -305,10 +305,15 @@ class Service:
                     sample = ring.recv()
                 except zenoh.ZError:  # the ring was undeclared: shutting down
                     return
+            viz = self.viz
+            if viz is not None:
+                viz.idle.clear()  # the Rerun logger waits while a tick runs
             item = self._drain_inputs(sample)
             if item is not None:
                 self._estimate(*item)
                 hot_until = time.perf_counter() + self.config.spin
+            if viz is not None:
+                viz.idle.set()
 
     def _watch(self) -> None:
         """Every WATCH_PERIOD s: validate tip forces sent while no command comes (so their

@@ -3,7 +3,10 @@
 The estimator thread only appends a tuple to a bounded deque (O(1), never blocks;
 when the logger falls behind the oldest rows are lost, never the estimator's time).
 The logger thread wakes `rate` times a second, sends every queued row's scalars as
-columns (full-rate time series at little cost) and draws the newest one in 3-D.
+columns (full-rate time series at little cost) and draws the newest one in 3-D.  It
+builds and sends each entity only while the estimator is between ticks (`idle`, cleared
+by the service while it estimates): both are Python threads, and a logger holding the
+GIL mid-tick would slow every tick it overlaps (each Rerun call holds it for ~0.2 ms).
 
 Entities (all lengths m, forces N, times s):
 
@@ -39,6 +42,8 @@ DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_GRPC_PORT = 9876                 # rerun's defaults for `serve`
 DEFAULT_WEB_PORT = 9090
 TRAIL_POINTS = 300
+#: longest wait (s) for the estimator to be between ticks before an entity is logged anyway
+IDLE_WAIT = 0.05
 LOW_COLOUR = np.array([60, 120, 255])
 HIGH_COLOUR = np.array([255, 60, 40])
 
@@ -143,6 +148,9 @@ class VizLogger:
         self._rows: collections.deque = collections.deque(maxlen=queue)
         self._measured: MarkerObservation | None = None
         self._trail: collections.deque = collections.deque(maxlen=TRAIL_POINTS)
+        #: set while the estimator is between ticks; the service clears it during a tick
+        self.idle = threading.Event()
+        self.idle.set()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rerun-logger", daemon=True)
         self._thread.start()
@@ -196,44 +204,50 @@ class VizLogger:
         cols["series/latency"] = np.array([r[3] for r in rows])
         cols["series/iterations"] = np.array([r[2].iterations for r in rows], dtype=float)
         for path, values in cols.items():
+            self.idle.wait(IDLE_WAIT)
             rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
+
+    def _log(self, path: str, make: Any) -> None:
+        """Build (`make()`) and log one entity while the estimator is between ticks, or after
+        IDLE_WAIT s of a busy estimator."""
+        self.idle.wait(IDLE_WAIT)
+        self.rec.log(path, make())
 
     def _set_time(self, seq: int, t: float) -> None:
         self.rec.set_time("seq", sequence=seq)
         self.rec.set_time("time", timestamp=t)
 
     def _log_frame(self, cmd: CableCommand, F: np.ndarray, est: Any, latency: float) -> None:
-        rr, rec, p = self._rr, self.rec, self.params
+        rr, p = self._rr, self.params
         self._set_time(cmd.seq, cmd.t)
         theta = est.joint_angles
         points, fk = backbone(p, theta)
         rated = p.cable_rated_tension
         centres = fk.o_up + fk.R_up[:, :, 2] * (p.d + p.segment_height / 2 - p.rolling_radius)
-        quats = np.array([tip_quaternion(R) for R in fk.R_up])
-        rec.log("robot/segments", rr.Cylinders3D(
+        self._log("robot/segments", lambda: rr.Cylinders3D(
             lengths=np.full(p.n_joints + 1, p.segment_height),
-            radii=np.full(p.n_joints + 1, 1.25 * p.hole_radius),
-            centers=centres, quaternions=quats, colors=[180, 180, 190]))
-        rec.log("robot/backbone", rr.LineStrips3D(
+            radii=np.full(p.n_joints + 1, 1.25 * p.hole_radius), centers=centres,
+            quaternions=np.array([tip_quaternion(R) for R in fk.R_up]), colors=[180, 180, 190]))
+        self._log("robot/backbone", lambda: rr.LineStrips3D(
             [points], colors=tension_colours([np.max(est.tensions)], rated), radii=2e-4))
-        rec.log("robot/cables", rr.LineStrips3D(
+        self._log("robot/cables", lambda: rr.LineStrips3D(
             list(cable_paths(p, theta)), colors=tension_colours(est.tensions, rated),
             radii=1.5e-4, labels=[f"T{j} {T:.1f} N" for j, T in enumerate(est.tensions)]))
-        rec.log("robot/markers", rr.Points3D(est.markers, radii=4e-4, colors=[255, 200, 0]))
-        rec.log("robot/tip", rr.Points3D(est.tip[None], radii=6e-4, colors=[255, 255, 255]))
+        self._log("robot/markers", lambda: rr.Points3D(est.markers, radii=4e-4, colors=[255, 200, 0]))
+        self._log("robot/tip", lambda: rr.Points3D(est.tip[None], radii=6e-4, colors=[255, 255, 255]))
         self._trail.append(est.tip)
-        rec.log("robot/tip_trail", rr.LineStrips3D([np.array(self._trail)], radii=1e-4,
-                                                   colors=[200, 200, 200]))
-        ghost, _ = backbone(p, kinematic_guess(p, cmd.lengths))
-        rec.log("robot/kinematic", rr.LineStrips3D([ghost], radii=2e-4,
-                                                   colors=[[150, 150, 150, 90]]))
+        self._log("robot/tip_trail", lambda: rr.LineStrips3D(
+            [np.array(self._trail)], radii=1e-4, colors=[200, 200, 200]))
+        self._log("robot/kinematic", lambda: rr.LineStrips3D(
+            [backbone(p, kinematic_guess(p, cmd.lengths))[0]], radii=2e-4,
+            colors=[[150, 150, 150, 90]]))
 
     def _log_measurement(self, obs: MarkerObservation) -> None:
         rr = self._rr
         self._set_time(obs.seq, obs.t)
         if obs.markers is not None:
-            self.rec.log("robot/measured/markers",
-                         rr.Points3D(obs.markers, radii=5e-4, colors=[0, 255, 120]))
+            self._log("robot/measured/markers",
+                      lambda: rr.Points3D(obs.markers, radii=5e-4, colors=[0, 255, 120]))
         if obs.tip is not None:
-            self.rec.log("robot/measured/tip",
-                         rr.Points3D(obs.tip[None], radii=7e-4, colors=[0, 255, 120]))
+            self._log("robot/measured/tip",
+                      lambda: rr.Points3D(obs.tip[None], radii=7e-4, colors=[0, 255, 120]))
