@@ -4,4 +4,5 @@ import sys
 
 from .serve import main
 
-sys.exit(main())
+if __name__ == "__main__":  # a spawned child (the Rerun logger) imports this as __mp_main__
+    sys.exit(main())

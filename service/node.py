@@ -11,7 +11,8 @@ Data flow per cable-length message:
     Estimator.update(L, newest tip force)
                     ├─ needs > rated tension at equilibrium ──► errors, warm start restored
                     ├─► estimate/shape  (express, REAL_TIME, DROP)
-                    └─► Rerun logger queue (never blocks; see `service.viz`)
+                    └─► Rerun logger process, via a shared-memory ring (never blocks;
+                        see `service.viz_process`)
 
 Between commands the thread polls the command ring busily (yielding the core on each empty
 poll) for `spin` s after an estimate, so the core stays hot while commands stream; then it
@@ -138,10 +139,10 @@ class Service:
     def start(self) -> Service:
         """Open Zenoh, declare everything (the liveliness token last), start the threads."""
         if self.config.rerun:
-            from .viz import VizLogger  # rerun is imported only when a sink is asked for
+            from .viz_process import VizProcess  # rerun is imported only for a sink
 
-            self.viz = VizLogger(self.params, self.config.rerun, self.config.viz_rate,
-                                 app_id=f"hrm_{self.config.robot}")
+            self.viz = VizProcess(self.params, self.config.rerun, self.config.viz_rate,
+                                  app_id=f"hrm_{self.config.robot}")
         s = self._session = self.config.zenoh.open()
         k = self.keys
         self._shape_pub = s.declare_publisher(
@@ -305,15 +306,10 @@ class Service:
                     sample = ring.recv()
                 except zenoh.ZError:  # the ring was undeclared: shutting down
                     return
-            viz = self.viz
-            if viz is not None:
-                viz.idle.clear()  # the Rerun logger waits while a tick runs
             item = self._drain_inputs(sample)
             if item is not None:
                 self._estimate(*item)
                 hot_until = time.perf_counter() + self.config.spin
-            if viz is not None:
-                viz.idle.set()
 
     def _watch(self) -> None:
         """Every WATCH_PERIOD s: validate tip forces sent while no command comes (so their
@@ -380,7 +376,7 @@ class Service:
         self.service_time.add(done - arrived)
         self.solve_time.add(est.solve_time)
         if self.viz is not None:
-            self.viz.submit(cmd, F, est, latency)
+            self.viz.submit(cmd, est, latency)
 
     def _check_rated_tension(
         self, est: Estimate, cmd: CableCommand, F: np.ndarray, frame: str,

@@ -1,12 +1,8 @@
-"""Live Rerun visualisation of the estimates, off the estimation path.
+"""What the live Rerun view shows, and the sinks it goes to.
 
-The estimator thread only appends a tuple to a bounded deque (O(1), never blocks;
-when the logger falls behind the oldest rows are lost, never the estimator's time).
-The logger thread wakes `rate` times a second, sends every queued row's scalars as
-columns (full-rate time series at little cost) and draws the newest one in 3-D.  It
-builds and sends each entity only while the estimator is between ticks (`idle`, cleared
-by the service while it estimates): both are Python threads, and a logger holding the
-GIL mid-tick would slow every tick it overlaps (each Rerun call holds it for ~0.2 ms).
+`RerunDrawer` turns estimates (`VizRow`) into Rerun entities: every row's scalars as
+columns (full-rate time series at little cost) and the newest row in 3-D.  It runs in a
+logger process of its own (`service.viz_process`), never on the estimator's GIL.
 
 Entities (all lengths m, forces N, times s):
 
@@ -24,26 +20,23 @@ Timelines: `time` (the command's message time t) and `seq` (its seq).
 
 from __future__ import annotations
 
-import collections
 import socket
-import threading
+from dataclasses import dataclass
 from typing import Any
 from urllib.parse import quote
 
 import numpy as np
 
-from solver.kinematics import forward_kinematics, is_pan, tip_quaternion
+from solver.kinematics import Frames, forward_kinematics, is_pan, tip_quaternion
 from solver.params import RobotParams
 from solver.sqp import kinematic_guess
 
-from .schema import CableCommand, MarkerObservation
+from .schema import MarkerObservation
 
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_GRPC_PORT = 9876                 # rerun's defaults for `serve`
 DEFAULT_WEB_PORT = 9090
 TRAIL_POINTS = 300
-#: longest wait (s) for the estimator to be between ticks before an entity is logged anyway
-IDLE_WAIT = 0.05
 LOW_COLOUR = np.array([60, 120, 255])
 HIGH_COLOUR = np.array([255, 60, 40])
 
@@ -109,13 +102,13 @@ def tension_colours(T: np.ndarray, rated: float) -> np.ndarray:
     return ((1 - s) * LOW_COLOUR + s * HIGH_COLOUR).astype(np.uint8)
 
 
-def cable_paths(p: RobotParams, theta: np.ndarray) -> np.ndarray:
-    """Points of the four cable paths (4, 2n, 3) m: per joint, exit from i-1 and entry to i.
+def cable_paths(p: RobotParams, fk: Frames) -> np.ndarray:
+    """Points of the four cable paths (4, 2n, 3) m at frames `fk`: per joint, exit from
+    segment i-1 and entry into segment i.
 
     SPEC §3: the cable leaves segment i-1 at U_{i-1}·(hx, hy, +c) and enters segment i at
     D_i·(hx, hy, -c), with D_i = U_i·Tz(d).
     """
-    fk = forward_kinematics(p, theta)
     n = p.n_joints
     hx, hy = p.holes[:, 0], p.holes[:, 1]
     pp = np.where(is_pan(n)[:, None], hy[None, :], hx[None, :])      # (n, 4)
@@ -128,126 +121,140 @@ def cable_paths(p: RobotParams, theta: np.ndarray) -> np.ndarray:
     return np.stack([exits, entries], axis=2).reshape(4, 2 * n, 3)
 
 
-def backbone(p: RobotParams, theta: np.ndarray) -> tuple[np.ndarray, Any]:
-    """Backbone points base - contact points - tip (n+2, 3) m, and the frames."""
-    fk = forward_kinematics(p, theta)
-    return np.vstack([fk.o_up[:1], fk.contacts, fk.tip[None]]), fk
+def backbone_points(fk: Frames) -> np.ndarray:
+    """Backbone points base - contact points - tip (n+2, 3) m."""
+    return np.vstack([fk.o_up[:1], fk.contacts, fk.tip[None]])
 
 
-class VizLogger:
-    """Streams estimates to Rerun from its own thread, at most `rate` 3-D frames per second."""
+def rotation_quaternions(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (x, y, z, w) of rotation matrices R (m, 3, 3), w >= 0 (vectorised
+    `solver.kinematics.tip_quaternion`, for rotations of at most ~180°: w from the trace)."""
+    w = 0.5 * np.sqrt(np.maximum(1.0 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2], 0.0))
+    s = np.where(w > 1e-6, 0.25 / np.maximum(w, 1e-12), 0.0)
+    q = np.stack([(R[:, 2, 1] - R[:, 1, 2]) * s, (R[:, 0, 2] - R[:, 2, 0]) * s,
+                  (R[:, 1, 0] - R[:, 0, 1]) * s, w], axis=1)
+    small = w <= 1e-6  # half-turns: fall back to the exact scalar form
+    if small.any():
+        q[small] = [tip_quaternion(r) for r in R[small]]
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
-    def __init__(self, params: RobotParams, sink: str, rate: float = 60.0,
-                 app_id: str = "hrm", queue: int = 8192) -> None:
+
+@dataclass(frozen=True)
+class VizRow:
+    """What one estimate shows: its command's seq and t (s), end-to-end latency (s), moment
+    residual (N·m), solve time (s), iterations, tensions (4,) N and the load cells' (4,) N
+    or None, the command L (4,) m, joint angles (n,) rad, tip (3,) m and markers (n, 3) m."""
+
+    seq: int
+    t: float
+    latency: float
+    moment_residual: float
+    solve_time: float
+    iterations: int
+    tensions: np.ndarray
+    measured_tensions: np.ndarray | None
+    lengths: np.ndarray
+    joint_angles: np.ndarray
+    tip: np.ndarray
+    markers: np.ndarray
+
+
+class RerunDrawer:
+    """Draws estimates into a Rerun recording (see the module docstring for the entities):
+    `log_series` for many at once, `log_frame` for one in 3-D.
+    Not thread-safe and not real-time: `service.viz_process` runs it in its own process."""
+
+    def __init__(self, params: RobotParams, sink: str, app_id: str = "hrm") -> None:
         import rerun as rr
 
         self._rr = rr
         self.params = params
-        self.period = 1.0 / rate
         self.rec = open_recording(app_id, sink)
-        self._rows: collections.deque = collections.deque(maxlen=queue)
-        self._measured: MarkerObservation | None = None
-        self._trail: collections.deque = collections.deque(maxlen=TRAIL_POINTS)
-        #: set while the estimator is between ticks; the service clears it during a tick
-        self.idle = threading.Event()
-        self.idle.set()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="rerun-logger", daemon=True)
-        self._thread.start()
-
-    # -- called from the estimator / Zenoh threads: O(1), never blocks ----------------------
-    def submit(self, cmd: CableCommand, F: np.ndarray, est: Any, latency: float) -> None:
-        """Queue one estimate (dropping the oldest queued one if the logger lags)."""
-        self._rows.append((cmd, F, est, latency))
-
-    def submit_measurement(self, obs: MarkerObservation) -> None:
-        """Keep the newest measured tip/markers for the next frame."""
-        self._measured = obs
+        self._trail = np.zeros((TRAIL_POINTS, 3))  # ring of the last tips, m
+        self._trail_count = 0
+        self._ghost: tuple[bytes, np.ndarray] | None = None  # (command, kinematic backbone)
+        self._log_styles()
 
     def close(self) -> None:
-        """Log what is queued, stop the thread and flush the sink."""
-        self._stop.set()
-        self._thread.join(timeout=10.0)
+        """Flush the sink and disconnect."""
         self.rec.flush(timeout_sec=10.0)
         self.rec.disconnect()
 
-    # -- logger thread -------------------------------------------------------------------
-    def _run(self) -> None:
-        while not self._stop.wait(self.period):
-            self._flush_rows()
-        self._flush_rows()
-
-    def _flush_rows(self) -> None:
-        rows = []
-        while self._rows:
-            rows.append(self._rows.popleft())
-        if rows:
-            self._log_series(rows)
-            self._log_frame(*rows[-1])
-        obs, self._measured = self._measured, None
-        if obs is not None:
-            self._log_measurement(obs)
-
-    def _log_series(self, rows: list[tuple]) -> None:
+    def log_series(self, seq: np.ndarray, t: np.ndarray, tensions: np.ndarray,
+                   measured_tensions: np.ndarray | None, moment_residual: np.ndarray,
+                   solve_time: np.ndarray, latency: np.ndarray, iterations: np.ndarray) -> None:
+        """m estimates' scalars as columns, one call per series: seq (m,), t (m,) s, tensions
+        and load-cell tensions (m, 4) N, residual (m,) N·m, solve time and latency (m,) s."""
         rr, rec = self._rr, self.rec
-        seq = np.array([r[0].seq for r in rows])
-        t = np.array([r[0].t for r in rows])
-        idx = [rr.TimeColumn("seq", sequence=seq), rr.TimeColumn("time", timestamp=t)]
-        T = np.array([r[2].tensions for r in rows])
-        cols = {f"series/tension/{j}": T[:, j] for j in range(4)}
-        measured = [r for r in rows if r[0].tensions is not None]
-        if len(measured) == len(rows):
-            Tm = np.array([r[0].tensions for r in rows])
-            cols.update({f"series/measured_tension/{j}": Tm[:, j] for j in range(4)})
-        cols["series/moment_residual"] = np.array([r[2].moment_residual for r in rows])
-        cols["series/solve_time"] = np.array([r[2].solve_time for r in rows])
-        cols["series/latency"] = np.array([r[3] for r in rows])
-        cols["series/iterations"] = np.array([r[2].iterations for r in rows], dtype=float)
+        idx = [rr.TimeColumn("seq", sequence=seq.astype(np.int64)), rr.TimeColumn("time", timestamp=t)]
+        cols = {f"series/tension/{j}": tensions[:, j] for j in range(4)}
+        if measured_tensions is not None:
+            cols.update({f"series/measured_tension/{j}": measured_tensions[:, j] for j in range(4)})
+        cols["series/moment_residual"] = moment_residual
+        cols["series/solve_time"] = solve_time
+        cols["series/latency"] = latency
+        cols["series/iterations"] = iterations.astype(float)
         for path, values in cols.items():
-            self.idle.wait(IDLE_WAIT)
             rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
-
-    def _log(self, path: str, make: Any) -> None:
-        """Build (`make()`) and log one entity while the estimator is between ticks, or after
-        IDLE_WAIT s of a busy estimator."""
-        self.idle.wait(IDLE_WAIT)
-        self.rec.log(path, make())
 
     def _set_time(self, seq: int, t: float) -> None:
         self.rec.set_time("seq", sequence=seq)
         self.rec.set_time("time", timestamp=t)
 
-    def _log_frame(self, cmd: CableCommand, F: np.ndarray, est: Any, latency: float) -> None:
-        rr, p = self._rr, self.params
-        self._set_time(cmd.seq, cmd.t)
-        theta = est.joint_angles
-        points, fk = backbone(p, theta)
-        rated = p.cable_rated_tension
-        centres = fk.o_up + fk.R_up[:, :, 2] * (p.d + p.segment_height / 2 - p.rolling_radius)
-        self._log("robot/segments", lambda: rr.Cylinders3D(
-            lengths=np.full(p.n_joints + 1, p.segment_height),
-            radii=np.full(p.n_joints + 1, 1.25 * p.hole_radius), centers=centres,
-            quaternions=np.array([tip_quaternion(R) for R in fk.R_up]), colors=[180, 180, 190]))
-        self._log("robot/backbone", lambda: rr.LineStrips3D(
-            [points], colors=tension_colours([np.max(est.tensions)], rated), radii=2e-4))
-        self._log("robot/cables", lambda: rr.LineStrips3D(
-            list(cable_paths(p, theta)), colors=tension_colours(est.tensions, rated),
-            radii=1.5e-4, labels=[f"T{j} {T:.1f} N" for j, T in enumerate(est.tensions)]))
-        self._log("robot/markers", lambda: rr.Points3D(est.markers, radii=4e-4, colors=[255, 200, 0]))
-        self._log("robot/tip", lambda: rr.Points3D(est.tip[None], radii=6e-4, colors=[255, 255, 255]))
-        self._trail.append(est.tip)
-        self._log("robot/tip_trail", lambda: rr.LineStrips3D(
-            [np.array(self._trail)], radii=1e-4, colors=[200, 200, 200]))
-        self._log("robot/kinematic", lambda: rr.LineStrips3D(
-            [backbone(p, kinematic_guess(p, cmd.lengths))[0]], radii=2e-4,
-            colors=[[150, 150, 150, 90]]))
+    def _log_styles(self) -> None:
+        """Sizes and fixed colours, once and static: a frame then sends only what moves
+        (a third of the cost of each Rerun call)."""
+        rr, rec, p = self._rr, self.rec, self.params
+        m = p.n_joints + 1
+        rec.log("robot/segments", rr.Cylinders3D.from_fields(
+            lengths=np.full(m, p.segment_height), radii=np.full(m, 1.25 * p.hole_radius),
+            colors=[180, 180, 190]), static=True)
+        rec.log("robot/backbone", rr.LineStrips3D.from_fields(radii=2e-4), static=True)
+        rec.log("robot/cables", rr.LineStrips3D.from_fields(radii=1.5e-4), static=True)
+        rec.log("robot/markers", rr.Points3D.from_fields(radii=4e-4, colors=[255, 200, 0]), static=True)
+        rec.log("robot/tip", rr.Points3D.from_fields(radii=6e-4, colors=[255, 255, 255]), static=True)
+        rec.log("robot/tip_trail", rr.LineStrips3D.from_fields(radii=1e-4, colors=[200, 200, 200]),
+                static=True)
+        rec.log("robot/kinematic", rr.LineStrips3D.from_fields(
+            radii=2e-4, colors=[[150, 150, 150, 90]]), static=True)
+        for path in ("robot/measured/markers", "robot/measured/tip"):
+            rec.log(path, rr.Points3D.from_fields(radii=5e-4, colors=[0, 255, 120]), static=True)
 
-    def _log_measurement(self, obs: MarkerObservation) -> None:
+    def log_frame(self, row: VizRow) -> None:
+        """One estimate in 3-D: segments, backbone, cables, markers, tip and trail, ghost."""
+        rr, rec, p = self._rr, self.rec, self.params
+        self._set_time(row.seq, row.t)
+        fk = forward_kinematics(p, row.joint_angles)
+        points = backbone_points(fk)
+        rated = p.cable_rated_tension
+        T = row.tensions
+        centres = fk.o_up + fk.R_up[:, :, 2] * (p.d + p.segment_height / 2 - p.rolling_radius)
+        rec.log("robot/segments", rr.Cylinders3D.from_fields(
+            centers=centres, quaternions=rotation_quaternions(fk.R_up)))
+        rec.log("robot/backbone", rr.LineStrips3D.from_fields(
+            strips=[points], colors=tension_colours([np.max(T)], rated)))
+        rec.log("robot/cables", rr.LineStrips3D.from_fields(
+            strips=list(cable_paths(p, fk)), colors=tension_colours(T, rated),
+            labels=[f"T{j} {Tj:.1f} N" for j, Tj in enumerate(T)]))
+        rec.log("robot/markers", rr.Points3D.from_fields(positions=row.markers))
+        rec.log("robot/tip", rr.Points3D.from_fields(positions=row.tip[None]))
+        self._trail[self._trail_count % TRAIL_POINTS] = row.tip
+        self._trail_count += 1
+        k = self._trail_count % TRAIL_POINTS
+        trail = (self._trail[:self._trail_count] if self._trail_count <= TRAIL_POINTS
+                 else np.concatenate([self._trail[k:], self._trail[:k]]))
+        rec.log("robot/tip_trail", rr.LineStrips3D.from_fields(strips=[trail]))
+        key = row.lengths.tobytes()
+        if self._ghost is None or self._ghost[0] != key:  # a held command keeps its ghost
+            ghost = backbone_points(forward_kinematics(p, kinematic_guess(p, row.lengths)))
+            self._ghost = (key, ghost)
+        rec.log("robot/kinematic", rr.LineStrips3D.from_fields(strips=[self._ghost[1]]))
+
+    def log_measurement(self, obs: MarkerObservation) -> None:
+        """Measured tip and/or markers (`sensor/markers`) at their own seq and t."""
         rr = self._rr
         self._set_time(obs.seq, obs.t)
         if obs.markers is not None:
-            self._log("robot/measured/markers",
-                      lambda: rr.Points3D(obs.markers, radii=5e-4, colors=[0, 255, 120]))
+            self.rec.log("robot/measured/markers", rr.Points3D.from_fields(positions=obs.markers))
         if obs.tip is not None:
-            self._log("robot/measured/tip",
-                      lambda: rr.Points3D(obs.tip[None], radii=7e-4, colors=[0, 255, 120]))
+            self.rec.log("robot/measured/tip", rr.Points3D.from_fields(positions=obs.tip[None]))

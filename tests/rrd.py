@@ -46,4 +46,6 @@ def wait_entities(path: Path, done: Callable[[dict[str, list]], bool],
 
 
 def column(batches: list, name: str) -> list:
-    return [v for b in batches for v in b.column(b.schema.names.index(name)).to_pylist()]
+    """Values of column `name` over the batches that have it (static style chunks do not)."""
+    return [v for b in batches if name in b.schema.names
+            for v in b.column(b.schema.names.index(name)).to_pylist()]

@@ -21,9 +21,9 @@ from conftest import free_port
 from rrd import column, read_entities, wait_entities
 
 from clients.sim import RobotPublisher
-from service.viz import serve_ports
+from service.viz import rotation_quaternions, serve_ports
 from solver.cables import cable_lengths
-from solver.kinematics import kinematic_angles
+from solver.kinematics import forward_kinematics, kinematic_angles, tip_quaternion
 from solver.params import RobotParams
 
 P = RobotParams()
@@ -193,3 +193,22 @@ def test_serve_refuses_a_taken_grpc_port(service_factory) -> None:
         svc = service_factory("--rerun", f"serve={port},{free_port()}")
         assert svc.proc is not None and svc.proc.wait(20.0) != 0
     assert f"Rerun gRPC port {port} is not free" in svc.output()
+
+
+def test_segment_quaternions_match_the_solver():
+    """The vectorised quaternions the 3-D view uses equal `tip_quaternion` of every frame, for
+    random rotations and for half-turns (where w = 0 and the trace formula does not hold)."""
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(200, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    R = np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
+    half_turns = np.array([np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0])])
+    R = np.concatenate([R, half_turns, forward_kinematics(P, rng.uniform(-0.5, 0.5, 10)).R_up])
+    got = rotation_quaternions(R)
+    want = np.array([tip_quaternion(r) for r in R])
+    assert np.allclose(np.abs(np.sum(got * want, axis=1)), 1.0, atol=1e-12)  # same rotation
+    assert np.all(got[:, 3] >= 0)
