@@ -118,6 +118,46 @@ def test_rrd_holds_the_logged_entities_and_values(service_factory, client_factor
     check_stream(read_entities(rrd), shapes)
 
 
+def children(pid: int) -> list[int]:
+    """Live processes whose parent is `pid` (from /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def test_the_logger_process_does_not_outlive_a_killed_service(service_factory, client_factory,
+                                                              tmp_path: Path) -> None:
+    """`kill -9` of the service leaves no Rerun logger behind: it sees its parent gone and
+    exits, having drawn what it had."""
+    rrd = tmp_path / "killed.rrd"
+    svc = service_factory("--rerun", str(rrd))
+    c = client_factory()
+    c.wait_ready()
+    drive(c, 10)
+    helpers = children(svc.proc.pid)  # the logger (and multiprocessing's resource tracker)
+    assert 1 <= len(helpers) <= 2
+    svc.kill()
+
+    def running(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline and any(running(pid) for pid in helpers):
+        time.sleep(0.05)
+    assert not any(running(pid) for pid in helpers)
+    assert "/robot/tip" in read_entities(rrd)
+
+
 def test_connect_streams_to_a_running_grpc_server(service_factory, client_factory,
                                                   rerun_saver) -> None:
     # a headless `rerun` gRPC server on its own port, saving what it receives
