@@ -8,6 +8,7 @@ hosts (`serve`), whose web viewer is checked over HTTP.
 from __future__ import annotations
 
 import math
+import multiprocessing
 import re
 import socket
 import time
@@ -22,6 +23,7 @@ from rrd import column, read_entities, wait_entities
 
 from clients.sim import RobotPublisher
 from service.viz import rotation_quaternions, serve_ports
+from service.viz_process import RowRing
 from solver.cables import cable_lengths
 from solver.kinematics import forward_kinematics, kinematic_angles, tip_quaternion
 from solver.params import RobotParams
@@ -252,3 +254,24 @@ def test_segment_quaternions_match_the_solver():
     want = np.array([tip_quaternion(r) for r in R])
     assert np.allclose(np.abs(np.sum(got * want, axis=1)), 1.0, atol=1e-12)  # same rotation
     assert np.all(got[:, 3] >= 0)
+
+
+def test_row_ring_hands_over_rows_in_order_and_drops_lapped_ones():
+    """The estimator → logger ring: rows come out once, oldest first; a reader a whole ring
+    behind gets only the rows the writer cannot be overwriting."""
+    ring = RowRing(multiprocessing.get_context("spawn"), rows=4, width=2)
+
+    def write(k: int) -> None:
+        ring.slot()[:] = (k, -k)
+        ring.commit()
+
+    for k in range(3):
+        write(k)
+    block, since = ring.read(0)
+    assert block[:, 0].tolist() == [0, 1, 2] and since == 3
+    assert ring.read(since)[0].shape == (0, 2)
+    for k in range(3, 13):
+        write(k)
+    block, since = ring.read(since)  # 10 rows behind a ring of 4
+    assert block[:, 0].tolist() == [10, 11, 12] and block[:, 1].tolist() == [-10, -11, -12]
+    assert since == 13
