@@ -228,7 +228,7 @@ class Estimator:
         params: RobotParams,
         effects: Effects = NOMINAL,
         theta0: np.ndarray | None = None,
-        max_iterations: int = 3,
+        max_iterations: int = 2,
         tolerance: float = TICK_TOLERANCE,
         ok_tolerance: float = TICK_TOLERANCE,
         trust_radius: float = 0.15,
