@@ -1,4 +1,4 @@
-"""The Rerun logger in a process of its own, fed through a shared-memory ring.
+"""The Rerun logger in a process of its own (SCHED_IDLE), fed through a shared-memory ring.
 
 Drawing a frame costs ~5 ms of Python (each Rerun call ~0.2 ms) 30 times a second; on a
 thread of the service it held the GIL next to the estimator and, on 2 cores, took 1 kHz
@@ -30,7 +30,7 @@ from .viz import RerunDrawer, VizRow
 RING_ROWS, RING_BYTES = 8192, 4 << 20
 #: time-series rows go out in batches this often (s): each series costs one call per batch
 SERIES_PERIOD = 0.2
-#: the logger's nice value: best effort, below the estimator, Zenoh and the clients
+#: the logger's nice value where SCHED_IDLE is not available
 LOGGER_NICE = 10
 #: how long the service waits for the logger to open its sink (s); a cold start imports rerun
 START_TIMEOUT = 60.0
@@ -101,11 +101,21 @@ def _log_series(drawer: RerunDrawer, block: np.ndarray) -> None:
                           block[:, 3], block[:, 4], block[:, 2], block[:, 5])
 
 
+def lower_priority() -> None:
+    """Make the calling thread (and the threads it starts) run only on CPU time nobody else
+    wants: SCHED_IDLE on Linux (preempted at once by any normal thread that wakes), else
+    nice LOGGER_NICE."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        os.nice(LOGGER_NICE)
+
+
 def _logger_main(params: RobotParams, sink: str, rate: float, app_id: str, estimates: RowRing,
                  measured: RowRing, stop: Any, status: Connection) -> None:
     """The logger process: open the sink (say "ok" or why not), then draw until `stop`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the service's to handle
-    os.nice(LOGGER_NICE)  # before rerun starts its threads, which inherit it
+    lower_priority()  # before rerun starts its threads, which inherit it
     try:
         drawer = RerunDrawer(params, sink, app_id)
     except Exception as exc:  # the service re-raises it: a bad sink, a taken port
