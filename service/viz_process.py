@@ -1,10 +1,11 @@
 """The Rerun logger in a process of its own (SCHED_IDLE), fed through a shared-memory ring.
 
-Drawing a frame costs ~5 ms of Python (each Rerun call ~0.2 ms) 30 times a second; on a
-thread of the service it held the GIL next to the estimator and, on 2 cores, took 1 kHz
-latency from p50 0.37 to 0.70 ms.  Here the estimator thread only copies a row of floats
-into a ring in shared memory (a few µs, never blocks, never waits for the logger); the
-logger process wakes `rate` times a second, reads the rows written since, and draws them
+Drawing a 3-D frame costs ~2 ms of Python (each Rerun call 0.07-0.25 ms), 30 times a
+second; on a thread of the service that held the GIL next to the estimator and, on 2
+cores, took 1 kHz latency from p50 0.37 to 0.70 ms.  Here the estimator thread only copies
+a row of floats into a ring in shared memory (a few µs, never blocks, never waits for the
+logger); the logger process, scheduled SCHED_IDLE so that it runs only on CPU time nobody
+else wants, wakes `rate` times a second, reads the rows written since, and draws them
 with `service.viz.RerunDrawer`.  A logger that falls a whole ring behind loses the oldest
 rows, never the estimator's time.  It stops when told, or when the service dies.
 """
@@ -64,6 +65,7 @@ class RowRing:
         return self._view[self._count.value % self.rows]
 
     def commit(self) -> None:
+        """Publish the row filled through `slot()`."""
         self._count.value += 1
 
     def read(self, since: int) -> tuple[np.ndarray, int]:
