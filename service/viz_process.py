@@ -17,6 +17,7 @@ import os
 import signal
 import threading
 import time
+from functools import lru_cache
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -79,28 +80,65 @@ class RowRing:
         return (out[max(0, lapped - start):], end)
 
 
-def _row_width(n: int) -> int:
-    # seq, t, latency, residual, solve time, iterations, has load cells | T, T_meas, L | θ, tip, markers
-    return 7 + 12 + n + 3 + 3 * n
+class Columns:
+    """Named columns of a ring row, from (name, size) pairs: the one layout that the writer
+    (`VizProcess`) and the reader (`_logger_main`) share.  `at[name]` is an index for a
+    scalar, a slice otherwise."""
+
+    def __init__(self, fields: tuple[tuple[str, int], ...]) -> None:
+        self.at: dict[str, int | slice] = {}
+        k = 0
+        for name, size in fields:
+            self.at[name] = k if size == 1 else slice(k, k + size)
+            k += size
+        self.width = k
 
 
-def _marker_width(n: int) -> int:
-    return 4 + 3 + 3 * n  # seq, t, has tip, has markers | tip | markers
+@lru_cache(maxsize=8)
+def estimate_columns(n: int) -> Columns:
+    """An estimate: seq, t (s), latency (s), residual (N·m), solve time (s), iterations,
+    whether load cells came, tensions and load-cell tensions (N), command L (m), θ (rad),
+    tip and markers (m)."""
+    return Columns((("seq", 1), ("t", 1), ("latency", 1), ("moment_residual", 1),
+                    ("solve_time", 1), ("iterations", 1), ("has_cells", 1), ("tensions", 4),
+                    ("measured_tensions", 4), ("lengths", 4), ("joint_angles", n), ("tip", 3),
+                    ("markers", 3 * n)))
+
+
+@lru_cache(maxsize=8)
+def marker_columns(n: int) -> Columns:
+    """A measurement: seq, t (s), whether tip / markers came, tip and markers (m)."""
+    return Columns((("seq", 1), ("t", 1), ("has_tip", 1), ("has_markers", 1), ("tip", 3),
+                    ("markers", 3 * n)))
 
 
 def _frame_row(r: np.ndarray, n: int) -> VizRow:
     """The VizRow of one ring row."""
-    return VizRow(int(r[0]), float(r[1]), float(r[2]), float(r[3]), float(r[4]), int(r[5]),
-                  r[7:11], r[11:15] if r[6] else None, r[15:19], r[19:19 + n], r[19 + n:22 + n],
-                  r[22 + n:].reshape(n, 3))
+    c = estimate_columns(n).at
+    return VizRow(int(r[c["seq"]]), float(r[c["t"]]), float(r[c["latency"]]),
+                  float(r[c["moment_residual"]]), float(r[c["solve_time"]]),
+                  int(r[c["iterations"]]), r[c["tensions"]],
+                  r[c["measured_tensions"]] if r[c["has_cells"]] else None, r[c["lengths"]],
+                  r[c["joint_angles"]], r[c["tip"]], r[c["markers"]].reshape(n, 3))
 
 
-def _log_series(drawer: RerunDrawer, block: np.ndarray) -> None:
+def _log_series(drawer: RerunDrawer, block: np.ndarray, n: int) -> None:
     """A block of ring rows as time series (the load cells' only if every row has them)."""
     if len(block):
-        drawer.log_series(block[:, 0], block[:, 1], block[:, 7:11],
-                          block[:, 11:15] if block[:, 6].all() else None,
-                          block[:, 3], block[:, 4], block[:, 2], block[:, 5])
+        c = estimate_columns(n).at
+        drawer.log_series(
+            block[:, c["seq"]], block[:, c["t"]], block[:, c["tensions"]],
+            block[:, c["measured_tensions"]] if block[:, c["has_cells"]].all() else None,
+            block[:, c["moment_residual"]], block[:, c["solve_time"]], block[:, c["latency"]],
+            block[:, c["iterations"]])
+
+
+def _measurement(r: np.ndarray, n: int) -> MarkerObservation:
+    """The MarkerObservation of one measurement row."""
+    c = marker_columns(n).at
+    return MarkerObservation(float(r[c["t"]]), int(r[c["seq"]]),
+                             r[c["tip"]] if r[c["has_tip"]] else None,
+                             r[c["markers"]].reshape(n, 3) if r[c["has_markers"]] else None)
 
 
 def lower_priority() -> None:
@@ -137,15 +175,12 @@ def _logger_main(params: RobotParams, sink: str, rate: float, app_id: str, estim
             pending.append(block)
             drawer.log_frame(_frame_row(block[-1], n))
         if pending and (final or time.monotonic() - last_series >= SERIES_PERIOD):
-            _log_series(drawer, np.concatenate(pending))
+            _log_series(drawer, np.concatenate(pending), n)
             pending.clear()
             last_series = time.monotonic()
         obs, k_obs = measured.read(k_obs)
         if len(obs):
-            r = obs[-1]
-            drawer.log_measurement(MarkerObservation(
-                float(r[1]), int(r[0]), r[4:7] if r[2] else None,
-                r[7:].reshape(n, 3) if r[3] else None))
+            drawer.log_measurement(_measurement(obs[-1], n))
 
     while not stop.wait(1.0 / rate):
         draw()
@@ -163,9 +198,9 @@ class VizProcess:
         ctx = multiprocessing.get_context("spawn")  # never fork a process with Zenoh threads
         n = params.n_joints
         self._n = n
-        width = _row_width(n)
+        width = estimate_columns(n).width
         self._estimates = RowRing(ctx, max(256, min(RING_ROWS, RING_BYTES // (8 * width))), width)
-        self._measured = RowRing(ctx, 16, _marker_width(n))
+        self._measured = RowRing(ctx, 16, marker_columns(n).width)
         self._measured_lock = threading.Lock()
         self._stop = ctx.Event()
         recv, send = ctx.Pipe(duplex=False)
@@ -174,8 +209,13 @@ class VizProcess:
             args=(params, sink, rate, app_id, self._estimates, self._measured, self._stop, send))
         self._proc.start()
         send.close()
-        reply = recv.recv() if recv.poll(START_TIMEOUT) else ("error", "TimeoutError",
-                                                               "the Rerun logger did not start")
+        try:
+            reply = recv.recv() if recv.poll(START_TIMEOUT) else (
+                "error", "TimeoutError", f"the Rerun logger did not start in {START_TIMEOUT:g} s")
+        except EOFError:  # it died before it could say why (its traceback is on stderr)
+            self._proc.join(5.0)
+            reply = ("error", "RuntimeError",
+                     f"the Rerun logger process exited at start (exit code {self._proc.exitcode})")
         recv.close()
         if reply[0] != "ok":
             self._proc.join(5.0)
@@ -185,25 +225,28 @@ class VizProcess:
 
     def submit(self, cmd: CableCommand, est: Any, latency: float) -> None:
         """Copy one estimate into the ring (a few µs; never blocks)."""
-        n, row = self._n, self._estimates.slot()
+        c, row = estimate_columns(self._n).at, self._estimates.slot()
         has_cells = cmd.tensions is not None
-        row[:7] = (cmd.seq, cmd.t, latency, est.moment_residual, est.solve_time, est.iterations,
-                   has_cells)
-        row[7:11] = est.tensions
-        row[11:15] = cmd.tensions if has_cells else 0.0
-        row[15:19] = cmd.lengths
-        row[19:19 + n] = est.joint_angles
-        row[19 + n:22 + n] = est.tip
-        row[22 + n:] = est.markers.ravel()
+        for name, value in (("seq", cmd.seq), ("t", cmd.t), ("latency", latency),
+                            ("moment_residual", est.moment_residual),
+                            ("solve_time", est.solve_time), ("iterations", est.iterations),
+                            ("has_cells", has_cells), ("tensions", est.tensions),
+                            ("measured_tensions", cmd.tensions if has_cells else 0.0),
+                            ("lengths", cmd.lengths), ("joint_angles", est.joint_angles),
+                            ("tip", est.tip), ("markers", est.markers.ravel())):
+            row[c[name]] = value
         self._estimates.commit()
 
     def submit_measurement(self, obs: MarkerObservation) -> None:
         """Copy a measured tip/markers for the next frame."""
+        c = marker_columns(self._n).at
         with self._measured_lock:
             row = self._measured.slot()
-            row[:4] = (obs.seq, obs.t, obs.tip is not None, obs.markers is not None)
-            row[4:7] = obs.tip if obs.tip is not None else 0.0
-            row[7:] = obs.markers.ravel() if obs.markers is not None else 0.0
+            for name, value in (("seq", obs.seq), ("t", obs.t), ("has_tip", obs.tip is not None),
+                                ("has_markers", obs.markers is not None),
+                                ("tip", 0.0 if obs.tip is None else obs.tip),
+                                ("markers", 0.0 if obs.markers is None else obs.markers.ravel())):
+                row[c[name]] = value
             self._measured.commit()
 
     def close(self, timeout: float = 20.0) -> None:
