@@ -40,6 +40,7 @@ from .statics import (
     configuration_terms,
     diagonal,
     potential_at,
+    spring_tensions,
     tension_switch,
     with_stiffness_terms,
 )
@@ -465,7 +466,7 @@ class Estimator:
         lo = np.maximum(-lim - theta, -radius)
         hi = np.minimum(lim - theta, radius)
         M, K = terms.moments, terms.stiffness
-        T_lin = p.pretension + p.k * (geo.lengths - L)
+        T_lin = spring_tensions(p, geo, L)
         taut = terms.tensions > 0
         for _ in range(ACTIVE_SET_ROUNDS):
             H = -0.5 * (K + K.T)

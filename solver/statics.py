@@ -168,6 +168,12 @@ class StaticsTerms:
     frames: Frames
 
 
+def spring_tensions(p: RobotParams, geo: Geometry, L: np.ndarray) -> np.ndarray:
+    """T_pre + k(l_j - L_j) (4,) N: the cables' spring law before the tension-only clamp
+    (negative while a cable is slack)."""
+    return p.pretension + p.k * (geo.lengths - L)
+
+
 def combine_terms(
     p: RobotParams,
     geo: Geometry,
@@ -181,7 +187,7 @@ def combine_terms(
     """M (and K unless `with_stiffness` is False) at `geo` for commands L (m), tip force F (N)
     in `frame`: the cheap, per-input part of the statics."""
     G = geo.dg
-    T = np.maximum(0.0, p.pretension + p.k * (geo.lengths - L))
+    T = np.maximum(0.0, spring_tensions(p, geo, L))
     if _has_friction(effects, slide):
         fac = friction_factors(geo.theta, effects.cable_friction, slide, False)[0]
         M = -(T * fac * G).sum(axis=1)
@@ -249,7 +255,7 @@ def tension_switch(
 
     The tension max(0, ·) is piecewise linear; a step that makes a slack cable taut (or a
     taut one slack) is modelled on the piece it ends on (an active-set step)."""
-    T_model = np.where(taut, p.pretension + p.k * (geo.lengths - L), 0.0)
+    T_model = np.where(taut, spring_tensions(p, geo, L), 0.0)
     dT = T_model - terms.tensions
     switched = taut.astype(float) - (terms.tensions > 0)
     C, arc = geo.dg, geo.d2g  # ∂M/∂T_j and its own-joint derivative, per span
