@@ -9,7 +9,8 @@ Everything a ROS 2 user sees of the estimator is defined here once: the topic na
         tip_pose       geometry_msgs/msg/PoseStamped  tip position (m) and orientation, frame "base"
         backbone       nav_msgs/msg/Path              base, the n markers, the tip (frame "base")
         shape_markers  visualization_msgs/msg/MarkerArray  backbone and the 4 cables (by tension)
-        tf             tf2_msgs/msg/TFMessage         base -> segment_1..segment_n, base -> tip
+        tf             tf2_msgs/msg/TFMessage         base -> segment_0 (identity), base ->
+                                                      estimate/segment_1..n, base -> estimate/tip
         diagnostics    diagnostic_msgs/msg/DiagnosticArray  status, residual, tensions, seq
 
     ROS inputs ─► the service's own input messages (validated as the msgpack ones are)
@@ -50,9 +51,11 @@ TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
 
-#: frame names: the robot base (SPEC §2 base frame {s}), segment i's frame {i_up}, the tip
+#: frame names: the robot base (SPEC §2 base frame {s} = {0_up}), the tip
 BASE_FRAME = "base"
 TIP_FRAME = "tip"
+#: the root link of `hrm urdf` ({0_up}): the TF joins it to BASE_FRAME by an identity
+URDF_ROOT = "segment_0"
 #: names of the four cables in a cable-command JointState, in cable order j = 0..3
 CABLE_NAMES = ("cable_0", "cable_1", "cable_2", "cable_3")
 #: the ROS frame_id of each tip-force frame ("" is the base frame, as an unset frame_id)
@@ -83,9 +86,16 @@ def ros_joint_names(n: int) -> list[str]:
 
 
 def ros_frame_names(n: int) -> tuple[str, list[str], str]:
-    """TF frame names: the base, `segment_1..segment_n` (frame {i_up} of segment i: origin
-    on the segment's axis at its proximal rolling surface pivot, SPEC §2), and the tip."""
-    return BASE_FRAME, [f"segment_{i}" for i in range(1, n + 1)], TIP_FRAME
+    """The estimate's TF frames: the base, `estimate/segment_1..n` and `estimate/tip`.
+
+    `estimate/segment_{i}` is {i_down} = D_i (SPEC §2: the centre of segment i's lower
+    rolling surface, the pose of `hrm urdf`'s link `segment_{i}`), `estimate/tip` the tip
+    point with the tip orientation (the pose of its link `tip`).  They are named apart from
+    the URDF's links so that robot_state_publisher's tree and this one never give one frame
+    two parents; the TF also holds base -> segment_0 (identity), which hangs the URDF's tree
+    on the base, so both show side by side and coincide.
+    """
+    return BASE_FRAME, [f"estimate/segment_{i}" for i in range(1, n + 1)], "estimate/tip"
 
 
 @dataclass(frozen=True)
@@ -296,7 +306,9 @@ def estimate_messages(params: RobotParams, shape: ShapeFields,
                     for j, path in enumerate(cable_paths(params, fk))]
         out["shape_markers"] = _t[MARKER_ARRAY](markers=markers)
     if "tf" in want:
-        frames = [(name, fk.o_up[i + 1], q_up[i + 1]) for i, name in enumerate(segments)]
+        D = fk.o_up[1:] + params.d * fk.R_up[1:, :, 2]  # D_i = U_i·Tz(d)
+        frames = [(URDF_ROOT, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))]
+        frames += [(name, D[i], q_up[i + 1]) for i, name in enumerate(segments)]
         frames.append((tip, fk.tip, q_up[-1]))
         out["tf"] = _t[TF_MESSAGE](transforms=[
             TransformStamped(header=_header(t, base), child_frame_id=name, transform=Transform(

@@ -82,14 +82,26 @@ def test_every_output_message_decodes_to_the_estimate(shape):
 
     tf = {tr.child_frame_id: tr for tr in msgs["tf"].transforms}
     base, segments, tip = rt.ros_frame_names(p.n_joints)
-    assert set(tf) == {*segments, tip}
+    assert set(tf) == {rt.URDF_ROOT, *segments, tip}
     assert {tr.header.frame_id for tr in tf.values()} == {base}
-    for i, name in enumerate(segments):
+
+    def pose_of(name):
         tr = tf[name].transform
-        np.testing.assert_allclose([tr.translation.x, tr.translation.y, tr.translation.z],
-                                   fk.o_up[i + 1], atol=1e-15)
         qi = np.array([tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w])
-        np.testing.assert_allclose(quaternion_matrix(qi), fk.R_up[i + 1], atol=1e-12)
+        return np.array([tr.translation.x, tr.translation.y, tr.translation.z]), quaternion_matrix(qi)
+
+    o, R = pose_of(rt.URDF_ROOT)
+    np.testing.assert_array_equal(o, 0.0)
+    np.testing.assert_array_equal(R, np.eye(3))
+    for i, name in enumerate(segments):
+        o, R = pose_of(name)
+        np.testing.assert_allclose(R, fk.R_up[i + 1], atol=1e-12)
+        # D_i: the marker is r below it on the segment's axis, U_i = D_i·Tz(-d) its upper frame
+        np.testing.assert_allclose(o - p.rolling_radius * R[:, 2], fk.markers[i], atol=1e-15)
+        np.testing.assert_allclose(o - p.d * R[:, 2], fk.o_up[i + 1], atol=1e-15)
+    o, R = pose_of(tip)
+    np.testing.assert_allclose(o, est.tip, atol=1e-15)
+    np.testing.assert_allclose(R, est.tip_rotation, atol=1e-12)
     np.testing.assert_allclose(quaternion_matrix(q), est.tip_rotation, atol=1e-12)
 
     markers = msgs["shape_markers"].markers
