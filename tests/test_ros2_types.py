@@ -3,11 +3,14 @@ rosbags, checked against the solver's own kinematics, and the input checks."""
 
 from __future__ import annotations
 
+import io
 import time
 
 import numpy as np
 import pytest
+import yourdfpy
 
+from clients.urdf import robot_urdf
 from service import ros_types as rt
 from service.schema import SchemaError
 from solver.cables import cable_lengths
@@ -217,3 +220,24 @@ def test_type_hashes_are_rihs01():
 def test_time_of_now_roundtrips():
     t = time.time()
     assert abs(rt.stamp_seconds(rt.stamp(t)) - t) < 1e-6
+
+
+def test_joint_states_and_tf_agree_with_the_urdf(shape):
+    """`hrm urdf` read by yourdfpy, driven by our JointState (its names and positions): every
+    estimate/segment_i and estimate/tip frame of our TF is the URDF's segment_i and tip link."""
+    p, sh, _ = shape
+    urdf = yourdfpy.URDF.load(io.StringIO(robot_urdf(p)), build_scene_graph=True, load_meshes=False)
+    wanted = rt.estimate_messages(p, sh, frozenset({"joint_states", "tf"}))
+    msgs = {k: roundtrip(m) for k, m in wanted.items()}
+    js = msgs["joint_states"]
+    cfg = dict(zip(js.name, js.position.tolist(), strict=True))
+    urdf.update_cfg({k: v for k, v in cfg.items() if k in urdf.actuated_joint_names})
+    tf = {tr.child_frame_id: tr.transform for tr in msgs["tf"].transforms}
+    _, segments, tip = rt.ros_frame_names(p.n_joints)
+    for link, frame in [*((f"segment_{i}", name) for i, name in enumerate(segments, 1)), ("tip", tip)]:
+        T = urdf.get_transform(link, rt.URDF_ROOT)
+        tr = tf[frame]
+        q = np.array([tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w])
+        o = [tr.translation.x, tr.translation.y, tr.translation.z]
+        np.testing.assert_allclose(o, T[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(quaternion_matrix(q), T[:3, :3], atol=1e-12)
