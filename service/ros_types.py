@@ -203,9 +203,14 @@ def _header(t: float, frame_id: str = BASE_FRAME) -> Any:
 @dataclass(frozen=True)
 class ShapeFields:
     """What the ROS outputs show of one estimate (SI units): the fields of SPEC §5's
-    `estimate/shape`, from `from_estimate` (in the service) or `from_shape` (a decoded map)."""
+    `estimate/shape`, from `from_estimate` (in the service) or `from_shape` (a decoded map).
 
-    t: float
+    `stamp` is the time the estimate is of: its `input_t`, the t of the newest input it used
+    (s since the epoch); every ROS header carries it, so a TF lookup at a command's time
+    finds the shape that command produced.  `seq` is the estimate's own seq.
+    """
+
+    stamp: float
     seq: int
     input_seq: tuple[int, int]
     joint_angles: np.ndarray
@@ -219,10 +224,10 @@ class ShapeFields:
     model: str
 
     @classmethod
-    def from_estimate(cls, t: float, seq: int, est: Any, input_seq: tuple[int, int],
+    def from_estimate(cls, input_t: float, seq: int, est: Any, input_seq: tuple[int, int],
                       model: str) -> ShapeFields:
-        """From a `solver.sqp.Estimate` published at t with `seq`."""
-        return cls(t, seq, input_seq, est.joint_angles, est.tip, est.tip_quaternion,
+        """From a `solver.sqp.Estimate` of the inputs `input_seq` (newest t `input_t`)."""
+        return cls(input_t, seq, input_seq, est.joint_angles, est.tip, est.tip_quaternion,
                    np.asarray(est.tensions, dtype=float),
                    float(est.moment_residual), int(est.iterations), float(est.solve_time),
                    est.status, model)
@@ -231,7 +236,7 @@ class ShapeFields:
     def from_shape(cls, shape: dict[str, Any]) -> ShapeFields:
         """From a decoded `estimate/shape` map (`schema.decode_shape`)."""
         s = shape["input_seq"]
-        return cls(float(shape["t"]), int(shape["seq"]), (int(s["cable_lengths"]), int(s["tip_force"])),
+        return cls(float(shape["input_t"]), int(shape["seq"]), (int(s["cable_lengths"]), int(s["tip_force"])),
                    np.asarray(shape["joint_angles"], dtype=float),
                    np.asarray(shape["tip_position"], dtype=float),
                    np.asarray(shape["tip_quaternion"], dtype=float),
@@ -275,10 +280,10 @@ def joint_state(t: float, joint_angles: np.ndarray) -> Any:
 def estimate_messages(params: RobotParams, shape: ShapeFields,
                       which: frozenset[str] | None = None) -> dict[str, Any]:
     """The ROS messages of one estimate, keyed as `RosTopics.outputs()` (all of them, or
-    those in `which`).  Every header is stamped with the estimate's t; frames are named
+    those in `which`).  Every header is stamped with `shape.stamp`; frames are named
     by `ros_frame_names`, positions in m, orientations as unit quaternions (x, y, z, w)."""
     want = frozenset(RosTopics().outputs()) if which is None else which
-    t = shape.t
+    t = shape.stamp
     out: dict[str, Any] = {}
     if "joint_states" in want:
         out["joint_states"] = joint_state(t, shape.joint_angles)
@@ -332,7 +337,7 @@ def diagnostics(shape: ShapeFields, hardware_id: str = "") -> Any:
     status = DiagnosticStatus(
         level=STATUS_LEVELS[shape.status], name="hrm_estimator", message=shape.status,
         hardware_id=hardware_id, values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-    return _t[DIAGNOSTIC_ARRAY](header=_header(shape.t, ""), status=[status])
+    return _t[DIAGNOSTIC_ARRAY](header=_header(shape.stamp, ""), status=[status])
 
 
 def diagnostic_values(msg: Any) -> dict[str, str]:

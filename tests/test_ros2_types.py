@@ -71,7 +71,7 @@ def test_every_output_message_decodes_to_the_estimate(shape):
     assert list(js.name) == rt.ros_joint_names(p.n_joints)
     np.testing.assert_array_equal(js.position[0::2], est.joint_angles / 2)
     np.testing.assert_array_equal(js.position[1::2], est.joint_angles / 2)
-    assert rt.stamp_seconds(js.header.stamp) == pytest.approx(sh.t, abs=1e-6)
+    assert rt.stamp_seconds(js.header.stamp) == pytest.approx(sh.stamp, abs=1e-6)
 
     pose = msgs["tip_pose"].pose
     assert msgs["tip_pose"].header.frame_id == rt.BASE_FRAME
@@ -133,8 +133,8 @@ def quaternion_matrix(q: np.ndarray) -> np.ndarray:
 
 def test_shape_map_and_estimate_give_the_same_messages(shape):
     p, sh, est = shape
-    m = {"t": sh.t, "seq": 7, "input_seq": {"cable_lengths": 5, "tip_force": 3},
-         "input_t": sh.t, "joint_angles": est.joint_angles.tolist(), "tip_position": est.tip.tolist(),
+    m = {"t": sh.stamp + 3e-4, "seq": 7, "input_seq": {"cable_lengths": 5, "tip_force": 3},
+         "input_t": sh.stamp, "joint_angles": est.joint_angles.tolist(), "tip_position": est.tip.tolist(),
          "tip_quaternion": est.tip_quaternion.tolist(), "markers": est.markers.tolist(),
          "tensions": est.tensions.tolist(), "moment_residual": est.moment_residual,
          "iterations": est.iterations, "solve_time": est.solve_time, "status": est.status,
