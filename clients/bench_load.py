@@ -13,8 +13,11 @@ Every estimate is checked to be for a real input: its `input_seq` names a comman
 was sent, later than the one of the previous estimate, never repeated.
 
 `overload` defaults to 10 kHz for 30 s (faster than the service's own pace: it keeps
-estimating the newest command); `soak` to 1 kHz for 600 s (memory and latency must not
-grow).  Both print a table and, with --json, the report.
+estimating the newest command), after a --baseline-duration s run at --baseline-rate
+(1 kHz) against the same service: it prints the ratio of the estimate rates, flood /
+baseline (the target is >= 0.8: a flood must not starve the estimator, whose tick costs
+the same whatever the backlog; see `service.conflation`).  `soak` defaults to 1 kHz for
+600 s (memory and latency must not grow).  Both print a table and, with --json, the report.
 """
 
 from __future__ import annotations
@@ -145,6 +148,16 @@ def run_load(session: zenoh.Session, pid: int, robot: str, rate: float, duration
     return report
 
 
+def estimate_rate(r: LoadReport) -> float:
+    """Estimates received per second of the run (Hz)."""
+    return r.received / r.duration
+
+
+def flood_ratio(baseline: LoadReport, flood: LoadReport) -> float:
+    """Estimate rate under the flood / estimate rate at the baseline input rate."""
+    return estimate_rate(flood) / max(estimate_rate(baseline), 1e-9)
+
+
 def format_report(r: LoadReport) -> str:
     """A table of the windows and a summary line."""
     lines = ["    t (s)  RSS (MiB)   sent  estimates  est/s   p50 (µs)   p99 (µs)   max (µs)"]
@@ -163,29 +176,49 @@ def format_report(r: LoadReport) -> str:
 def run(args: argparse.Namespace) -> int:
     """Start the service, load it, print (and optionally save) the report."""
     proc = start_service(args.endpoint, args.robot, ["--iterations", str(args.iterations)])
+    baseline = None
     try:
         with ZenohOptions(mode="peer", connect=(args.endpoint,)).open() as session:
             wait_for_service(session, schema.Keys(args.robot))
+            if args.baseline_duration > 0:
+                baseline = run_load(session, proc.pid, args.robot, args.baseline_rate,
+                                    args.baseline_duration, args.window)
             report = run_load(session, proc.pid, args.robot, args.rate, args.duration, args.window)
     finally:
         proc.terminate()
         proc.wait(10)
+    out = report.to_dict()
+    if baseline is not None:
+        print(f"hrm bench {args.bench}: baseline {args.baseline_rate:.0f} Hz for "
+              f"{args.baseline_duration:.0f} s")
+        print(format_report(baseline))
+        out["baseline"] = baseline.to_dict()
     print(f"hrm bench {args.bench}: {args.rate:.0f} Hz for {args.duration:.0f} s, "
           f"service pid {proc.pid}, {args.iterations} iterations per tick")
     print(format_report(report))
+    if baseline is not None:
+        out["rate_ratio"] = ratio = flood_ratio(baseline, report)
+        print(f"estimate rate at {args.rate:.0f} Hz input / at {args.baseline_rate:.0f} Hz: "
+              f"{estimate_rate(report):.0f} / {estimate_rate(baseline):.0f} Hz = {ratio:.2f} "
+              f"(target >= 0.8)")
     if args.json:
-        Path(args.json).write_text(json.dumps(report.to_dict(), indent=1))
-    return 1 if report.bad else 0
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 1 if report.bad or (baseline is not None and baseline.bad) else 0
 
 
 def _add(subparsers: argparse._SubParsersAction, name: str, rate: float, duration: float,
-         window: float, help_: str) -> None:
+         window: float, baseline: float, help_: str) -> None:
     p = subparsers.add_parser(name, help=help_, description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rate", type=float, default=rate, help="commands per second (default: %(default)s)")
     p.add_argument("--duration", type=float, default=duration, help="seconds (default: %(default)s)")
     p.add_argument("--window", type=float, default=window,
                    help="seconds per table row (default: %(default)s)")
+    p.add_argument("--baseline-rate", type=float, default=1000.0, metavar="HZ",
+                   help="input rate of the baseline run before the main one (default: %(default)s)")
+    p.add_argument("--baseline-duration", type=float, default=baseline, metavar="S",
+                   help="seconds of the baseline run, 0 = none; the estimate rates' ratio "
+                        "main / baseline is printed (default: %(default)s)")
     p.add_argument("--iterations", type=int, default=2, help="service SQP iterations per tick")
     p.add_argument("--robot", default="bench")
     p.add_argument("--endpoint", default=DEFAULT_ENDPOINT.replace("7450", "7452"),
@@ -195,6 +228,7 @@ def _add(subparsers: argparse._SubParsersAction, name: str, rate: float, duratio
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    _add(subparsers, "overload", 10_000.0, 30.0, 3.0,
-         "publish faster than the service estimates; RSS, rate, conflation")
-    _add(subparsers, "soak", 1000.0, 600.0, 30.0, "long run at 1 kHz; memory and latency growth")
+    _add(subparsers, "overload", 10_000.0, 30.0, 3.0, 10.0,
+         "publish faster than the service estimates; RSS, rate vs 1 kHz, conflation")
+    _add(subparsers, "soak", 1000.0, 600.0, 30.0, 0.0,
+         "long run at 1 kHz; memory and latency growth")

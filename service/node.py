@@ -3,10 +3,12 @@
 Data flow per cable-length message:
 
     Zenoh ring channels (cable_lengths, tip_force; Rust side, no Python on arrival)
-                    │ drained by the estimator thread
+                    │ emptied by the estimator thread, no decoding (service.conflation)
                     ▼
-    decode + validate + seq check of every sample  ──bad──► estimator/errors
-                    │ good: the newest command wins, older ones count as dropped
+    decode + validate + seq check from the newest back to a good one  ──bad──► errors
+                    │ good: the newest command wins; the older ones are queued and
+                    │ validated while the estimator waits (one per tick under a flood);
+                    │ good ones count as dropped, bad ones get their error
                     ▼
     Estimator.update(L, newest tip force)
                     ├─ needs > rated tension at equilibrium ──► errors, warm start restored
@@ -40,6 +42,7 @@ from solver.sqp import Estimate, Estimator, solve_equilibrium
 
 from . import schema
 from .config import ZenohOptions, model_name
+from .conflation import LatestWins
 from .election import Election
 from .schema import CableCommand, Keys, SchemaError, TipForce
 
@@ -76,6 +79,10 @@ class ServiceConfig:
 INPUT_RING = 2048
 #: period of the watchdog: idle tip forces validated, stale input flagged (s)
 WATCH_PERIOD = 0.1
+#: conflated inputs validated after each estimate when the estimator never waits (a flood)
+VALIDATE_PER_TICK = 1
+#: conflated tip forces the watchdog validates per period
+WATCH_VALIDATE = 256
 
 
 class RollingStats:
@@ -108,16 +115,17 @@ class Service:
         self.params = config.params
         self.model = model_name(config.effects)
         self.estimator = Estimator(config.params, config.effects, max_iterations=config.max_iterations)
-        self._commands_dropped = 0
         self._lock = threading.Lock()  # guards the force, the seq guard and the counters
         self._force_lock = threading.Lock()  # one drainer of the force ring at a time, in order
         self._force: TipForce | None = None
         self._force_used = True
-        self._seq = schema.SeqGuard(config.seq_timeout)
+        self._seq = schema.SeqGuard(config.seq_timeout)  # markers (the rings have their own)
+        self._commands: LatestWins | None = None
+        self._forces: LatestWins | None = None
         self._last_command: tuple[float, int] | None = None  # (monotonic arrival, seq)
         self._stale = False
         self._stale_events = 0
-        self._received = {"cable_lengths": 0, "tip_force": 0, "markers": 0}
+        self._received = {"markers": 0}  # the rings count their own
         self._rejected = {"cable_lengths": 0, "tip_force": 0, "markers": 0}
         self._forces_dropped = 0
         self._estimated = 0
@@ -154,6 +162,12 @@ class Service:
             congestion_control=zenoh.CongestionControl.DROP)
         self._command_ring = s.declare_subscriber(k.cable_lengths, zenoh.handlers.RingChannel(INPUT_RING))
         self._force_ring = s.declare_subscriber(k.tip_force, zenoh.handlers.RingChannel(INPUT_RING))
+        self._commands = LatestWins(
+            self._command_ring.handler, k.cable_lengths, schema.decode_cable_lengths,
+            lambda exc: self._reject("cable_lengths", k.cable_lengths, exc), self.config.seq_timeout)
+        self._forces = LatestWins(
+            self._force_ring.handler, k.tip_force, schema.decode_tip_force,
+            lambda exc: self._reject("tip_force", k.tip_force, exc), self.config.seq_timeout)
         self._thread = threading.Thread(target=self._run, name="estimator", daemon=True)
         self._thread.start()
         self._watchdog = threading.Thread(target=self._watch, name="watchdog", daemon=True)
@@ -228,7 +242,8 @@ class Service:
             self._error_pub.put(schema.encode_error(time.time(), str(exc), key, seq))
 
     def _admit(self, name: str, key: str, sample: zenoh.Sample, decode: Any) -> Any:
-        """Count, decode, validate and seq-check one input; None (and an error) if bad."""
+        """Count, decode, validate and seq-check one input that does not come through a
+        ring (markers); None (and an error) if bad."""
         with self._lock:
             self._received[name] += 1
         try:
@@ -240,35 +255,43 @@ class Service:
             return None
         return msg
 
-    def _drain_forces(self) -> None:
-        """Validate every tip force waiting in its ring (errors for the bad ones) and keep the
-        newest good one; a good force replaced before an estimate used it counts as dropped."""
+    def _take_force(self, validate: int = 0) -> None:
+        """Keep the newest good tip force waiting in its ring (a good force replaced before an
+        estimate used it counts as dropped), then validate up to `validate` conflated ones."""
+        assert self._forces is not None
         with self._force_lock:
-            while (sample := self._force_ring.try_recv()) is not None:
-                force = self._admit("tip_force", self.keys.tip_force, sample, schema.decode_tip_force)
-                if force is not None:
-                    with self._lock:
-                        if not self._force_used:
-                            self._forces_dropped += 1
-                        self._force, self._force_used = force, False
-
-    def _drain_inputs(self, sample: zenoh.Sample | None) -> tuple[CableCommand, float] | None:
-        """Validate `sample` and every command and force waiting in the rings (errors for the
-        bad ones); return the newest good command and when it was taken, or None.  Good
-        commands replaced by a newer one before they were estimated count as dropped."""
-        self._drain_forces()
-        newest = None
-        while sample is not None:
-            cmd = self._admit("cable_lengths", self.keys.cable_lengths, sample,
-                              schema.decode_cable_lengths)
-            if cmd is not None:
-                if newest is not None:
-                    self._commands_dropped += 1
-                newest = (cmd, time.perf_counter())
+            force = self._forces.take()
+            if force is not None:
                 with self._lock:
-                    self._last_command = (time.monotonic(), cmd.seq)
-            sample = self._command_ring.handler.try_recv()
-        return newest
+                    if not self._force_used:
+                        self._forces_dropped += 1
+                    self._force, self._force_used = force, False
+            self._forces.validate(validate)
+
+    def _take_command(self, sample: zenoh.Sample | None) -> tuple[CableCommand, float] | None:
+        """The newest good command (`sample` or a later one in the ring) and when it was taken,
+        or None; the newest tip force is taken too.  The older commands are queued for
+        `_validate_conflated`, so this costs the same whatever the backlog."""
+        assert self._commands is not None
+        self._take_force()
+        cmd = self._commands.take(sample)
+        if cmd is None:
+            return None
+        with self._lock:
+            self._last_command = (time.monotonic(), cmd.seq)
+        return cmd, time.perf_counter()
+
+    def _validate_conflated(self, budget: int) -> bool:
+        """Validate up to `budget` queued conflated commands, else tip forces (skipped while
+        the watchdog holds them); True if there was any to validate."""
+        assert self._commands is not None and self._forces is not None
+        done = self._commands.validate(budget)
+        if done < budget and self._forces.pending and self._force_lock.acquire(blocking=False):
+            try:
+                done += self._forces.validate(budget - done)
+            finally:
+                self._force_lock.release()
+        return done > 0
 
     def _on_ping(self, sample: zenoh.Sample) -> None:
         """Bare Zenoh round trip for `hrm bench latency`: echo the payload on `pong`."""
@@ -296,26 +319,28 @@ class Service:
         hot_until = 0.0
         ring = self._command_ring.handler  # not the subscriber, which `close()` must undeclare
         while not self._stop.is_set():
-            if time.perf_counter() < hot_until:
-                sample = ring.try_recv()
-                if sample is None:
+            sample = ring.try_recv()
+            if sample is None:
+                if self._validate_conflated(1):  # waiting: one conflated input, then look again
+                    continue
+                if time.perf_counter() < hot_until:
                     os.sched_yield()  # hot, yet any runnable thread on this core goes first
                     continue
-            else:
                 try:
                     sample = ring.recv()
                 except zenoh.ZError:  # the ring was undeclared: shutting down
                     return
-            item = self._drain_inputs(sample)
+            item = self._take_command(sample)
             if item is not None:
                 self._estimate(*item)
+                self._validate_conflated(VALIDATE_PER_TICK)  # a flood never lets it wait
                 hot_until = time.perf_counter() + self.config.spin
 
     def _watch(self) -> None:
-        """Every WATCH_PERIOD s: validate tip forces sent while no command comes (so their
-        errors are not held back) and flag stale input."""
+        """Every WATCH_PERIOD s: take and validate tip forces sent while no command comes (so
+        their errors are not held back) and flag stale input."""
         while not self._stop.wait(WATCH_PERIOD):
-            self._drain_forces()
+            self._take_force(validate=WATCH_VALIDATE)
             self._check_stale()
 
     def input_state(self) -> dict[str, Any]:
@@ -401,11 +426,17 @@ class Service:
     # -- status queryable -----------------------------------------------------------------
     def status(self) -> dict[str, Any]:
         """Configuration, parameters, model, counters and latency statistics (SI units)."""
+        rings = {"cable_lengths": self._commands, "tip_force": self._forces}
+        ring = {name: r.counters() if r is not None else dict.fromkeys(
+            ("received", "conflated", "unvalidated", "pending"), 0) for name, r in rings.items()}
         with self._lock:
             received = dict(self._received)
             rejected = dict(self._rejected)
             forces_dropped = self._forces_dropped
-        dropped = {"cable_lengths": self._commands_dropped, "tip_force": forces_dropped}
+        for name, c in ring.items():
+            received[name] = c["received"]
+        dropped = {name: c["conflated"] + c["unvalidated"] for name, c in ring.items()}
+        dropped["tip_force"] += forces_dropped
         return {
             "t": time.time(), "pid": os.getpid(), "uptime": time.time() - self._started,
             "keys": {name: getattr(self.keys, name) for name in (
@@ -423,6 +454,8 @@ class Service:
                 "dropped": sum(dropped.values()), "rejected": sum(rejected.values()),
                 "received_by_key": received, "dropped_by_key": dropped,
                 "rejected_by_key": rejected, "statuses": dict(self._statuses),
+                "unvalidated_by_key": {n: c["unvalidated"] for n, c in ring.items()},
+                "pending_by_key": {n: c["pending"] for n, c in ring.items()},
             },
             "latency": self.latency.summary(),
             "service_time": self.service_time.summary(),

@@ -312,10 +312,13 @@ class SeqGuard:
         self.timeout = float(timeout)
         self._last: dict[str, tuple[int, float]] = {}
 
-    def check(self, key: str, seq: int, now: float) -> None:
-        """Raise SchemaError unless `seq` exceeds the last accepted one on `key`; then record it."""
+    def check(self, key: str, seq: int, now: float) -> int | None:
+        """Raise SchemaError unless `seq` exceeds the last accepted one on `key`; then record
+        it.  Returns the seq it was compared with (None: none, or forgotten after quiet)."""
         last = self._last.get(key)
-        if last is not None and now - last[1] <= self.timeout and seq <= last[0]:
+        prev = last[0] if last is not None and now - last[1] <= self.timeout else None
+        if prev is not None and seq <= prev:
             raise SchemaError(f"seq {seq} does not increase (last accepted seq on this key "
-                              f"was {last[0]})", seq)
+                              f"was {prev})", seq)
         self._last[key] = (seq, now)
+        return prev
