@@ -19,7 +19,7 @@ COMMANDS = ("clients.demo", "clients.sim", "clients.replay", "clients.record",
             "clients.diagnose", "clients.generate", "clients.paper", "clients.router",
             "clients.certs", "clients.status", "clients.urdf")
 #: `hrm bench ...` sub-commands
-BENCHES = ("clients.bench_latency", "clients.bench_solver", "clients.bench_load",
+BENCHES = ("clients.bench_latency", "clients.bench_solver", "clients.bench_tick", "clients.bench_load",
            "clients.bench_diagnose")
 
 

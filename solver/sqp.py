@@ -27,6 +27,7 @@ import osqp
 import scipy.sparse as sp
 from scipy.linalg.lapack import dpotrf
 
+from . import kernels
 from .cables import span_terms
 from .effects import NOMINAL, Effects, hole_count, hole_paths, hole_slides, slide_after
 from .kinematics import is_pan, tip_quaternion
@@ -233,9 +234,14 @@ class Estimator:
         tolerance: float = TICK_TOLERANCE,
         ok_tolerance: float = TICK_TOLERANCE,
         trust_radius: float = 0.15,
+        compiled: bool | None = None,
     ) -> None:
         if max_iterations < 1:
             raise ValueError("max_iterations must be >= 1")
+        if compiled is None:
+            compiled = kernels.available()
+        if compiled and not kernels.available():
+            raise ValueError("compiled=True needs numba, and HRM_NO_JIT unset")
         self.params = params
         self.effects = effects
         self.max_iterations = int(max_iterations)
@@ -243,12 +249,19 @@ class Estimator:
         self.ok_tolerance = float(ok_tolerance)
         self.trust_radius = float(trust_radius)
         self._qp = _QP(params.n_joints)
+        #: the compiled kernels' data, or None: the numpy reference tick
+        self._workspace = kernels.TickWorkspace(params, effects) if compiled else None
         self._theta: np.ndarray | None = None
         self._geometry: Geometry | None = None
         #: True when the last tick ended on an equilibrium that is not a minimum of U
         self.unstable = False
         self._last_L: np.ndarray | None = None
         self.reset(theta0)
+
+    @property
+    def compiled(self) -> bool:
+        """True when ticks run on the compiled kernels (`solver.kernels`), False on numpy."""
+        return self._workspace is not None
 
     @property
     def joint_angles(self) -> np.ndarray | None:
@@ -316,20 +329,39 @@ class Estimator:
             F = F - np.asarray(self.effects.force_bias)
         geo = self._geometry
         if geo is None or geo.theta is not self._theta:
-            geo = configuration_terms(self.params, self._theta)
-        return geo, self._terms(geo, np.asarray(L, dtype=float), F, frame)
+            geo = self._configuration(self._theta)
+        L = np.ascontiguousarray(L, dtype=float)
+        return geo, self._terms(geo, L, np.ascontiguousarray(F, dtype=float), frame)
+
+    def _configuration(self, theta: np.ndarray, keep: Geometry | None = None) -> Geometry:
+        """Configuration terms at θ; on the compiled path they fill the workspace slot that
+        does not hold `keep` (the geometry that must stay valid)."""
+        if self._workspace is None:
+            return configuration_terms(self.params, theta)
+        return self._workspace.configuration(theta, keep)
 
     def _terms(
         self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str, with_stiffness: bool = True
     ) -> StaticsTerms:
         """Statics of the model this estimator runs, at the configuration of `geo`."""
-        return combine_terms(self.params, geo, L, F, frame, self.effects, self._slide, with_stiffness)
+        if self._workspace is None:
+            return combine_terms(self.params, geo, L, F, frame, self.effects, self._slide, with_stiffness)
+        terms = self._workspace.terms(geo, L, F, frame, self._slide)
+        return self._stiffened(geo, terms, F, frame) if with_stiffness else terms
 
     def _stiffened(self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str) -> StaticsTerms:
         """`terms` at `geo` with the stiffness K added (when not there yet)."""
         if terms.stiffness is not None:
             return terms
-        return with_stiffness_terms(self.params, geo, terms, F, frame, self.effects, self._slide)
+        if self._workspace is None:
+            return with_stiffness_terms(self.params, geo, terms, F, frame, self.effects, self._slide)
+        return self._workspace.stiffened(geo, terms, F, frame, self._slide)
+
+    def _residual(self, moments: np.ndarray, theta: np.ndarray) -> float:
+        """`moment_residual` at the joint limit of this robot."""
+        if self._workspace is None:
+            return moment_residual(moments, theta, self.params.joint_limit)
+        return kernels.moment_residual_kernel(moments, theta, self.params.joint_limit, LIMIT_SLACK)
 
     def update(
         self,
@@ -350,8 +382,8 @@ class Estimator:
         """
         t0 = time.perf_counter()
         p = self.params
-        L = check_vector("cable lengths", L, 4)
-        F = np.zeros(3) if F is None else check_vector("tip force", F, 3)
+        L = np.ascontiguousarray(check_vector("cable lengths", L, 4))
+        F = np.zeros(3) if F is None else np.ascontiguousarray(check_vector("tip force", F, 3))
         check_frame(frame)
         if any(self.effects.force_bias):
             F = F - np.asarray(self.effects.force_bias)
@@ -377,7 +409,7 @@ class Estimator:
         fk = terms.frames
         return Estimate(
             theta.copy(), fk.tip.copy(), fk.tip_rotation.copy(), fk.markers.copy(),
-            terms.tensions, terms.moments, res, it, status, time.perf_counter() - t0,
+            terms.tensions.copy(), terms.moments.copy(), res, it, status, time.perf_counter() - t0,
         )
 
     def _iterate(
@@ -387,9 +419,10 @@ class Estimator:
         lim = p.joint_limit
         geo = self._geometry
         if geo is None or geo.theta is not theta:
-            geo = configuration_terms(p, theta)
+            geo = self._configuration(theta)
+            theta = geo.theta
         terms = self._terms(geo, L, F, frame, with_stiffness=False)
-        res = moment_residual(terms.moments, theta, lim)
+        res = self._residual(terms.moments, theta)
         if not np.isfinite(res):
             raise ValueError("the model is not finite at the warm start")
         conservative = frame == "base" and not self.effects.cable_friction
@@ -410,10 +443,10 @@ class Estimator:
                     break
                 it += 1
                 self.unstable = True
-                theta = np.clip(theta + ESCAPE_STEP * v / np.abs(v).max(), -lim, lim)
-                geo = configuration_terms(p, theta)
+                geo = self._configuration(np.clip(theta + ESCAPE_STEP * v / np.abs(v).max(), -lim, lim), geo)
+                theta = geo.theta
                 terms = self._terms(geo, L, F, frame, with_stiffness=False)
-                res = moment_residual(terms.moments, theta, lim)
+                res = self._residual(terms.moments, theta)
                 energy = None
                 continue
             it += 1
@@ -423,10 +456,10 @@ class Estimator:
                 degraded = True
                 break
             step, model_moments, H, shifted = found
-            trial = theta + step
-            trial_geo = configuration_terms(p, trial)
+            trial_geo = self._configuration(theta + step, keep=geo)
+            trial = trial_geo.theta
             trial_terms = self._terms(trial_geo, L, F, frame, with_stiffness=False)
-            trial_res = moment_residual(trial_terms.moments, trial, lim)
+            trial_res = self._residual(trial_terms.moments, trial)
             if not np.isfinite(trial_res):
                 degraded = True
                 break

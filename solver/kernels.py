@@ -1,0 +1,457 @@
+"""Compiled kernels of the real-time tick (numba) and the workspace they fill.
+
+At n = 10 the physics of one tick is a few thousand floating-point operations; done as
+dozens of small numpy calls (`kinematics`, `cables`, `statics`, the numpy reference) it
+costs far more in call overhead than in arithmetic.  Here the same quantities come from
+two fused loops compiled by numba (`cache=True`: compiled once, then loaded from the
+on-disk cache next to this file, or in `NUMBA_CACHE_DIR`):
+
+- `configuration_kernel`: the product-of-exponentials scan over the 2n half-motions
+  (frames {i_up}, contact frames, axes ω_i, contacts c_i, markers, centres of mass, tip),
+  the cable spans g_ij with dg/dθ_i and d²g/dθ_i², the tip Jacobian rows, the contact
+  rolling ω × ∂c/∂θ and the gravity moments and their Jacobian: `statics.configuration_terms`;
+- `moments_kernel` and `stiffness_kernel`: tensions T, moments M and K = ∂M/∂θ for the
+  inputs L, F: `statics.combine_terms` and `statics.with_stiffness_terms`.
+
+They write into a `TickWorkspace` allocated once per estimator, in the manner of
+Pinocchio's model/data split: the robot's constants are an immutable float vector, and
+each of two configuration slots (the current estimate and the trial) is one flat buffer
+with fixed views on it, reused every tick.  The numpy functions stay the reference that
+the tests compare these with (equal to round-off).
+
+Set HRM_NO_JIT=1 (or run without numba) to use the numpy path everywhere: `available()`.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+
+from .cables import cable_geometry
+from .effects import NOMINAL, Effects, friction_factors
+from .kinematics import Frames
+from .params import RobotParams
+from .statics import Geometry, StaticsTerms, _has_friction
+
+#: environment variable that switches the compiled kernels off ("1"): the numpy path runs
+NO_JIT_VARIABLE = "HRM_NO_JIT"
+
+
+def _numba():  # -> the numba module, or None when it is missing or switched off
+    if os.environ.get(NO_JIT_VARIABLE, "").strip() not in ("", "0"):
+        return None
+    try:
+        import numba
+    except ImportError:
+        return None
+    return numba
+
+
+_NUMBA = _numba()
+
+
+def _kernel(signature: str):
+    """Decorator: the function compiled by numba for `signature` (nopython, cached on disk,
+    so compiled once and loaded at import afterwards), or left as it is without numba.
+
+    Explicit signatures (C-contiguous float64 arrays) compile or load every kernel at
+    import, never in a tick; callers pass contiguous float arrays."""
+
+    def decorate(fn):
+        if _NUMBA is None:
+            return fn
+        try:
+            return _NUMBA.njit(signature, cache=True, nogil=True)(fn)
+        except RuntimeError:  # no writable cache directory: compile in every process instead
+            warnings.warn(f"numba cannot cache {fn.__name__} (set NUMBA_CACHE_DIR to a writable "
+                          "directory); it is compiled at every start", RuntimeWarning, stacklevel=2)
+            return _NUMBA.njit(signature, nogil=True)(fn)
+
+    return decorate
+
+
+def available() -> bool:
+    """True when the compiled kernels run (numba importable and HRM_NO_JIT not set)."""
+    return _NUMBA is not None
+
+
+#: numba types of the kernels' arguments: C-contiguous float64 vectors and matrices
+_V, _A = "float64[::1]", "float64[:, ::1]"
+
+
+# --- the model vector: robot constants, immutable -------------------------------------------
+def model_vector(p: RobotParams) -> np.ndarray:
+    """The constants the kernels read: r, d, h, L_ee, masses, g, gravity switch, T_pre, k,
+    then σ·p and c of every (joint, cable) pair (`cables.cable_geometry`), (12 + 8n,)."""
+    geo = cable_geometry(p)
+    head = [p.rolling_radius, p.d, p.segment_height, p.tip_offset, p.segment_mass, p.tip_mass,
+            *p.gravity, float(p.has_gravity), p.pretension, p.k]
+    return np.concatenate([np.asarray(head, dtype=float), geo.sp.ravel(), geo.c.ravel()])
+
+
+# --- one configuration slot: a flat buffer and its layout -------------------------------------
+#: fields of a slot buffer in order, with their shapes for n joints
+_FIELDS = ("theta", "R_up", "o_up", "axes", "contacts", "markers", "com", "tip", "spans",
+           "lengths", "dg", "d2g", "tip_jacobian", "contact_roll", "gravity_moments",
+           "gravity_stiffness", "moments", "tensions", "stiffness")
+
+
+def _shapes(n: int) -> tuple[tuple[int, ...], ...]:
+    return ((n,), (n + 1, 3, 3), (n + 1, 3), (n, 3), (n, 3), (n, 3), (n, 3), (3,), (n, 4), (4,),
+            (n, 4), (n, 4), (n, 3), (n, 3), (n,), (n, n), (n,), (4,), (n, n))
+
+
+@_kernel("int64[::1](int64)")
+def _offsets(n):
+    """Start of every field of `_FIELDS` in a slot buffer, and its total size (last entry)."""
+    sizes = (n, 9 * (n + 1), 3 * (n + 1), 3 * n, 3 * n, 3 * n, 3 * n, 3, 4 * n, 4, 4 * n, 4 * n,
+             3 * n, 3 * n, n, n * n, n, 4, n * n)
+    out = np.zeros(len(sizes) + 1, dtype=np.int64)
+    for i in range(len(sizes)):
+        out[i + 1] = out[i] + sizes[i]
+    return out
+
+
+@_kernel(f"{_A}({_V}, int64[::1], int64, int64, int64)")
+def _field(buf, o, i, n, width):
+    """Field i of a slot buffer as an (n, width) view (offsets o)."""
+    return buf[o[i]:o[i + 1]].reshape((n, width))
+
+
+@_kernel(f"void({_V}, float64, {_V}, {_V}, {_A})")
+def _add_weight(p, m, g, PxF, PF):
+    """Add the weight f = m·g at point p to the sums Σ p × f and Σ p fᵀ."""
+    f0, f1, f2 = m * g[0], m * g[1], m * g[2]
+    PxF[0] += p[1] * f2 - p[2] * f1
+    PxF[1] += p[2] * f0 - p[0] * f2
+    PxF[2] += p[0] * f1 - p[1] * f0
+    for a in range(3):
+        PF[a, 0] += p[a] * f0
+        PF[a, 1] += p[a] * f1
+        PF[a, 2] += p[a] * f2
+
+
+@_kernel(f"void({_V}, {_V}, {_A}, {_A}, {_A}, {_A}, {_V}, {_A})")
+def _gravity_terms(model, tip, w, c, com, roll, M, K):
+    """Gravity moments M (n,) and their Jacobian K (n,n) into M, K (see `configuration_kernel`)."""
+    n = w.shape[0]
+    g = model[6:9]
+    m_seg, m_tip = model[4], model[5]
+    Fs = np.zeros(3)
+    PxF = np.zeros(3)
+    PF = np.zeros((3, 3))
+    G = np.empty((3, 3))
+    Q = np.empty(3)
+    for b in range(n - 1, -1, -1):
+        for a in range(3):
+            f = m_seg * g[a]
+            Fs[a] += f
+        _add_weight(com[b], m_seg, g, PxF, PF)
+        if b == n - 1:
+            for a in range(3):
+                Fs[a] += m_tip * g[a]
+            _add_weight(tip, m_tip, g, PxF, PF)
+        cx = (c[b, 1] * Fs[2] - c[b, 2] * Fs[1], c[b, 2] * Fs[0] - c[b, 0] * Fs[2],
+              c[b, 0] * Fs[1] - c[b, 1] * Fs[0])
+        M[b] = w[b, 0] * (PxF[0] - cx[0]) + w[b, 1] * (PxF[1] - cx[1]) + w[b, 2] * (PxF[2] - cx[2])
+        for a in range(3):
+            for e in range(3):
+                G[a, e] = PF[a, e] - c[b, a] * Fs[e]
+        trace = G[0, 0] + G[1, 1] + G[2, 2]
+        for a in range(3):
+            Q[a] = G[a, 0] * w[b, 0] + G[a, 1] * w[b, 1] + G[a, 2] * w[b, 2] - trace * w[b, a]
+        for a in range(b + 1):
+            v = w[a, 0] * Q[0] + w[a, 1] * Q[1] + w[a, 2] * Q[2]
+            K[a, b] = v
+            K[b, a] = v
+        K[b, b] -= Fs[0] * roll[b, 0] + Fs[1] * roll[b, 1] + Fs[2] * roll[b, 2]
+
+
+@_kernel(f"void({_V}, {_V}, {_V})")
+def configuration_kernel(theta, model, buf):
+    """Fill a slot buffer with everything the statics needs at θ (rad): the numbers of
+    `statics.configuration_terms`, by one product-of-exponentials scan.
+
+    Joint i (0-based; even = pan about x, odd = tilt about y) composes, from U_{i-1}, the
+    contact frame C_i = U_{i-1}·Rot(θ_i/2) (origin o_i, z towards c_i = o_i + r·z) and
+    U_i = C_i·Tz(2r)·Rot(θ_i/2)·Tz(-d).  Gravity: suffix sums over the segments distal to
+    each joint of the weights f, p × f and p fᵀ give M_b = ω_b·(Σ p×f - c_b × Σ f) and
+    K_ab = ω_a·Q_b (a <= b), Q_b = (G_b - tr G_b·I)·ω_b, G_b = Σ (p - c_b) fᵀ, with the
+    diagonal's contact rolling -Σf·(ω_b × ∂c_b/∂θ_b).
+    """
+    n = theta.shape[0]
+    o = _offsets(n)
+    r, d, h, tip_off = model[0], model[1], model[2], model[3]
+    th = buf[o[0]:o[1]]
+    R_up = buf[o[1]:o[2]].reshape((n + 1, 3, 3))
+    o_up = _field(buf, o, 2, n + 1, 3)
+    axes = _field(buf, o, 3, n, 3)
+    contacts = _field(buf, o, 4, n, 3)
+    markers = _field(buf, o, 5, n, 3)
+    com = _field(buf, o, 6, n, 3)
+    tip = buf[o[7]:o[8]]
+    spans = _field(buf, o, 8, n, 4)
+    lengths = buf[o[9]:o[10]]
+    dg = _field(buf, o, 10, n, 4)
+    d2g = _field(buf, o, 11, n, 4)
+    J = _field(buf, o, 12, n, 3)
+    roll = _field(buf, o, 13, n, 3)
+    sp = model[12:12 + 4 * n].reshape((n, 4))
+    cc = model[12 + 4 * n:12 + 8 * n].reshape((n, 4))
+    C = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            R_up[0, a, b] = 1.0 if a == b else 0.0
+        o_up[0, a] = 0.0
+    for j in range(4):
+        lengths[j] = 0.0
+    for i in range(n):
+        th[i] = theta[i]
+        half = 0.5 * theta[i]
+        c, s = np.cos(half), np.sin(half)
+        U = R_up[i]
+        N = R_up[i + 1]
+        for a in range(3):
+            if i % 2 == 0:  # pan: Rot_x(θ/2) = [[1,0,0],[0,c,-s],[0,s,c]]
+                C[a, 0] = U[a, 0]
+                C[a, 1] = c * U[a, 1] + s * U[a, 2]
+                C[a, 2] = c * U[a, 2] - s * U[a, 1]
+            else:  # tilt: Rot_y(θ/2) = [[c,0,s],[0,1,0],[-s,0,c]]
+                C[a, 0] = c * U[a, 0] - s * U[a, 2]
+                C[a, 1] = U[a, 1]
+                C[a, 2] = s * U[a, 0] + c * U[a, 2]
+        for a in range(3):
+            if i % 2 == 0:
+                N[a, 0] = C[a, 0]
+                N[a, 1] = c * C[a, 1] + s * C[a, 2]
+                N[a, 2] = c * C[a, 2] - s * C[a, 1]
+                axes[i, a] = C[a, 0]
+            else:
+                N[a, 0] = c * C[a, 0] - s * C[a, 2]
+                N[a, 1] = C[a, 1]
+                N[a, 2] = s * C[a, 0] + c * C[a, 2]
+                axes[i, a] = C[a, 1]
+            contacts[i, a] = o_up[i, a] + r * C[a, 2]
+            roll[i, a] = -0.5 * (contacts[i, a] - o_up[i, a])
+            o_up[i + 1, a] = o_up[i, a] + 2.0 * r * C[a, 2] - d * N[a, 2]
+            markers[i, a] = o_up[i + 1, a] + N[a, 2] * (d - r)
+            com[i, a] = o_up[i + 1, a] + N[a, 2] * (d + h / 2 - r)
+        for j in range(4):
+            cs, ss = cc[i, j] * c, sp[i, j] * s
+            spans[i, j] = 2.0 * r - 2.0 * cs + 2.0 * ss
+            dg[i, j] = cc[i, j] * s + sp[i, j] * c
+            d2g[i, j] = 0.5 * (cs - ss)
+            lengths[j] += spans[i, j]
+    for a in range(3):
+        tip[a] = o_up[n, a] + R_up[n, a, 2] * (d + tip_off - r)
+    for i in range(n):
+        x, y, z = tip[0] - contacts[i, 0], tip[1] - contacts[i, 1], tip[2] - contacts[i, 2]
+        J[i, 0] = axes[i, 1] * z - axes[i, 2] * y
+        J[i, 1] = axes[i, 2] * x - axes[i, 0] * z
+        J[i, 2] = axes[i, 0] * y - axes[i, 1] * x
+    if model[9] != 0.0:
+        _gravity_terms(model, tip, axes, contacts, com, roll, buf[o[14]:o[15]],
+                       _field(buf, o, 15, n, n))
+
+
+@_kernel(f"void({_V}, int64[::1], int64, {_V}, boolean, {_V})")
+def _base_force(buf, o, n, F, tip_frame, out):
+    """F in the base frame: R_tip·F for a tip-frame (follower) force, else F."""
+    if tip_frame:
+        R = buf[o[1]:o[2]].reshape((n + 1, 3, 3))[n]
+        for a in range(3):
+            out[a] = R[a, 0] * F[0] + R[a, 1] * F[1] + R[a, 2] * F[2]
+    else:
+        for a in range(3):
+            out[a] = F[a]
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, boolean, float64, {_A})")
+def moments_kernel(model, buf, L, F, tip_frame, kappa, fac):
+    """Tensions T_j = max(0, T_pre + k(l_j - L_j)) and joint moments
+    M_i = -Σ_j fac_ij·T_j·∂g_ij/∂θ_i + J_i·F_base + M_grav,i - κθ_i into the slot buffer, for
+    commands L (m), tip force F (N; `tip_frame`: a follower force) and the capstan factors
+    `fac` (n,4) (ones without friction): `statics.combine_terms`."""
+    n = (model.shape[0] - 12) // 8
+    o = _offsets(n)
+    th = buf[o[0]:o[1]]
+    lengths = buf[o[9]:o[10]]
+    dg = _field(buf, o, 10, n, 4)
+    J = _field(buf, o, 12, n, 3)
+    M = buf[o[16]:o[17]]
+    T = buf[o[17]:o[18]]
+    pre, k = model[10], model[11]
+    for j in range(4):
+        T[j] = max(0.0, pre + k * (lengths[j] - L[j]))
+    Fb = np.empty(3)
+    _base_force(buf, o, n, F, tip_frame, Fb)
+    gravity = model[9] != 0.0
+    for i in range(n):
+        m = -(fac[i, 0] * T[0] * dg[i, 0] + fac[i, 1] * T[1] * dg[i, 1]
+              + fac[i, 2] * T[2] * dg[i, 2] + fac[i, 3] * T[3] * dg[i, 3])
+        m += J[i, 0] * Fb[0] + J[i, 1] * Fb[1] + J[i, 2] * Fb[2]
+        if gravity:
+            m += buf[o[14] + i]
+        M[i] = m - kappa * th[i]
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, boolean, float64, {_A})")
+def stiffness_kernel(model, buf, F, tip_frame, kappa, fac):
+    """K = ∂M/∂θ (n,n) N·m/rad into the slot buffer, from the tensions `moments_kernel` left
+    there: springs -fac_aj·∂g_aj·k[T_j>0]·∂g_bj and the spans' own curvature, the tip force
+    F·∂²p_tip/∂θ_a∂θ_b = ω_a·(J_b × F) (a <= b) with its contact rolling, the follower
+    force's turn (F_base × J_a)·ω_b, gravity and -κ: `statics.with_stiffness_terms` (without
+    friction's wrap-angle derivative, which the caller adds)."""
+    n = (model.shape[0] - 12) // 8
+    o = _offsets(n)
+    axes = _field(buf, o, 3, n, 3)
+    dg = _field(buf, o, 10, n, 4)
+    d2g = _field(buf, o, 11, n, 4)
+    J = _field(buf, o, 12, n, 3)
+    roll = _field(buf, o, 13, n, 3)
+    T = buf[o[17]:o[18]]
+    K = _field(buf, o, 18, n, n)
+    k = model[11]
+    dT = np.empty(4)
+    for j in range(4):
+        dT[j] = k if T[j] > 0 else 0.0
+    for a in range(n):
+        w0 = fac[a, 0] * dg[a, 0] * dT[0]
+        w1 = fac[a, 1] * dg[a, 1] * dT[1]
+        w2 = fac[a, 2] * dg[a, 2] * dT[2]
+        w3 = fac[a, 3] * dg[a, 3] * dT[3]
+        for b in range(n):
+            K[a, b] = -(w0 * dg[b, 0] + w1 * dg[b, 1] + w2 * dg[b, 2] + w3 * dg[b, 3])
+        K[a, a] -= (T[0] * fac[a, 0] * d2g[a, 0] + T[1] * fac[a, 1] * d2g[a, 1]
+                    + T[2] * fac[a, 2] * d2g[a, 2] + T[3] * fac[a, 3] * d2g[a, 3])
+    Fb = np.empty(3)
+    _base_force(buf, o, n, F, tip_frame, Fb)
+    if Fb[0] != 0.0 or Fb[1] != 0.0 or Fb[2] != 0.0:
+        JxF = np.empty(3)
+        for b in range(n):
+            JxF[0] = J[b, 1] * Fb[2] - J[b, 2] * Fb[1]
+            JxF[1] = J[b, 2] * Fb[0] - J[b, 0] * Fb[2]
+            JxF[2] = J[b, 0] * Fb[1] - J[b, 1] * Fb[0]
+            for a in range(b + 1):
+                v = axes[a, 0] * JxF[0] + axes[a, 1] * JxF[1] + axes[a, 2] * JxF[2]
+                K[a, b] += v
+                if a != b:
+                    K[b, a] += v
+            K[b, b] -= roll[b, 0] * Fb[0] + roll[b, 1] * Fb[1] + roll[b, 2] * Fb[2]
+        if tip_frame:
+            for a in range(n):
+                JxF[0] = Fb[1] * J[a, 2] - Fb[2] * J[a, 1]
+                JxF[1] = Fb[2] * J[a, 0] - Fb[0] * J[a, 2]
+                JxF[2] = Fb[0] * J[a, 1] - Fb[1] * J[a, 0]
+                for b in range(n):
+                    K[a, b] += JxF[0] * axes[b, 0] + JxF[1] * axes[b, 1] + JxF[2] * axes[b, 2]
+    if model[9] != 0.0:
+        gK = _field(buf, o, 15, n, n)
+        for a in range(n):
+            for b in range(n):
+                K[a, b] += gK[a, b]
+    for a in range(n):
+        K[a, a] -= kappa
+
+
+@_kernel(f"float64({_V}, {_V}, float64, float64)")
+def moment_residual_kernel(moments, theta, limit, slack):
+    """max |M_i| over joints, where a moment pushing a joint into its stop counts as zero:
+    `sqp.moment_residual`."""
+    out = 0.0
+    for i in range(theta.shape[0]):
+        m = moments[i]
+        if theta[i] >= limit - slack:
+            m = min(m, 0.0)
+        if theta[i] <= -limit + slack:
+            m = max(m, 0.0)
+        if not abs(m) <= out:  # also propagates NaN
+            out = abs(m)
+    return out
+
+
+class _Slot:
+    """One configuration's data: a flat buffer, named views on it and the `Geometry` and
+    `StaticsTerms` objects over those views (built once)."""
+
+    def __init__(self, p: RobotParams) -> None:
+        n = p.n_joints
+        offsets = _offsets(n)
+        self.buffer = np.zeros(int(offsets[-1]))
+        views = {name: self.buffer[offsets[i]:offsets[i + 1]].reshape(shape)
+                 for i, (name, shape) in enumerate(zip(_FIELDS, _shapes(n), strict=True))}
+        for v in views.values():
+            assert v.base is self.buffer  # a view, so the kernels' writes show through
+        frames = Frames(views["R_up"], views["o_up"], views["axes"], views["contacts"],
+                        views["markers"], views["com"], views["tip"])
+        gravity = (views["gravity_moments"], views["gravity_stiffness"]) if p.has_gravity else None
+        self.geometry = Geometry(views["theta"], frames, views["spans"], views["lengths"],
+                                 views["dg"], views["d2g"], views["tip_jacobian"],
+                                 views["contact_roll"], gravity)
+        self.terms = StaticsTerms(views["moments"], None, views["tensions"], frames)
+        self.stiff_terms = StaticsTerms(views["moments"], views["stiffness"], views["tensions"], frames)
+
+
+class TickWorkspace:
+    """The compiled tick's data for one robot and model: the constants (`model_vector`) and
+    two configuration slots, the current estimate and the trial, reused every tick.
+
+    A `Geometry` or `StaticsTerms` it returns is a view on a slot: it stays valid until
+    that slot is filled again, i.e. while it is passed as `keep` to `configuration`.
+    """
+
+    def __init__(self, p: RobotParams, effects: Effects = NOMINAL) -> None:
+        if not available():
+            raise RuntimeError("the compiled kernels are off (numba missing or HRM_NO_JIT set)")
+        self.params, self.effects = p, effects
+        self.model = model_vector(p)
+        self._slots = (_Slot(p), _Slot(p))
+        self._ones = np.ones((p.n_joints, 4))  # the capstan factors without friction
+        self._kappa = float(effects.joint_stiffness)
+
+    def _slot_of(self, geo: Geometry) -> _Slot | None:
+        for slot in self._slots:
+            if slot.geometry is geo:
+                return slot
+        return None
+
+    def configuration(self, theta: np.ndarray, keep: Geometry | None = None) -> Geometry:
+        """`statics.configuration_terms` at θ (rad), in the slot that does not hold `keep`."""
+        slot = self._slots[1] if self._slots[0].geometry is keep else self._slots[0]
+        configuration_kernel(theta, self.model, slot.buffer)
+        return slot.geometry
+
+    def _friction(self, geo: Geometry, slide: np.ndarray | None, with_derivative: bool):
+        if not _has_friction(self.effects, slide):
+            return self._ones, None
+        return friction_factors(geo.theta, self.effects.cable_friction, slide, with_derivative)
+
+    def terms(
+        self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str,
+        slide: np.ndarray | None = None,
+    ) -> StaticsTerms:
+        """M and T at `geo` (a slot's) for L (m), F (N) in `frame`: `statics.combine_terms`
+        without the stiffness."""
+        slot = self._slot_of(geo)
+        fac = self._friction(geo, slide, False)[0]
+        moments_kernel(self.model, slot.buffer, L, F, frame == "tip", self._kappa, fac)
+        return slot.terms
+
+    def stiffened(
+        self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str,
+        slide: np.ndarray | None = None,
+    ) -> StaticsTerms:
+        """`terms` (from `terms` at `geo`, same inputs) with K = ∂M/∂θ: `statics.with_stiffness_terms`."""
+        if terms.stiffness is not None:
+            return terms
+        slot = self._slot_of(geo)
+        fac, dE = self._friction(geo, slide, True)
+        stiffness_kernel(self.model, slot.buffer, F, frame == "tip", self._kappa, fac)
+        if dE is not None:  # T_ij·∂g_ij/∂θ_i · ∂E_ij/∂θ_m, the wrap angle's own derivative
+            K = slot.stiff_terms.stiffness
+            K += self.effects.cable_friction * np.einsum("ij,imj->im", terms.tensions * fac * geo.dg, dE)
+        return slot.stiff_terms
+
+

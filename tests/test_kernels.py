@@ -1,0 +1,217 @@
+"""The compiled kernels (solver/kernels.py) against the numpy reference: configuration terms,
+moments, tensions and stiffness to round-off for random configurations at n = 10, 20, 50,
+with and without loads, follower forces, gravity, joint stiffness and friction; the
+Estimator's estimates the same on either path; the numpy fallback without numba or with
+HRM_NO_JIT=1."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from solver import Effects, Estimator, RobotParams, cable_lengths, kernels, kinematic_angles
+from solver.effects import hole_count
+from solver.sqp import moment_residual
+from solver.statics import combine_terms, configuration_terms
+from tests.conftest import ROOT
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba missing or HRM_NO_JIT set")
+
+RNG = np.random.default_rng(5)
+GRAVITY = dict(segment_mass=2e-4, tip_mass=2e-3, gravity=(0.3, -9.81, 1.0))
+ROBOTS = {
+    "n10": RobotParams(),
+    "n10-gravity": RobotParams(**GRAVITY),
+    "n20": RobotParams(n_joints=20),
+    "n20-gravity": RobotParams(n_joints=20, **GRAVITY),
+    "n50": RobotParams(n_joints=50),
+    "n50-gravity": RobotParams(n_joints=50, **GRAVITY),
+}
+EFFECTS = {
+    "nominal": (Effects(), None),
+    "joint-stiffness": (Effects(joint_stiffness=0.02), None),
+    "friction-per-cable": (Effects(cable_friction=0.12, cable_friction_slide="command"),
+                           np.array([1.0, -1.0, 0.0, 1.0])),
+    "friction-per-hole": (Effects(cable_friction=0.1, joint_stiffness=0.01), "holes"),
+}
+FRAMES = ("base", "tip")
+FRAME_FIELDS = ("R_up", "o_up", "axes", "contacts", "markers", "com", "tip")
+GEOMETRY_FIELDS = ("theta", "spans", "lengths", "dg", "d2g", "tip_jacobian", "contact_roll")
+
+
+def random_inputs(p, slack):
+    """A random configuration within the limits, commands near it (cable 1 slack if asked), a force."""
+    theta = RNG.uniform(-p.joint_limit, p.joint_limit, p.n_joints)
+    L = cable_lengths(p, theta) + RNG.normal(0, 5e-5, 4)
+    if slack:
+        L[1] += 1e-3
+    return theta, L, RNG.normal(0, 0.5, 3)
+
+
+def assert_round_off(a, b, what):
+    """a equals b to round-off: 1e-12 of b's magnitude (or absolutely, near zero)."""
+    scale = max(float(np.abs(b).max()), 1e-3)
+    err = float(np.abs(np.asarray(a) - np.asarray(b)).max())
+    assert err <= 1e-12 * scale, f"{what}: max difference {err:.2e} at scale {scale:.2e}"
+
+
+@pytest.mark.parametrize("p", ROBOTS.values(), ids=ROBOTS.keys())
+def test_configuration_kernel_equals_numpy_reference(p):
+    ws = kernels.TickWorkspace(p)
+    for _ in range(5):
+        theta = RNG.uniform(-p.joint_limit, p.joint_limit, p.n_joints)
+        ref, geo = configuration_terms(p, theta), ws.configuration(theta)
+        for name in FRAME_FIELDS:
+            assert_round_off(getattr(geo.frames, name), getattr(ref.frames, name), name)
+        assert_round_off(geo.frames.tip_rotation, ref.frames.tip_rotation, "tip rotation")
+        for name in GEOMETRY_FIELDS:
+            assert_round_off(getattr(geo, name), getattr(ref, name), name)
+        assert (geo.gravity is None) == (ref.gravity is None) == (not p.has_gravity)
+        if p.has_gravity:
+            assert np.abs(ref.gravity[0]).max() > 1e-4  # gravity really loads the joints
+            assert_round_off(geo.gravity[0], ref.gravity[0], "gravity moments")
+            assert_round_off(geo.gravity[1], ref.gravity[1], "gravity stiffness")
+
+
+@pytest.mark.parametrize("p", ROBOTS.values(), ids=ROBOTS.keys())
+@pytest.mark.parametrize("frame", FRAMES)
+@pytest.mark.parametrize("effects_slide", EFFECTS.values(), ids=EFFECTS.keys())
+def test_statics_kernels_equal_numpy_reference(p, frame, effects_slide):
+    effects, slide = effects_slide
+    if isinstance(slide, str):
+        slide = RNG.choice([-1.0, 0.0, 1.0], size=(hole_count(p.n_joints), 4))
+    ws = kernels.TickWorkspace(p, effects)
+    for slack in (False, True):
+        for unloaded in (False, True):
+            theta, L, F = random_inputs(p, slack)
+            if unloaded:
+                F = np.zeros(3)
+            ref = combine_terms(p, configuration_terms(p, theta), L, F, frame, effects, slide)
+            geo = ws.configuration(theta)
+            terms = ws.terms(geo, L, F, frame, slide)
+            assert terms.stiffness is None
+            terms = ws.stiffened(geo, terms, F, frame, slide)
+            assert (ref.tensions[1] == 0.0) == slack
+            assert_round_off(terms.tensions, ref.tensions, "tensions")
+            assert_round_off(terms.moments, ref.moments, "moments")
+            assert_round_off(terms.stiffness, ref.stiffness, "stiffness")
+            assert_round_off(kernels.moment_residual_kernel(terms.moments, geo.theta, p.joint_limit, 1e-9),
+                             moment_residual(ref.moments, theta, p.joint_limit), "residual")
+
+
+@pytest.mark.parametrize("p", [ROBOTS["n10-gravity"], ROBOTS["n20"]], ids=["n10-gravity", "n20"])
+@pytest.mark.parametrize("frame", FRAMES)
+def test_compiled_stiffness_matches_finite_differences_of_compiled_moments(p, frame):
+    effects, slide = EFFECTS["friction-per-cable"]
+    ws = kernels.TickWorkspace(p, effects)
+    theta, L, F = random_inputs(p, slack=True)
+    geo = ws.configuration(theta)
+    K = ws.stiffened(geo, ws.terms(geo, L, F, frame, slide), F, frame, slide).stiffness.copy()
+    h, n = 1e-6, p.n_joints
+    K_fd = np.empty((n, n))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = h
+        up = ws.terms(ws.configuration(theta + e), L, F, frame, slide).moments.copy()
+        K_fd[:, i] = (up - ws.terms(ws.configuration(theta - e), L, F, frame, slide).moments) / (2 * h)
+    assert np.abs(K - K_fd).max() < 1e-8
+
+
+def test_kept_geometry_survives_the_next_configuration():
+    p = RobotParams()
+    ws = kernels.TickWorkspace(p)
+    a, b = RNG.uniform(-0.3, 0.3, (2, p.n_joints))
+    geo_a = ws.configuration(a)
+    tip_a = geo_a.frames.tip.copy()
+    geo_b = ws.configuration(b, keep=geo_a)
+    assert geo_b is not geo_a and np.array_equal(geo_a.frames.tip, tip_a)
+    assert np.array_equal(geo_a.theta, a) and np.array_equal(geo_b.theta, b)
+    assert ws.configuration(a, keep=geo_b) is geo_a  # the slot not kept is filled again
+
+
+def sweep(p, ticks=300):
+    """Commands and forces of a 0 -> 90° -> 0 pan sweep with a tilt component and a 0-100 g load."""
+    s = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(ticks) / ticks)
+    Ls = np.array([cable_lengths(p, kinematic_angles(p, np.pi / 2 * x, np.pi / 6 * x)) for x in s])
+    F = np.zeros((ticks, 3))
+    F[:, 1] = 0.981 * s
+    return Ls, F
+
+
+@pytest.mark.parametrize(
+    ("p", "effects", "frame"),
+    [
+        (RobotParams(), Effects(), "base"),
+        (RobotParams(**GRAVITY), Effects(joint_stiffness=0.01), "tip"),
+        (RobotParams(n_joints=20), Effects(cable_friction=0.1), "base"),
+        (RobotParams(n_joints=50), Effects(), "base"),
+    ],
+    ids=["n10", "n10-gravity-follower", "n20-friction", "n50"],
+)
+def test_estimator_gives_the_same_estimates_on_either_path(p, effects, frame):
+    reference, compiled = Estimator(p, effects, compiled=False), Estimator(p, effects, compiled=True)
+    assert compiled.compiled and not reference.compiled
+    Ls, F = sweep(p)
+    worst = 0.0
+    for L, f in zip(Ls, F, strict=True):
+        a, b = reference.update(L, f, frame), compiled.update(L, f, frame)
+        assert (a.status, a.iterations) == (b.status, b.iterations)
+        worst = max(worst, float(np.abs(a.joint_angles - b.joint_angles).max()))
+        assert_round_off(b.moments, a.moments, "moments")
+        assert np.array_equal(a.tensions > 0, b.tensions > 0)
+    assert worst < 1e-10
+    # an estimate owns its arrays: the workspace reused by the next tick leaves it unchanged
+    kept = b.moments.copy(), b.tensions.copy(), b.markers.copy()
+    compiled.update(Ls[0], F[0], frame)
+    assert all(np.array_equal(x, y) for x, y in zip(kept, (b.moments, b.tensions, b.markers), strict=True))
+
+
+def test_estimator_accepts_non_contiguous_inputs():
+    p = RobotParams()
+    Ls, F = sweep(p, 50)
+    est, ref = Estimator(p, compiled=True), Estimator(p, compiled=False)
+    columns, forces = np.asfortranarray(Ls), np.asfortranarray(F)
+    for k in range(50):
+        assert not columns[k].flags.c_contiguous
+        a, b = est.update(columns[k], forces[k]), ref.update(Ls[k], F[k])
+        assert np.abs(a.joint_angles - b.joint_angles).max() < 1e-10
+
+
+FALLBACK_SCRIPT = """
+import json, sys
+import numpy as np
+{prelude}
+from solver import Estimator, RobotParams, cable_lengths, kernels
+p = RobotParams()
+est = Estimator(p)
+try:
+    Estimator(p, compiled=True)
+    refused = False
+except ValueError:
+    refused = True
+L = cable_lengths(p, np.full(10, 0.1))
+e = est.update(L, [0.0, 0.3, 0.0])
+print(json.dumps({{"available": kernels.available(), "compiled": est.compiled, "refused": refused,
+                  "numba_loaded": "numba" in sys.modules and sys.modules["numba"] is not None,
+                  "theta": e.joint_angles.tolist()}}))
+"""
+
+
+@pytest.mark.parametrize(
+    ("prelude", "env"),
+    [("", {kernels.NO_JIT_VARIABLE: "1"}), ("sys.modules['numba'] = None  # as if not installed", {})],
+    ids=["HRM_NO_JIT=1", "numba-missing"],
+)
+def test_without_numba_the_numpy_path_runs(prelude, env):
+    out = subprocess.run(
+        [sys.executable, "-c", FALLBACK_SCRIPT.format(prelude=prelude)], cwd=ROOT, capture_output=True,
+        text=True, timeout=120, env={**os.environ, kernels.NO_JIT_VARIABLE: "", **env}, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["available"] is False and got["compiled"] is False and got["refused"] is True
+    assert got["numba_loaded"] is False
+    p = RobotParams()
+    e = Estimator(p, compiled=True).update(cable_lengths(p, np.full(10, 0.1)), [0.0, 0.3, 0.0])
+    assert np.abs(np.array(got["theta"]) - e.joint_angles).max() < 1e-10
