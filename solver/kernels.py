@@ -169,90 +169,74 @@ def _gravity_terms(model, tip, w, c, com, roll, M, K):
         K[b, b] -= Fs[0] * roll[b, 0] + Fs[1] * roll[b, 1] + Fs[2] * roll[b, 2]
 
 
-@_kernel(f"void({_V}, {_V}, {_V})")
-def configuration_kernel(theta, model, buf):
-    """Fill a slot buffer with everything the statics needs at θ (rad): the numbers of
-    `statics.configuration_terms`, by one product-of-exponentials scan.
+@_kernel(f"void({_V}, {_V}, int64[::1], {_V})")
+def configuration_kernel(theta, model, o, buf):
+    """Fill a slot buffer (field offsets o) with everything the statics needs at θ (rad):
+    the numbers of `statics.configuration_terms`, by one product-of-exponentials scan.
 
     Joint i (0-based; even = pan about x, odd = tilt about y) composes, from U_{i-1}, the
     contact frame C_i = U_{i-1}·Rot(θ_i/2) (origin o_i, z towards c_i = o_i + r·z) and
     U_i = C_i·Tz(2r)·Rot(θ_i/2)·Tz(-d).  Gravity: suffix sums over the segments distal to
     each joint of the weights f, p × f and p fᵀ give M_b = ω_b·(Σ p×f - c_b × Σ f) and
     K_ab = ω_a·Q_b (a <= b), Q_b = (G_b - tr G_b·I)·ω_b, G_b = Σ (p - c_b) fᵀ, with the
-    diagonal's contact rolling -Σf·(ω_b × ∂c_b/∂θ_b).
+    diagonal's contact rolling -Σf·(ω_b × ∂c_b/∂θ_b).  Flat indexing throughout (a view
+    costs more than the arithmetic at small n).
     """
     n = theta.shape[0]
-    o = _offsets(n)
     r, d, h, tip_off = model[0], model[1], model[2], model[3]
-    th = buf[o[0]:o[1]]
-    R_up = buf[o[1]:o[2]].reshape((n + 1, 3, 3))
-    o_up = _field(buf, o, 2, n + 1, 3)
-    axes = _field(buf, o, 3, n, 3)
-    contacts = _field(buf, o, 4, n, 3)
-    markers = _field(buf, o, 5, n, 3)
-    com = _field(buf, o, 6, n, 3)
-    tip = buf[o[7]:o[8]]
-    spans = _field(buf, o, 8, n, 4)
-    lengths = buf[o[9]:o[10]]
-    dg = _field(buf, o, 10, n, 4)
-    d2g = _field(buf, o, 11, n, 4)
-    J = _field(buf, o, 12, n, 3)
-    roll = _field(buf, o, 13, n, 3)
-    sp = model[12:12 + 4 * n].reshape((n, 4))
-    cc = model[12 + 4 * n:12 + 8 * n].reshape((n, 4))
-    C = np.empty((3, 3))
+    t_, R_, O_, W_, C_, MK_, COM_, TIP_ = o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7]
+    G_, LEN_, DG_, D2G_, J_, ROLL_ = o[8], o[9], o[10], o[11], o[12], o[13]
+    SP_, CC_ = 12, 12 + 4 * n  # σ·p and c of every (joint, cable) pair, in the model vector
+    for a in range(9):
+        buf[R_ + a] = 1.0 if a % 4 == 0 else 0.0
     for a in range(3):
-        for b in range(3):
-            R_up[0, a, b] = 1.0 if a == b else 0.0
-        o_up[0, a] = 0.0
+        buf[O_ + a] = 0.0
     for j in range(4):
-        lengths[j] = 0.0
+        buf[LEN_ + j] = 0.0
+    c0 = c1 = c2 = 0.0  # one row of the contact frame C_i
     for i in range(n):
-        th[i] = theta[i]
+        buf[t_ + i] = theta[i]
         half = 0.5 * theta[i]
         c, s = np.cos(half), np.sin(half)
-        U = R_up[i]
-        N = R_up[i + 1]
+        U, N, Oi, On = R_ + 9 * i, R_ + 9 * i + 9, O_ + 3 * i, O_ + 3 * i + 3
+        pan = i % 2 == 0
         for a in range(3):
-            if i % 2 == 0:  # pan: Rot_x(θ/2) = [[1,0,0],[0,c,-s],[0,s,c]]
-                C[a, 0] = U[a, 0]
-                C[a, 1] = c * U[a, 1] + s * U[a, 2]
-                C[a, 2] = c * U[a, 2] - s * U[a, 1]
-            else:  # tilt: Rot_y(θ/2) = [[c,0,s],[0,1,0],[-s,0,c]]
-                C[a, 0] = c * U[a, 0] - s * U[a, 2]
-                C[a, 1] = U[a, 1]
-                C[a, 2] = s * U[a, 0] + c * U[a, 2]
-        for a in range(3):
-            if i % 2 == 0:
-                N[a, 0] = C[a, 0]
-                N[a, 1] = c * C[a, 1] + s * C[a, 2]
-                N[a, 2] = c * C[a, 2] - s * C[a, 1]
-                axes[i, a] = C[a, 0]
-            else:
-                N[a, 0] = c * C[a, 0] - s * C[a, 2]
-                N[a, 1] = C[a, 1]
-                N[a, 2] = s * C[a, 0] + c * C[a, 2]
-                axes[i, a] = C[a, 1]
-            contacts[i, a] = o_up[i, a] + r * C[a, 2]
-            roll[i, a] = -0.5 * (contacts[i, a] - o_up[i, a])
-            o_up[i + 1, a] = o_up[i, a] + 2.0 * r * C[a, 2] - d * N[a, 2]
-            markers[i, a] = o_up[i + 1, a] + N[a, 2] * (d - r)
-            com[i, a] = o_up[i + 1, a] + N[a, 2] * (d + h / 2 - r)
+            u0, u1, u2 = buf[U + 3 * a], buf[U + 3 * a + 1], buf[U + 3 * a + 2]
+            if pan:  # Rot_x(θ/2) = [[1,0,0],[0,c,-s],[0,s,c]], applied twice
+                c0, c1, c2 = u0, c * u1 + s * u2, c * u2 - s * u1
+                n0, n1, n2 = c0, c * c1 + s * c2, c * c2 - s * c1
+                buf[W_ + 3 * i + a] = c0
+            else:  # Rot_y(θ/2) = [[c,0,s],[0,1,0],[-s,0,c]]
+                c0, c1, c2 = c * u0 - s * u2, u1, s * u0 + c * u2
+                n0, n1, n2 = c * c0 - s * c2, c1, s * c0 + c * c2
+                buf[W_ + 3 * i + a] = c1
+            buf[N + 3 * a], buf[N + 3 * a + 1], buf[N + 3 * a + 2] = n0, n1, n2
+            contact = buf[Oi + a] + r * c2
+            buf[C_ + 3 * i + a] = contact
+            buf[ROLL_ + 3 * i + a] = -0.5 * (contact - buf[Oi + a])
+            origin = buf[Oi + a] + 2.0 * r * c2 - d * n2
+            buf[On + a] = origin
+            buf[MK_ + 3 * i + a] = origin + n2 * (d - r)
+            buf[COM_ + 3 * i + a] = origin + n2 * (d + h / 2 - r)
         for j in range(4):
-            cs, ss = cc[i, j] * c, sp[i, j] * s
-            spans[i, j] = 2.0 * r - 2.0 * cs + 2.0 * ss
-            dg[i, j] = cc[i, j] * s + sp[i, j] * c
-            d2g[i, j] = 0.5 * (cs - ss)
-            lengths[j] += spans[i, j]
+            cs, ss = model[CC_ + 4 * i + j] * c, model[SP_ + 4 * i + j] * s
+            g = 2.0 * r - 2.0 * cs + 2.0 * ss
+            buf[G_ + 4 * i + j] = g
+            buf[DG_ + 4 * i + j] = model[CC_ + 4 * i + j] * s + model[SP_ + 4 * i + j] * c
+            buf[D2G_ + 4 * i + j] = 0.5 * (cs - ss)
+            buf[LEN_ + j] += g
     for a in range(3):
-        tip[a] = o_up[n, a] + R_up[n, a, 2] * (d + tip_off - r)
+        buf[TIP_ + a] = buf[O_ + 3 * n + a] + buf[R_ + 9 * n + 3 * a + 2] * (d + tip_off - r)
+    p0, p1, p2 = buf[TIP_], buf[TIP_ + 1], buf[TIP_ + 2]
     for i in range(n):
-        x, y, z = tip[0] - contacts[i, 0], tip[1] - contacts[i, 1], tip[2] - contacts[i, 2]
-        J[i, 0] = axes[i, 1] * z - axes[i, 2] * y
-        J[i, 1] = axes[i, 2] * x - axes[i, 0] * z
-        J[i, 2] = axes[i, 0] * y - axes[i, 1] * x
+        w, c = W_ + 3 * i, C_ + 3 * i
+        x, y, z = p0 - buf[c], p1 - buf[c + 1], p2 - buf[c + 2]
+        buf[J_ + 3 * i] = buf[w + 1] * z - buf[w + 2] * y
+        buf[J_ + 3 * i + 1] = buf[w + 2] * x - buf[w] * z
+        buf[J_ + 3 * i + 2] = buf[w] * y - buf[w + 1] * x
     if model[9] != 0.0:
-        _gravity_terms(model, tip, axes, contacts, com, roll, buf[o[14]:o[15]],
+        _gravity_terms(model, buf[TIP_:TIP_ + 3], _field(buf, o, 3, n, 3), _field(buf, o, 4, n, 3),
+                       _field(buf, o, 6, n, 3), _field(buf, o, 13, n, 3), buf[o[14]:o[15]],
                        _field(buf, o, 15, n, n))
 
 
@@ -260,100 +244,93 @@ def configuration_kernel(theta, model, buf):
 def _base_force(buf, o, n, F, tip_frame, out):
     """F in the base frame: R_tip·F for a tip-frame (follower) force, else F."""
     if tip_frame:
-        R = buf[o[1]:o[2]].reshape((n + 1, 3, 3))[n]
+        R = o[1] + 9 * n
         for a in range(3):
-            out[a] = R[a, 0] * F[0] + R[a, 1] * F[1] + R[a, 2] * F[2]
+            out[a] = buf[R + 3 * a] * F[0] + buf[R + 3 * a + 1] * F[1] + buf[R + 3 * a + 2] * F[2]
     else:
         for a in range(3):
             out[a] = F[a]
 
 
-@_kernel(f"void({_V}, {_V}, {_V}, {_V}, boolean, float64, {_A})")
-def moments_kernel(model, buf, L, F, tip_frame, kappa, fac):
+@_kernel(f"void({_V}, int64[::1], {_V}, {_V}, {_V}, boolean, float64, {_A})")
+def moments_kernel(model, o, buf, L, F, tip_frame, kappa, fac):
     """Tensions T_j = max(0, T_pre + k(l_j - L_j)) and joint moments
     M_i = -Σ_j fac_ij·T_j·∂g_ij/∂θ_i + J_i·F_base + M_grav,i - κθ_i into the slot buffer, for
     commands L (m), tip force F (N; `tip_frame`: a follower force) and the capstan factors
     `fac` (n,4) (ones without friction): `statics.combine_terms`."""
-    n = (model.shape[0] - 12) // 8
-    o = _offsets(n)
-    th = buf[o[0]:o[1]]
-    lengths = buf[o[9]:o[10]]
-    dg = _field(buf, o, 10, n, 4)
-    J = _field(buf, o, 12, n, 3)
-    M = buf[o[16]:o[17]]
-    T = buf[o[17]:o[18]]
+    n = fac.shape[0]
+    t_, LEN_, DG_, J_, GM_, M_, T_ = o[0], o[9], o[10], o[12], o[14], o[16], o[17]
     pre, k = model[10], model[11]
     for j in range(4):
-        T[j] = max(0.0, pre + k * (lengths[j] - L[j]))
+        buf[T_ + j] = max(0.0, pre + k * (buf[LEN_ + j] - L[j]))
+    T0, T1, T2, T3 = buf[T_], buf[T_ + 1], buf[T_ + 2], buf[T_ + 3]
     Fb = np.empty(3)
     _base_force(buf, o, n, F, tip_frame, Fb)
     gravity = model[9] != 0.0
     for i in range(n):
-        m = -(fac[i, 0] * T[0] * dg[i, 0] + fac[i, 1] * T[1] * dg[i, 1]
-              + fac[i, 2] * T[2] * dg[i, 2] + fac[i, 3] * T[3] * dg[i, 3])
-        m += J[i, 0] * Fb[0] + J[i, 1] * Fb[1] + J[i, 2] * Fb[2]
+        g, J = DG_ + 4 * i, J_ + 3 * i
+        m = -(fac[i, 0] * T0 * buf[g] + fac[i, 1] * T1 * buf[g + 1]
+              + fac[i, 2] * T2 * buf[g + 2] + fac[i, 3] * T3 * buf[g + 3])
+        m += buf[J] * Fb[0] + buf[J + 1] * Fb[1] + buf[J + 2] * Fb[2]
         if gravity:
-            m += buf[o[14] + i]
-        M[i] = m - kappa * th[i]
+            m += buf[GM_ + i]
+        buf[M_ + i] = m - kappa * buf[t_ + i]
 
 
-@_kernel(f"void({_V}, {_V}, {_V}, boolean, float64, {_A})")
-def stiffness_kernel(model, buf, F, tip_frame, kappa, fac):
+@_kernel(f"void({_V}, int64[::1], {_V}, {_V}, boolean, float64, {_A})")
+def stiffness_kernel(model, o, buf, F, tip_frame, kappa, fac):
     """K = ∂M/∂θ (n,n) N·m/rad into the slot buffer, from the tensions `moments_kernel` left
     there: springs -fac_aj·∂g_aj·k[T_j>0]·∂g_bj and the spans' own curvature, the tip force
     F·∂²p_tip/∂θ_a∂θ_b = ω_a·(J_b × F) (a <= b) with its contact rolling, the follower
     force's turn (F_base × J_a)·ω_b, gravity and -κ: `statics.with_stiffness_terms` (without
     friction's wrap-angle derivative, which the caller adds)."""
-    n = (model.shape[0] - 12) // 8
-    o = _offsets(n)
-    axes = _field(buf, o, 3, n, 3)
-    dg = _field(buf, o, 10, n, 4)
-    d2g = _field(buf, o, 11, n, 4)
-    J = _field(buf, o, 12, n, 3)
-    roll = _field(buf, o, 13, n, 3)
-    T = buf[o[17]:o[18]]
-    K = _field(buf, o, 18, n, n)
+    n = fac.shape[0]
+    W_, DG_, D2G_, J_, ROLL_, GK_, T_, K_ = o[3], o[10], o[11], o[12], o[13], o[15], o[17], o[18]
     k = model[11]
-    dT = np.empty(4)
-    for j in range(4):
-        dT[j] = k if T[j] > 0 else 0.0
+    T = buf[T_:T_ + 4]
+    dT0, dT1, dT2, dT3 = (k if T[0] > 0 else 0.0), (k if T[1] > 0 else 0.0), \
+        (k if T[2] > 0 else 0.0), (k if T[3] > 0 else 0.0)
     for a in range(n):
-        w0 = fac[a, 0] * dg[a, 0] * dT[0]
-        w1 = fac[a, 1] * dg[a, 1] * dT[1]
-        w2 = fac[a, 2] * dg[a, 2] * dT[2]
-        w3 = fac[a, 3] * dg[a, 3] * dT[3]
+        g, row = DG_ + 4 * a, K_ + n * a
+        w0, w1 = fac[a, 0] * buf[g] * dT0, fac[a, 1] * buf[g + 1] * dT1
+        w2, w3 = fac[a, 2] * buf[g + 2] * dT2, fac[a, 3] * buf[g + 3] * dT3
         for b in range(n):
-            K[a, b] = -(w0 * dg[b, 0] + w1 * dg[b, 1] + w2 * dg[b, 2] + w3 * dg[b, 3])
-        K[a, a] -= (T[0] * fac[a, 0] * d2g[a, 0] + T[1] * fac[a, 1] * d2g[a, 1]
-                    + T[2] * fac[a, 2] * d2g[a, 2] + T[3] * fac[a, 3] * d2g[a, 3])
+            e = DG_ + 4 * b
+            buf[row + b] = -(w0 * buf[e] + w1 * buf[e + 1] + w2 * buf[e + 2] + w3 * buf[e + 3])
+        c = D2G_ + 4 * a
+        buf[row + a] -= (T[0] * fac[a, 0] * buf[c] + T[1] * fac[a, 1] * buf[c + 1]
+                         + T[2] * fac[a, 2] * buf[c + 2] + T[3] * fac[a, 3] * buf[c + 3])
     Fb = np.empty(3)
     _base_force(buf, o, n, F, tip_frame, Fb)
-    if Fb[0] != 0.0 or Fb[1] != 0.0 or Fb[2] != 0.0:
-        JxF = np.empty(3)
+    f0, f1, f2 = Fb[0], Fb[1], Fb[2]
+    if f0 != 0.0 or f1 != 0.0 or f2 != 0.0:
         for b in range(n):
-            JxF[0] = J[b, 1] * Fb[2] - J[b, 2] * Fb[1]
-            JxF[1] = J[b, 2] * Fb[0] - J[b, 0] * Fb[2]
-            JxF[2] = J[b, 0] * Fb[1] - J[b, 1] * Fb[0]
+            J = J_ + 3 * b
+            v0 = buf[J + 1] * f2 - buf[J + 2] * f1  # J_b × F
+            v1 = buf[J + 2] * f0 - buf[J] * f2
+            v2 = buf[J] * f1 - buf[J + 1] * f0
             for a in range(b + 1):
-                v = axes[a, 0] * JxF[0] + axes[a, 1] * JxF[1] + axes[a, 2] * JxF[2]
-                K[a, b] += v
+                w = W_ + 3 * a
+                v = buf[w] * v0 + buf[w + 1] * v1 + buf[w + 2] * v2
+                buf[K_ + n * a + b] += v
                 if a != b:
-                    K[b, a] += v
-            K[b, b] -= roll[b, 0] * Fb[0] + roll[b, 1] * Fb[1] + roll[b, 2] * Fb[2]
+                    buf[K_ + n * b + a] += v
+            rl = ROLL_ + 3 * b
+            buf[K_ + (n + 1) * b] -= buf[rl] * f0 + buf[rl + 1] * f1 + buf[rl + 2] * f2
         if tip_frame:
             for a in range(n):
-                JxF[0] = Fb[1] * J[a, 2] - Fb[2] * J[a, 1]
-                JxF[1] = Fb[2] * J[a, 0] - Fb[0] * J[a, 2]
-                JxF[2] = Fb[0] * J[a, 1] - Fb[1] * J[a, 0]
+                J = J_ + 3 * a
+                x0 = f1 * buf[J + 2] - f2 * buf[J + 1]  # F_base × J_a
+                x1 = f2 * buf[J] - f0 * buf[J + 2]
+                x2 = f0 * buf[J + 1] - f1 * buf[J]
                 for b in range(n):
-                    K[a, b] += JxF[0] * axes[b, 0] + JxF[1] * axes[b, 1] + JxF[2] * axes[b, 2]
+                    w = W_ + 3 * b
+                    buf[K_ + n * a + b] += x0 * buf[w] + x1 * buf[w + 1] + x2 * buf[w + 2]
     if model[9] != 0.0:
-        gK = _field(buf, o, 15, n, n)
-        for a in range(n):
-            for b in range(n):
-                K[a, b] += gK[a, b]
+        for e in range(n * n):
+            buf[K_ + e] += buf[GK_ + e]
     for a in range(n):
-        K[a, a] -= kappa
+        buf[K_ + (n + 1) * a] -= kappa
 
 
 @_kernel(f"float64({_V}, {_V}, float64, float64)")
@@ -407,6 +384,8 @@ class TickWorkspace:
             raise RuntimeError("the compiled kernels are off (numba missing or HRM_NO_JIT set)")
         self.params, self.effects = p, effects
         self.model = model_vector(p)
+        #: where each field of `_FIELDS` starts in a slot buffer (the kernels index it flat)
+        self.layout = _offsets(p.n_joints)
         self._slots = (_Slot(p), _Slot(p))
         self._ones = np.ones((p.n_joints, 4))  # the capstan factors without friction
         self._kappa = float(effects.joint_stiffness)
@@ -420,7 +399,7 @@ class TickWorkspace:
     def configuration(self, theta: np.ndarray, keep: Geometry | None = None) -> Geometry:
         """`statics.configuration_terms` at θ (rad), in the slot that does not hold `keep`."""
         slot = self._slots[1] if self._slots[0].geometry is keep else self._slots[0]
-        configuration_kernel(theta, self.model, slot.buffer)
+        configuration_kernel(theta, self.model, self.layout, slot.buffer)
         return slot.geometry
 
     def _friction(self, geo: Geometry, slide: np.ndarray | None, with_derivative: bool):
@@ -436,7 +415,7 @@ class TickWorkspace:
         without the stiffness."""
         slot = self._slot_of(geo)
         fac = self._friction(geo, slide, False)[0]
-        moments_kernel(self.model, slot.buffer, L, F, frame == "tip", self._kappa, fac)
+        moments_kernel(self.model, self.layout, slot.buffer, L, F, frame == "tip", self._kappa, fac)
         return slot.terms
 
     def stiffened(
@@ -448,7 +427,7 @@ class TickWorkspace:
             return terms
         slot = self._slot_of(geo)
         fac, dE = self._friction(geo, slide, True)
-        stiffness_kernel(self.model, slot.buffer, F, frame == "tip", self._kappa, fac)
+        stiffness_kernel(self.model, self.layout, slot.buffer, F, frame == "tip", self._kappa, fac)
         if dE is not None:  # T_ij·∂g_ij/∂θ_i · ∂E_ij/∂θ_m, the wrap angle's own derivative
             K = slot.stiff_terms.stiffness
             K += self.effects.cable_friction * np.einsum("ij,imj->im", terms.tensions * fac * geo.dg, dE)
