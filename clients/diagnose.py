@@ -16,8 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from clients.recording import read_recording
-from solver import identify as ident
-from solver.identify import SPECS, Diagnosis, Fit, gravity_from_weights, values_of
+from solver.diagnosis.fit import Fit
+from solver.diagnosis.pipeline import Diagnosis, diagnose
+from solver.diagnosis.registration import as_registration
+from solver.identify import SPECS, gravity_from_weights, values_of
+from solver.measurement import Measurement, NoiseLevels
 from solver.model_file import model_toml
 from solver.params import RobotParams
 from solver.recording import Recording
@@ -53,46 +56,109 @@ def _tip_errors(measured: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     return np.linalg.norm(measured - predicted, axis=1)
 
 
+def _mean(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else float("nan")
+
+
+def _max(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(x.max()) if x.size else float("nan")
+
+
+def measurement_entry(diag: Diagnosis) -> dict[str, object]:
+    """The SPEC §7 `measurement` entry of the fitted registration."""
+    nu, std = diag.registration, diag.registration_std
+    shift = float(np.linalg.norm(nu[:3]))
+    angle = float(np.rad2deg(np.linalg.norm(nu[3:])))
+    confounded = diag.selection.final.confounded
+    alt = (f" It cannot be told apart from {', '.join(confounded)} on this recording: their "
+           f"parameters are uncertain by more than 3× as much when the registration is fitted "
+           f"with them." if confounded else "")
+    return {
+        "effect": "registration",
+        "parameters": {"translation": nu[:3].tolist(), "rotation": nu[3:].tolist(),
+                       "translation_std": std[:3].tolist(), "rotation_std": std[3:].tolist()},
+        "evidence": (f"Fitted with the physics on every model: the tracker frame is {shift * 1e3:.3f} mm "
+                     f"and {angle:.3f} deg from the base frame (tracker = R·base + translation). "
+                     f"Measured positions are mapped into the base frame with it.{alt}"),
+        "alternatives": list(confounded),
+    }
+
+
 def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
-    """The SPEC §7 report of a diagnosis."""
+    """The SPEC §7 report of a diagnosis.
+
+    `baseline` is the nominal model against the data as recorded (tracker frame taken as
+    the base frame); every other figure uses the fitted registration, and every held-out
+    figure comes from a replay of all samples, outliers and gaps excluded.
+    """
+    meas = diag.measured
     e0 = _tip_errors(data.tip, diag.nominal.tip)
-    e1 = _tip_errors(data.tip, diag.fitted.tip)
+    e0r = _tip_errors(meas.tip, diag.nominal_tracker.tip)
+    e1 = _tip_errors(meas.tip, diag.fitted_tracker.tip)
     held = diag.heldout
     sel = diag.selection
+    chain = diag.chain_heldout
     findings = []
     prev = sel.baseline
-    for step, alternatives in zip(sel.steps, sel.alternatives, strict=True):
+    for k, (step, alternatives) in enumerate(zip(sel.steps, sel.alternatives, strict=True)):
         name = step.names[-1]
+        alternatives = [*alternatives, *(["registration"] if name in step.confounded else [])]
         rival = f" {', '.join(alternatives)} explain(s) the data equally well." if alternatives else ""
         findings.append({
             "effect": name,
             "parameters": effect_parameters(step, name) | (
                 {"slide": diag.effects.cable_friction_slide} if name == "cable_friction" else {}),
             "evidence": (
-                f"Adding {MEANING[name]} lowers the held-out residual from {prev.held_rms:.2f} to "
-                f"{step.held_rms:.2f} times the noise and the held-out mean tip error from "
-                f"{prev.heldout_tip_error * 1e3:.3f} to {step.heldout_tip_error * 1e3:.3f} mm "
-                f"(ΔBIC {step.bic - prev.bic:.0f}).{rival}"
+                f"Adding {MEANING.get(name, name)} lowers the held-out residual from {prev.held_rms:.2f} "
+                f"to {step.held_rms:.2f} times the noise (fit samples) and the held-out mean tip "
+                f"error from {chain[k] * 1e3:.3f} to {chain[k + 1] * 1e3:.3f} mm (all samples; "
+                f"ΔBIC {step.bic - prev.bic:.0f}).{rival}"
             ),
             "location": diag.location,
-            "improvement": float((prev.heldout_tip_error - step.heldout_tip_error)
-                                 / max(sel.baseline.heldout_tip_error, 1e-12)),
+            "improvement": float((chain[k] - chain[k + 1]) / max(chain[0], 1e-12)),
             "alternatives": alternatives,
         })
         prev = step
+    unexplained = bool(diag.unexplained)
+    verdict = findings[0]["effect"] if findings else ("unexplained" if unexplained else "none")
+    n_held = int((held & np.isfinite(e1)).sum())
     return {
-        "baseline": {"mean_tip_error": float(e0.mean()), "max_tip_error": float(e0.max())},
+        "baseline": {"mean_tip_error": _mean(e0), "max_tip_error": _max(e0)},
         "findings": findings,
-        "final": {
-            "mean_tip_error": float(e1.mean()), "max_tip_error": float(e1.max()),
-            "heldout_mean_tip_error": float(e1[held].mean()) if held.any() else float(e1.mean()),
+        "final": {"mean_tip_error": _mean(e1), "max_tip_error": _max(e1),
+                  "heldout_mean_tip_error": chain[-1]},
+        "verdict": verdict,
+        "measurement": [measurement_entry(diag)],
+        "samples": diag.samples | {
+            "heldout": n_held,
+            "heldout_rule": (
+                "held-out: about a quarter of every phase of the recording (a sweep leg in one "
+                "direction, a load level) in contiguous blocks, replayed with all samples; "
+                "outliers and samples without a tip are left out of every held-out figure"),
         },
-        "verdict": findings[0]["effect"] if findings else "none",
+        "unexplained": unexplained,
+        "unexplained_location": diag.unexplained_location or {"text": "", "cable": None, "joint": None},
+        "rejected": [
+            {"effect": r.effect, "round": r.round, "delta_bic": r.delta_bic,
+             "heldout_change": r.heldout_change, "reason": r.reason} for r in sel.rejected],
         "noise": {"tip_std": diag.noise.tip, "tip_floor": diag.noise.tip_floor,
                   "marker_std": diag.noise.markers, "tension_std": diag.noise.tensions},
-        "baseline_heldout_mean_tip_error": float(e0[held].mean()) if held.any() else float(e0.mean()),
+        "baseline_registered": {"mean_tip_error": _mean(e0r), "max_tip_error": _max(e0r),
+                                "heldout_mean_tip_error": chain[0]},
+        "baseline_heldout_mean_tip_error": chain[0],
         "location": diag.location,
     }
+
+
+def fitted_model_text(diag: Diagnosis, report: dict[str, object], source: str) -> str:
+    """The fitted model file: robot, effects, the tracker registration and noise levels."""
+    names = [f["effect"] for f in report["findings"]] or [report["verdict"]]
+    n = diag.noise
+    levels = NoiseLevels(n.tip, n.markers, n.tensions)
+    return model_toml(diag.robot, diag.effects, f"fitted by hrm diagnose {source}: {', '.join(names)}",
+                      Measurement(as_registration(diag.registration), levels))
 
 
 def location_sentences(loc: dict[str, object]) -> list[str]:
@@ -134,15 +200,31 @@ def summary(report: dict[str, object]) -> str:
                            if not k.endswith("_std"))
         lines.append(f"  {f['effect']}: {params}")
         lines.append(f"    {f['evidence']}")
-    if not report["findings"]:
+    floor = report["noise"]["tip_floor"]
+    if not report["findings"] and not report["unexplained"]:
         lines.append(f"  the nominal model fits within the noise "
                      f"(tip noise {report['noise']['tip_std'] * 1e3:.3f} mm per axis)")
+    for m in report["measurement"]:
+        par = m["parameters"]
+        mm = _fmt([x * 1e3 for x in par["translation"]])
+        lines.append(f"measurement: {m['effect']} translation {mm} mm, "
+                     f"rotation {_fmt([float(np.rad2deg(x)) for x in par['rotation']])} deg")
+    s = report["samples"]
+    lines.append(f"samples: {s['used']} of {s['total']} rows used, {s['skipped_rows']} skipped, "
+                 f"{s['missing_tip']} without a tip, {s['outliers']} outliers left out")
     b, fin = report["baseline"], report["final"]
     lines.append(f"tip error before: mean {b['mean_tip_error'] * 1e3:.3f} mm, "
                  f"max {b['max_tip_error'] * 1e3:.3f} mm; "
                  f"after: mean {fin['mean_tip_error'] * 1e3:.3f} mm, "
                  f"max {fin['max_tip_error'] * 1e3:.3f} mm, "
-                 f"held-out mean {fin['heldout_mean_tip_error'] * 1e3:.3f} mm")
+                 f"held-out mean {fin['heldout_mean_tip_error'] * 1e3:.3f} mm "
+                 f"({fin['heldout_mean_tip_error'] / floor:.1f}× the noise floor)")
+    if report["unexplained"]:
+        lines.append("UNEXPLAINED: " + report["unexplained_location"]["text"])
+    if report["rejected"]:
+        lines.append("tried and rejected: " + "; ".join(
+            f"{r['effect']} (ΔBIC {r['delta_bic']:+.0f}, held-out {100 * r['heldout_change']:+.0f} %)"
+            for r in report["rejected"]))
     return "\n".join(lines)
 
 
@@ -151,7 +233,7 @@ def run_diagnosis(p: RobotParams, data: Recording, show_progress: bool = True) -
     from tqdm import tqdm
     with tqdm(desc="diagnose", unit="solve", file=sys.stderr, disable=not show_progress,
               mininterval=0.5) as bar:
-        return ident.diagnose(p, data, progress=bar.update)
+        return diagnose(p, data, progress=bar.update)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -167,9 +249,7 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         Path(args.report).write_text(json.dumps(report, indent=2))
     if args.model_out:
-        names = [f["effect"] for f in report["findings"]] or ["none"]
-        Path(args.model_out).write_text(model_toml(
-            diag.robot, diag.effects, f"fitted by hrm diagnose {args.recording}: {', '.join(names)}"))
+        Path(args.model_out).write_text(fitted_model_text(diag, report, args.recording))
     if args.plots:
         from clients.diagnose_plots import write_plots
         write_plots(Path(args.plots), p, data, diag)

@@ -6,14 +6,20 @@ from pathlib import Path
 
 import numpy as np
 
-from solver.identify import Diagnosis, bend_of
+from solver.diagnosis.locate import bend_of
+from solver.diagnosis.pipeline import Diagnosis
+from solver.diagnosis.registration import as_registration
 from solver.params import RobotParams
 from solver.recording import Recording
 from solver.sqp import kinematic_guess
 
 
 def write_plots(out: Path, p: RobotParams, data: Recording, diag: Diagnosis) -> list[Path]:
-    """tip_error_vs_bend.png, hysteresis.png and (with markers) segment_residuals.png."""
+    """tip_error_vs_bend.png, hysteresis.png and (with markers) segment_residuals.png.
+
+    Predictions are mapped into the tracker frame by their fitted registration; outliers
+    are drawn apart (grey crosses, nominal model) and enter no other series.
+    """
     try:
         import matplotlib
     except ImportError:
@@ -22,17 +28,26 @@ def write_plots(out: Path, p: RobotParams, data: Recording, diag: Diagnosis) -> 
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
+    meas = diag.measured
+    nominal, fitted = diag.nominal_tracker, diag.fitted_tracker
     bend, _ = bend_of(p, diag.nominal.theta)
     deg = np.rad2deg(bend)
-    e0 = np.linalg.norm(data.tip - diag.nominal.tip, axis=1) * 1e3
-    e1 = np.linalg.norm(data.tip - diag.fitted.tip, axis=1) * 1e3
+    e0 = np.linalg.norm(meas.tip - nominal.tip, axis=1) * 1e3
+    e1 = np.linalg.norm(meas.tip - fitted.tip, axis=1) * 1e3
+    raw = np.linalg.norm(data.tip - diag.nominal.tip, axis=1) * 1e3
     paths = []
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.scatter(deg, e0, s=4, label="nominal model")
+    ax.scatter(deg, raw, s=3, color="0.75", label="nominal model, tracker frame as recorded")
+    ax.scatter(deg, e0, s=4, label="nominal model (registered)")
     ax.scatter(deg, e1, s=4, label="fitted model")
+    if diag.outliers.any():
+        ax.scatter(deg[diag.outliers], raw[diag.outliers], s=12, marker="x", color="0.4",
+                   label=f"outliers ({int(diag.outliers.sum())}, left out)")
     ax.axhline(diag.noise.tip_floor * 1e3, color="k", ls="--", lw=1, label="noise floor")
-    ax.set(xlabel="modelled bending angle (deg)", ylabel="tip error (mm)", title="Tip error before and after")
-    ax.legend()
+    top = np.nanpercentile(np.r_[raw[~diag.outliers], e0, e1], 99.5) * 1.3
+    ax.set(xlabel="modelled bending angle (deg)", ylabel="tip error (mm)",
+           title="Tip error before and after", ylim=(0, top))
+    ax.legend(fontsize=7)
     paths.append(out / "tip_error_vs_bend.png")
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
@@ -42,10 +57,13 @@ def write_plots(out: Path, p: RobotParams, data: Recording, diag: Diagnosis) -> 
     cmd_bend, _ = bend_of(p, np.array([kinematic_guess(p, L) for L in data.L]))
     rising = np.gradient(cmd_bend) >= 0
     unloaded = np.linalg.norm(data.F, axis=1) < 1e-3
+    base = diag.registration
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     for ax, (label, ch) in zip(axes, (("nominal model", diag.nominal), ("fitted model", diag.fitted)),
                                strict=True):
-        radial = (np.linalg.norm(data.tip[:, :2], axis=1) - np.linalg.norm(ch.tip[:, :2], axis=1)) * 1e3
+        # measured points mapped into the base frame by the final registration
+        m_base = as_registration(base).to_base(meas.tip)
+        radial = (np.linalg.norm(m_base[:, :2], axis=1) - np.linalg.norm(ch.tip[:, :2], axis=1)) * 1e3
         for mask, name in ((rising, "bending up"), (~rising, "straightening")):
             m = mask & unloaded
             ax.scatter(np.rad2deg(cmd_bend[m]), radial[m], s=4, label=name)
@@ -58,12 +76,13 @@ def write_plots(out: Path, p: RobotParams, data: Recording, diag: Diagnosis) -> 
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
 
-    if data.markers is not None:
+    if meas.markers is not None:
         fig, ax = plt.subplots(figsize=(6, 4))
         seg = np.arange(1, p.n_joints + 1)
-        for label, ch in (("nominal", diag.nominal), ("fitted", diag.fitted)):
-            ax.bar(seg + (0.2 if label == "fitted" else -0.2), 1e3 * np.linalg.norm(
-                data.markers - ch.markers, axis=2).mean(axis=0), width=0.4, label=label)
+        for label, ch in (("nominal", nominal), ("fitted", fitted)):
+            err = np.linalg.norm(meas.markers - ch.markers, axis=2)
+            ax.bar(seg + (0.2 if label == "fitted" else -0.2), 1e3 * np.nanmean(err, axis=0),
+                   width=0.4, label=label)
         ax.set(xlabel="segment (joint) i", ylabel="mean marker error (mm)", title="Per-segment residuals")
         ax.legend()
         paths.append(out / "segment_residuals.png")

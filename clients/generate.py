@@ -1,10 +1,12 @@
 """`hrm generate OUT.csv`: a simulated SPEC §6 recording with hidden physics.
 
     hrm generate out.csv --effect cable_friction=0.1 --effect force_bias=0,0,0.05 \\
-        --noise 1e-4 --seed 0 [--robot ROBOT.toml] [--tip-only]
+        --noise 1e-4 --seed 0 [--robot ROBOT.toml] [--tip-only] \\
+        [--registration 1e-3,0,-5e-4,0,0.02,0] [--dropout 0.02] [--outliers 0.01]
 
 Vector values are comma-separated.  See `solver.generate` for the protocol and how
-each effect is realised.
+each effect is realised, `solver.tracking` for the tracker's registration, dropouts
+and outliers (applied after the physics).
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ import argparse
 
 from clients.recording import write_recording
 from solver.generate import paper_protocol, simulate, truth_from_effects
+from solver.measurement import Registration
 from solver.params import RobotParams
+from solver.tracking import TrackerFaults, track
 
 
 def parse_effects(items: list[str]) -> dict[str, object]:
@@ -28,6 +32,24 @@ def parse_effects(items: list[str]) -> dict[str, object]:
     return out
 
 
+def parse_floats(text: str | None, size: int, what: str) -> tuple[float, ...] | None:
+    """`size` comma-separated numbers, or None."""
+    if text is None:
+        return None
+    parts = [float(v) for v in text.split(",")]
+    if len(parts) != size:
+        raise ValueError(f"{what} wants {size} comma-separated numbers, got {text!r}")
+    return tuple(parts)
+
+
+def tracker_faults(args: argparse.Namespace) -> TrackerFaults:
+    """The measurement-side options as `TrackerFaults`."""
+    reg = parse_floats(args.registration, 6, "--registration")
+    size = parse_floats(args.outlier_size, 2, "--outlier-size")
+    return TrackerFaults(Registration(reg[:3], reg[3:]) if reg else Registration(),
+                         args.dropout, args.outliers, size or (3e-3, 8e-3))
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of `hrm generate`."""
     p = RobotParams.from_toml(args.robot) if args.robot else RobotParams()
@@ -35,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     sched = paper_protocol(sweep_time=args.sweep_time, step_time=args.step_time)
     sim = simulate(p, truth, sched, dt=args.dt, noise=args.noise,
                    tension_noise=args.tension_noise, seed=args.seed)
+    sim = track(sim, tracker_faults(args), seed=args.seed)
     tip_only = args.tip_only
     write_recording(args.out, sim.t, sim.L, sim.F, sim.tip,
                     None if tip_only else sim.T, None if tip_only else sim.markers)
@@ -62,5 +85,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sp.add_argument("--sweep-time", type=float, default=4.0, help="time per 0-90 deg leg (s)")
     sp.add_argument("--step-time", type=float, default=0.5, help="time per load level (s)")
     sp.add_argument("--tip-only", action="store_true", help="record no markers or tensions")
+    sp.add_argument("--registration", metavar="TX,TY,TZ,RX,RY,RZ",
+                    help="tracker frame: p_tracker = R·p_base + t, t in m, R's rotation vector in rad")
+    sp.add_argument("--dropout", type=float, default=0.0,
+                    help="fraction of rows whose tip and markers are missing (empty cells)")
+    sp.add_argument("--outliers", type=float, default=0.0,
+                    help="fraction of samples whose tip (and one marker) is a few mm off")
+    sp.add_argument("--outlier-size", metavar="MIN,MAX",
+                    help="outlier distance range (m), default 3e-3,8e-3")
     sp.set_defaults(func=run)
 

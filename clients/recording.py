@@ -2,8 +2,10 @@
 
 Columns: `t` (s, any origin, increasing), `L_0..L_3` (m), `F_x, F_y, F_z` (N, base
 frame), `tip_x, tip_y, tip_z` (m, measured), optional `T_0..T_3` (N) and
-`m{i}_x, m{i}_y, m{i}_z` for i = 1..n (m).  Any other column is kept, as floats,
-in `Recording.extra` (for example the estimate columns `hrm record` adds).
+`m{i}_x, m{i}_y, m{i}_z` for i = 1..n (m).  Measured cells may be empty or `nan` (gaps);
+a row with a missing input or a time not after the previous row's is skipped, counted.
+Any other column is kept, as floats, in `Recording.extra` (e.g. the `est_*` columns of
+`hrm record`).
 """
 
 from __future__ import annotations
@@ -27,30 +29,69 @@ def marker_columns(n: int) -> list[str]:
     return [f"m{i}_{a}" for i in range(1, n + 1) for a in XYZ]
 
 
-def read_recording(path: str | Path) -> Recording:
-    """Load a SPEC §6 CSV; ValueError naming the file and the problem if it is not one."""
-    with open(path, newline="") as fh:
-        header = next(csv.reader(fh), None)
-    if not header:
-        raise ValueError(f"{path}: empty file, expected a header row")
-    header = [h.strip() for h in header]
-    missing = [c for c in REQUIRED if c not in header]
-    if missing:
-        raise ValueError(f"{path}: missing required column(s) {', '.join(missing)}")
+INPUTS = REQUIRED[:8]
+
+
+def _cell(path: str | Path, row: int, column: str, text: str) -> float:
+    """One cell as a float: empty or `nan` is missing (nan); anything else unreadable or
+    infinite is a ValueError naming the row and the column."""
+    text = text.strip()
+    if not text:
+        return float("nan")
     try:
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    except ValueError as exc:
-        raise ValueError(f"{path}: not a numeric CSV: {exc}") from None
-    if data.shape[1] != len(header):
-        raise ValueError(f"{path}: {data.shape[1]} values per row but {len(header)} columns")
+        v = float(text)
+    except ValueError:
+        raise ValueError(f"{path}: data row {row} (line {row + 2}), column {column}: "
+                         f"{text!r} is not a number") from None
+    if np.isinf(v):
+        raise ValueError(f"{path}: data row {row} (line {row + 2}), column {column}: "
+                         f"{text!r} is not finite")
+    return v
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Load a SPEC §6 CSV; ValueError naming the file, row and column if it is not one.
+
+    Measured cells (`tip_*`, `T_*`, `m*_*`) may be empty or `nan` (a gap: the sample keeps
+    its other channels).  A row with a missing input (`t`, `L_*`, `F_*`), or whose `t` is
+    not after the previous kept row's, is skipped and listed in `Recording.skipped_rows`.
+    """
+    with open(path, newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if not header:
+            raise ValueError(f"{path}: empty file, expected a header row")
+        header = [h.strip() for h in header]
+        missing = [c for c in REQUIRED if c not in header]
+        if missing:
+            raise ValueError(f"{path}: missing required column(s) {', '.join(missing)}")
+        values: list[list[float]] = []
+        for row, cells in enumerate(reader):
+            if not cells or all(not c.strip() for c in cells):
+                continue  # a blank line
+            if len(cells) != len(header):
+                raise ValueError(f"{path}: data row {row} (line {row + 2}) has {len(cells)} values "
+                                 f"but the header has {len(header)} columns")
+            values.append([row] + [_cell(path, row, c, x) for c, x in zip(header, cells, strict=True)])
+    data = np.asarray(values, dtype=float).reshape(-1, len(header) + 1)
+    file_rows, data = data[:, 0].astype(int), data[:, 1:]
     col = {name: data[:, i] for i, name in enumerate(header)}
+    inputs = np.column_stack([col[c] for c in INPUTS])
+    keep = np.isfinite(inputs).all(axis=1)
+    t_all, last = col["t"], -np.inf
+    for i in np.flatnonzero(keep):  # a time not after the previous kept sample's is skipped
+        if t_all[i] <= last:
+            keep[i] = False
+        else:
+            last = t_all[i]
+    if not keep.any():
+        raise ValueError(f"{path}: no usable rows (every row lacks an input or a later time)")
+    col = {name: v[keep] for name, v in col.items()}
 
     def block(names: list[str] | tuple[str, ...]) -> np.ndarray:
         return np.column_stack([col[c] for c in names])
 
     t = col["t"]
-    if np.any(np.diff(t) <= 0):
-        raise ValueError(f"{path}: column t must be increasing")
     T = None
     if any(c in col for c in TENSIONS):
         if not all(c in col for c in TENSIONS):
@@ -67,7 +108,7 @@ def read_recording(path: str | Path) -> Recording:
     known = set(REQUIRED) | set(TENSIONS) | set(marker_names)
     extra = {c: col[c] for c in header if c not in known}
     return Recording(t, block(REQUIRED[1:5]), block(REQUIRED[5:8]), block(REQUIRED[8:11]),
-                     T, markers, extra)
+                     T, markers, extra, file_rows[keep], tuple(int(r) for r in file_rows[~keep]))
 
 
 def write_recording(
@@ -100,5 +141,8 @@ def write_recording(
     if n > 1 and np.any(np.diff(t) <= 0):
         raise ValueError("t must be increasing")
     path = Path(path)
-    np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+    with open(path, "w", newline="") as fh:  # a missing value (nan) is an empty cell
+        fh.write(",".join(names) + "\n")
+        for row in data:
+            fh.write(",".join("" if np.isnan(v) else f"{v:.17g}" for v in row) + "\n")
     return path

@@ -13,6 +13,7 @@ import pytest
 
 from clients.diagnose import build_report
 from solver import identify
+from solver.diagnosis.pipeline import diagnose as run_diagnose
 from solver.cables import cable_lengths
 from solver.effects import Effects
 from solver.generate import paper_protocol, simulate, truth_from_effects
@@ -31,7 +32,7 @@ def diagnose(effects: dict, tip_only: bool = False, seed: int = 1, dt: float = 0
     data = Recording.of(sim)
     if tip_only:
         data = Recording(data.t, data.L, data.F, data.tip)
-    diag = identify.diagnose(P, data, max_fit_samples=120)
+    diag = run_diagnose(P, data, max_fit_samples=120)
     report = build_report(data, diag)
     report["_diag"] = diag
     return report
@@ -139,7 +140,7 @@ def test_friction_of_a_plain_capstan_simulator():
     """Friction whose slide follows the command alone is recognised as such and its μ
     recovered closely, with the slide rule written to the model the service runs."""
     data = plain_capstan_recording(0.12)
-    diag = identify.diagnose(P, data, max_fit_samples=120)
+    diag = run_diagnose(P, data, max_fit_samples=120)
     rep = build_report(data, diag)
     assert rep["verdict"] == "cable_friction"
     par = params_of(rep, "cable_friction")

@@ -1,0 +1,59 @@
+"""Held-out blocks that cover every part of a recording (stratified).
+
+Each sample gets a stratum from its inputs alone: the commanded bend growing, shrinking
+or held; the bending direction (quadrant of (Θ_x, Θ_y), or straight); loaded or not.
+A *phase* is a run of samples with one stratum (one leg of a sweep in one direction,
+one load level at one pose).  Every phase is cut into `every` contiguous parts and one
+of them is held out, a different one from phase to phase; a phase too short to cut is
+held out whole every `every`-th time.  So sweeps in each direction, bending up and down,
+and every load are all represented, in about 1/`every` of the samples.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..params import RobotParams
+from ..sqp import kinematic_guess
+
+#: a bend change per sample below this (rad) counts as held
+STILL_BEND = 1e-5
+#: a bend below this (rad) counts as straight
+STRAIGHT = np.deg2rad(3.0)
+#: a tip load above this (N) counts as loaded
+LOADED = 0.02
+
+
+def commanded_bend(p: RobotParams, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bend |(Θ_x, Θ_y)| (rad) and direction atan2(Θ_y, Θ_x) (rad) of the kinematic
+    configuration matching each command (N,4)."""
+    theta = np.array([kinematic_guess(p, x) for x in L])
+    bx, by = theta[:, 0::2].sum(axis=1), theta[:, 1::2].sum(axis=1)
+    return np.hypot(bx, by), np.arctan2(by, bx)
+
+
+def strata(p: RobotParams, L: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Stratum code per sample (N,): motion (0 held, 1 growing, 2 shrinking) × direction
+    (0 straight, 1-4 quadrant) × load (0 unloaded, 1 loaded)."""
+    bend, direction = commanded_bend(p, L)
+    d = np.diff(bend, prepend=bend[:1])
+    motion = np.where(d > STILL_BEND, 1, np.where(d < -STILL_BEND, 2, 0))
+    quadrant = np.where(bend < STRAIGHT, 0, 1 + ((np.rad2deg(direction) + 45.0) % 360 // 90).astype(int))
+    loaded = (np.linalg.norm(F, axis=1) > LOADED).astype(int)
+    return motion * 10 + quadrant * 2 + loaded
+
+
+def heldout_blocks(codes: np.ndarray, every: int = 4) -> np.ndarray:
+    """Held-out mask (N,) over phases of equal stratum codes (see the module)."""
+    n = codes.shape[0]
+    starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
+    ends = np.r_[starts[1:], n]
+    held = np.zeros(n, dtype=bool)
+    for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        m = b - a
+        if m >= 2 * every:
+            part = k % every
+            held[a + part * m // every: a + (part + 1) * m // every] = True
+        elif k % every == every - 1:
+            held[a:b] = True
+    return held

@@ -1,0 +1,162 @@
+"""Beyond the effect library: which extra moments would make the measured shapes
+equilibria, read on a dictionary of physically named terms.
+
+At the final model's equilibrium θ* of each sample an extra joint moment m (n,) moves the
+shape by dθ = -K⁻¹·m (K = ∂M/∂θ on the free joints), the predicted tip by J_tipᵀ·dθ, the
+markers by J_mᵀ·dθ and the tensions by k·∂l/∂θ·dθ (plus any direct tension change).
+The residual the final model leaves, r ≈ -C·m, therefore *is* the data about the missing
+moments: with markers, m̂ = -(CᵀC)⁻¹Cᵀr is the inverse statics of the measured shape
+(the measured markers give the measured joint angles), and regressing m̂ on candidate
+moment patterns φ with weight CᵀC is the same as regressing r on -C·φ.  That is done
+sparsely: orthogonal matching pursuit over the dictionary, a term added while it lowers
+the BIC by more than 10, at most `MAX_TERMS`.
+
+Dictionary (φ per sample; coefficient units in brackets): a restoring moment at joint i,
+-θ_i (N·m/rad); a constant moment at joint i (N·m); a tension offset on cable j, which
+also changes the measured tension (N); a constant friction force on cable j against its
+slide, s_j·∂l_j/∂θ (N); capstan friction on cable j, s_j·T_j·β·∂l_j/∂θ (-); a constant
+tip force along x, y, z (N); a tip-load scale, J_tip·F (-); a weight on every marker point
+along x, y, z (N).  The terms propose; the fitted effects decide the verdict.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..identify import build, inputs_at, slide_directions
+from ..kinematics import cross
+from ..params import RobotParams
+from ..recording import Recording
+from ..sqp import joints_on_stops
+from ..statics import combine_terms, configuration_terms
+from .fit import Fit
+from .noise import Noise
+from .registration import map_derivatives
+
+MAX_TERMS = 4
+BIC_STEP = 10.0
+AXES = "xyz"
+
+
+@dataclass(frozen=True)
+class Term:
+    """A dictionary term: its name, what it means, the unit of its coefficient, and the
+    cable (0-3) or joint (1-n) it belongs to."""
+
+    name: str
+    meaning: str
+    unit: str
+    cable: int | None = None
+    joint: int | None = None
+
+
+def dictionary(n: int) -> list[Term]:
+    """The candidate terms for a robot of n joints (in the column order of `_patterns`)."""
+    terms = [Term(f"joint_{i}_stiffness", f"a restoring moment at joint {i} (joint {i} stiffer "
+                  "than the rest)", "N·m/rad", joint=i) for i in range(1, n + 1)]
+    terms += [Term(f"joint_{i}_moment", f"a constant moment at joint {i} (a rest-angle offset or "
+                   "a fouled joint)", "N·m", joint=i) for i in range(1, n + 1)]
+    terms += [Term(f"cable_{j}_tension", f"cable {j}'s tension off by a constant (a zeroing or "
+                   "length offset)", "N", cable=j) for j in range(4)]
+    terms += [Term(f"cable_{j}_coulomb", f"a constant friction force on cable {j} against its "
+                   "slide", "N", cable=j) for j in range(4)]
+    terms += [Term(f"cable_{j}_capstan", f"friction proportional to cable {j}'s tension and wrap "
+                   "(capstan)", "-", cable=j) for j in range(4)]
+    terms += [Term(f"tip_force_{a}", f"a constant tip force along {a} (a force-sensor bias or a "
+                   "tip mass)", "N") for a in AXES]
+    terms += [Term("load_scale", "the tip load scaled (a force-sensor gain)", "-")]
+    terms += [Term(f"weight_{a}", f"a weight along {a} on every segment (gravity-like)", "N")
+              for a in AXES]
+    return terms
+
+
+def _patterns(
+    theta: np.ndarray, T: np.ndarray, G: np.ndarray, J_tip: np.ndarray, F: np.ndarray,
+    s: np.ndarray, Jm: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Moment patterns Φ (n, m) and direct tension changes (4, m) of every term at one sample:
+    θ (n,), tensions (4,), ∂l/∂θ (n,4), J_tip (n,3), F (3,), slides s (4,), marker point
+    Jacobians Jm[s, b] = ω_b × (m_s - c_b) (n,n,3)."""
+    n = theta.shape[0]
+    wrap = np.cumsum(np.abs(theta)) - np.abs(theta) / 2
+    phi = [np.diag(-theta), np.eye(n), -G, s[None, :] * G, (s * T)[None, :] * wrap[:, None] * G,
+           J_tip, (J_tip @ F)[:, None], Jm.sum(axis=0)]
+    Phi = np.concatenate(phi, axis=1)
+    direct = np.zeros((4, Phi.shape[1]))
+    direct[:, 2 * n:2 * n + 4] = np.eye(4)
+    return Phi, direct
+
+
+def explain_residual(
+    p: RobotParams, data: Recording, idx: np.ndarray, final: Fit, slide: np.ndarray, noise: Noise,
+) -> list[dict[str, object]]:
+    """The few dictionary terms that explain the residual the final fit leaves on samples
+    idx (its fitting subsample), with their coefficients and the fraction of the residual
+    (normalised SSE) each removes."""
+    var = build(p, final.names, final.values)
+    q = var.p
+    n = q.n_joints
+    L_all, F_all = inputs_at(data, idx, var.delay)
+    F_all = F_all + var.extra_force
+    s_cmd = slide_directions(data.L)[idx]
+    lower_tri = np.tril(np.ones((n, n), dtype=bool))
+    nu = final.registration
+    rows = []
+    for k in range(idx.size):
+        geo = configuration_terms(q, final.channels.theta[k])
+        terms = combine_terms(q, geo, L_all[k], F_all[k], "base", var.effects, slide[idx[k]])
+        fk = geo.frames
+        Jm = cross(fk.axes[None, :, :], fk.markers[:, None, :] - fk.contacts[None, :, :])
+        Jm = np.where(lower_tri[:, :, None], Jm, 0.0)  # (s, b, 3)
+        Phi, direct = _patterns(geo.theta, terms.tensions, geo.dg, geo.tip_jacobian, F_all[k],
+                                s_cmd[k], Jm)
+        free = ~joints_on_stops(terms.moments, geo.theta, q.joint_limit)
+        dth = np.zeros_like(Phi)
+        try:
+            dth[free] = -np.linalg.solve(terms.stiffness[np.ix_(free, free)], Phi[free])
+        except np.linalg.LinAlgError:
+            dth[free] = -np.linalg.lstsq(terms.stiffness[np.ix_(free, free)], Phi[free], rcond=None)[0]
+        parts = [map_derivatives((geo.tip_jacobian.T @ dth)[None], nu)[0] / noise.tip]
+        if noise.markers is not None:
+            dm = np.einsum("sbx,bp->sxp", Jm, dth)
+            parts.append(map_derivatives(dm, nu).reshape(-1, Phi.shape[1]) / noise.markers)
+        if noise.tensions is not None:
+            taut = terms.tensions > 0
+            parts.append((direct + (q.k * taut)[:, None] * (geo.dg.T @ dth)) / noise.tensions)
+        rows.append(np.concatenate(parts, axis=0))
+    X = np.concatenate(rows, axis=0)  # (samples·m, terms): predicted residual change per unit
+    r = final.residual.reshape(-1)
+    X = X * (r != 0)[:, None]  # missing measurements carry no information
+    return _pursuit(X, r, dictionary(n))
+
+
+def _pursuit(X: np.ndarray, r: np.ndarray, terms: list[Term]) -> list[dict[str, object]]:
+    """Orthogonal matching pursuit of r on the columns of X with a BIC stop."""
+    m = int(np.count_nonzero(r)) or 1
+    norms = np.linalg.norm(X, axis=0)
+    usable = norms > 1e-12 * max(norms.max(), 1e-300)
+    chosen: list[int] = []
+    sse = float(r @ r)
+    total = sse
+    out = []
+    coef = np.zeros(0)
+    while len(chosen) < MAX_TERMS:
+        res = r - (X[:, chosen] @ coef if chosen else 0.0)
+        score = np.where(usable, np.abs(X.T @ res) / np.maximum(norms, 1e-300), -1.0)
+        score[chosen] = -1.0
+        j = int(np.argmax(score))
+        if score[j] <= 0:
+            break
+        trial = [*chosen, j]
+        c = np.linalg.lstsq(X[:, trial], r, rcond=None)[0]
+        sse_new = float(np.sum((r - X[:, trial] @ c) ** 2))
+        bic_gain = m * np.log(max(sse_new, 1e-300) / max(sse, 1e-300)) + np.log(m)
+        if bic_gain > -BIC_STEP:
+            break
+        out.append((j, (sse - sse_new) / max(total, 1e-300)))
+        chosen, coef, sse = trial, c, sse_new
+    return [{"term": terms[j].name, "meaning": terms[j].meaning, "value": float(coef[i]),
+             "unit": terms[j].unit, "cable": terms[j].cable, "joint": terms[j].joint,
+             "explained": float(frac)} for i, (j, frac) in enumerate(out)]

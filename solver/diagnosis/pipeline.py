@@ -1,0 +1,193 @@
+"""The whole diagnosis of one recording: `diagnose`.
+
+1. the nominal model replayed on every sample (continuation);
+2. outliers (jumps away from the neighbours) set aside as gaps, noise levels from the data;
+3. held-out blocks stratified by motion, bending direction and load; the fits use every
+   s-th sample (at most `max_fit_samples`);
+4. the search over the effect library, every model with the tracker registration;
+5. every accepted model replayed on every sample: held-out figures, improvements;
+6. when the final model stays above twice the noise floor: where the rest lives, and the
+   dictionary terms that would explain it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..effects import SLIDE_RULES, Effects
+from ..identify import Channels, physical_model, replay, slide_directions
+from ..params import RobotParams
+from ..recording import Recording
+from .fit import mapped
+from .heldout import heldout_blocks, strata
+from .inverse_statics import explain_residual
+from .locate import locate, unexplained_location
+from .noise import Noise, estimate_noise, robust_sigma
+from .outliers import point_outliers
+from .select import BIC_TIE, Selection, chain, refit, select_effects
+
+#: smallest position noise (m) the outlier test assumes: no tracker resolves better
+OUTLIER_SIGMA_FLOOR = 1e-6
+#: the final model explains the recording when its held-out mean tip error is at most
+#: this many times the noise floor
+EXPLAINED = 2.0
+#: at most this many outlier rows are listed
+MAX_ROWS = 100
+
+
+@dataclass
+class Diagnosis:
+    """Everything `hrm diagnose` reports.
+
+    noise; nominal and fitted predictions on every sample (base frame); the tracker
+    registration ν = (t, ρ) of the nominal (`baseline_registration`) and of the final
+    model, with its std; the held-out mask; the search; the nominal model's location;
+    the fitted physical model; the measured data with outliers set to `nan` (`measured`)
+    and the outlier mask; sample counts; held-out mean tip errors of the nominal model and
+    of each accepted step, from full replays; whether the final model leaves more than
+    the noise, where, and the dictionary terms that would explain it.
+    """
+
+    noise: Noise
+    nominal: Channels
+    fitted: Channels
+    baseline_registration: np.ndarray
+    registration: np.ndarray
+    registration_std: np.ndarray
+    heldout: np.ndarray
+    selection: Selection
+    location: dict[str, object]
+    robot: RobotParams
+    effects: Effects
+    measured: Recording
+    outliers: np.ndarray
+    samples: dict[str, object]
+    chain_heldout: list[float]
+    unexplained: bool = False
+    unexplained_location: dict[str, object] | None = None
+    candidates: list[dict[str, object]] = field(default_factory=list)
+
+    @property
+    def nominal_tracker(self) -> Channels:
+        """The nominal prediction in the tracker frame (its own registration)."""
+        return mapped(self.nominal, self.baseline_registration)
+
+    @property
+    def fitted_tracker(self) -> Channels:
+        """The fitted prediction in the tracker frame."""
+        return mapped(self.fitted, self.registration)
+
+
+def remove_outliers(data: Recording, nominal: Channels) -> tuple[Recording, np.ndarray]:
+    """`data` with outlying tip and marker points set to `nan`, and the mask of samples
+    that had one (`outliers.point_outliers` against the nominal model)."""
+    s = max(robust_sigma(data.tip - nominal.tip), OUTLIER_SIGMA_FLOOR)
+    bad_tip = point_outliers(data.tip, nominal.tip, s)
+    tip = np.where(bad_tip[:, None], np.nan, data.tip)
+    bad = bad_tip.copy()
+    markers = data.markers
+    if markers is not None:
+        sm = max(robust_sigma((markers - nominal.markers).reshape(len(data), -1)), OUTLIER_SIGMA_FLOOR)
+        bad_m = point_outliers(markers, nominal.markers, sm)
+        markers = np.where(bad_m[:, :, None], np.nan, markers)
+        bad |= bad_m.any(axis=1)
+    return data.with_measured(tip, markers, data.T), bad
+
+
+def fit_subsample(n_samples: int, max_fit_samples: int) -> np.ndarray:
+    """Every s-th sample, s chosen so that at most `max_fit_samples` remain."""
+    return np.arange(0, n_samples, max(1, int(np.ceil(n_samples / max_fit_samples))))
+
+
+def heldout_tip_error(data: Recording, pred: Channels, held: np.ndarray) -> float:
+    """Mean tip error (m) over held-out samples with a measured tip (outliers excluded)."""
+    err = np.linalg.norm(data.tip - pred.tip, axis=1)
+    use = held & np.isfinite(err)
+    return float(err[use].mean()) if use.any() else float("nan")
+
+
+def _friction_slide_rule(
+    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, noise: Noise,
+    sel: Selection, holes: np.ndarray, command: np.ndarray,
+    progress: Callable[[int], None] | None,
+) -> tuple[Selection, np.ndarray, str]:
+    """Which slide rule the friction follows: the chosen model refitted with the cables'
+    slides from the command alone replaces the per-hole fit when it explains the
+    training data better by more than `BIC_TIE` (same parameters, so the BIC compares SSE)."""
+    final = sel.final
+    other = refit(p, final.names, data, idx, train, command, noise, final, progress)
+    if other.bic < final.bic - BIC_TIE:
+        return replace(sel, steps=chain(p, data, idx, train, command, noise, other, progress)), \
+            command, SLIDE_RULES[1]
+    return sel, holes, SLIDE_RULES[0]
+
+
+def _samples(data: Recording, outliers: np.ndarray) -> dict[str, object]:
+    """SPEC §7 `samples`."""
+    rows = data.rows[outliers]
+    return {"total": data.total_rows, "used": len(data), "skipped_rows": len(data.skipped_rows),
+            "missing_tip": int(data.tip_missing.sum()), "outliers": int(outliers.sum()),
+            "outlier_rows": [int(r) for r in rows[:MAX_ROWS]]}
+
+
+def diagnose(
+    p: RobotParams,
+    data: Recording,
+    max_fit_samples: int = 160,
+    progress: Callable[[int], None] | None = None,
+) -> Diagnosis:
+    """Baseline, location, attribution, registration and the fitted model for `data`."""
+    N = len(data)
+    every = np.arange(N)
+    use_m = data.markers is not None and bool(np.isfinite(data.markers).any())
+    use_T = data.T is not None and bool(np.isfinite(data.T).any())
+    slide0 = slide_directions(data.L)
+    nominal = replay(p, (), np.zeros(0), data, every, slide0, False, use_m, progress).channels
+    slide = slide_directions(data.L, p, nominal.theta, nominal.tensions)
+    clean, outliers = remove_outliers(data, nominal)
+    if not use_m:
+        clean = clean.with_measured(clean.tip, None, clean.T)
+    if not use_T:
+        clean = clean.with_measured(clean.tip, clean.markers, None)
+    noise = estimate_noise(clean, nominal, use_m, use_T)
+    held = heldout_blocks(strata(p, data.L, data.F))
+    idx = fit_subsample(N, max_fit_samples)
+    train = ~held[idx]
+    sel = select_effects(p, clean, idx, train, slide, noise, progress=progress,
+                         theta_start=nominal.theta[idx])
+    rule = SLIDE_RULES[0]
+    if "cable_friction" in sel.final.names:
+        sel, slide, rule = _friction_slide_rule(p, clean, idx, train, noise, sel, slide, slide0,
+                                                progress)
+    final = sel.final
+    robot, effects = physical_model(p, final.names, final.values)
+    if "cable_friction" in final.names:
+        effects = replace(effects, cable_friction_slide=rule)
+    base_nu = sel.baseline.registration
+    chain_held = [heldout_tip_error(clean, mapped(nominal, base_nu), held)]
+    fitted = nominal
+    for step in sel.steps:
+        fitted = replay(p, step.names, step.values, clean, every, slide, False, use_m, progress,
+                        nominal.theta).channels
+        chain_held.append(heldout_tip_error(clean, mapped(fitted, step.registration), held))
+    diag = Diagnosis(noise, nominal, fitted, base_nu, final.registration, final.registration_std,
+                     held, sel, locate(p, clean, mapped(nominal, base_nu)), robot, effects, clean,
+                     outliers, _samples(data, outliers), chain_held)
+    if chain_held[-1] > EXPLAINED * noise.tip_floor:
+        diag.unexplained = True
+        where = unexplained_location(locate(p, clean, diag.fitted_tracker), noise, chain_held[-1])
+        diag.candidates = explain_residual(p, clean, idx, final, slide, noise)
+        where["candidates"] = diag.candidates
+        for key in ("cable", "joint"):
+            if where[key] is None:
+                where[key] = next((c[key] for c in diag.candidates if c[key] is not None), None)
+        if diag.candidates:
+            where["text"] += " Terms that would explain the rest: " + "; ".join(
+                f"{c['meaning']} ({c['value']:.3g} {c['unit']}, {100 * c['explained']:.0f} % of "
+                "the residual)" for c in diag.candidates) + "."
+        diag.unexplained_location = where
+    return diag
+
