@@ -44,7 +44,7 @@ def outlier_and_dropout_rows(n: int, faults: TrackerFaults, seed: int) -> tuple[
     """Sorted row indices of the dropouts and of the outliers (disjoint)."""
     rng = np.random.default_rng(seed)
     order = rng.permutation(n)
-    k_drop, k_out = int(round(faults.dropout * n)), int(round(faults.outliers * n))
+    k_drop, k_out = round(faults.dropout * n), round(faults.outliers * n)
     return np.sort(order[:k_drop]), np.sort(order[k_drop:k_drop + k_out])
 
 

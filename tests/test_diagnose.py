@@ -13,8 +13,8 @@ import pytest
 
 from clients.diagnose import build_report
 from solver import identify
-from solver.diagnosis.pipeline import diagnose as run_diagnose
 from solver.cables import cable_lengths
+from solver.diagnosis.pipeline import diagnose as run_diagnose
 from solver.effects import Effects
 from solver.generate import paper_protocol, simulate, truth_from_effects
 from solver.kinematics import kinematic_angles

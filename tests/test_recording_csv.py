@@ -38,7 +38,12 @@ def test_minimal_recording_has_no_optional_parts(tmp_path: Path) -> None:
     ("", "empty"),
     ("t,L_0,L_1,L_2,L_3,F_x,F_y,F_z,tip_x,tip_y\n", "missing required column(s) tip_z"),
     ("t,L_0,L_1,L_2,L_3,F_x,F_y,F_z,tip_x,tip_y,tip_z\n1,0,0,0,0,0,0,0,0,0,0\n"
-     "0,0,0,0,0,0,0,0,0,0,0\n", "increasing"),
+     "0,0,0,0,0,0,0,0,0,0,0\n2,0,0,0,0,0,0,0,0,0,abc\n", "data row 2 (line 4), column tip_z: 'abc'"),
+    ("t,L_0,L_1,L_2,L_3,F_x,F_y,F_z,tip_x,tip_y,tip_z\n0,0,0,0,0,0,0,0,0,0,inf\n",
+     "data row 0 (line 2), column tip_z: 'inf' is not finite"),
+    ("t,L_0,L_1,L_2,L_3,F_x,F_y,F_z,tip_x,tip_y,tip_z\n0,0,0,0,0,0,0,0,0,0\n",
+     "data row 0 (line 2) has 10 values"),
+    ("t,L_0,L_1,L_2,L_3,F_x,F_y,F_z,tip_x,tip_y,tip_z\n,0,0,0,0,0,0,0,0,0,0\n", "no usable rows"),
     ("t,L_0,L_1,L_2,L_3,F_x,F_y,F_z,tip_x,tip_y,tip_z,m1_x\n0,0,0,0,0,0,0,0,0,0,0,0\n",
      "marker columns"),
 ])
@@ -48,3 +53,33 @@ def test_bad_files_are_refused(tmp_path: Path, text: str, words: str) -> None:
     with pytest.raises(ValueError, match=r"bad\.csv") as info:
         read_recording(path)
     assert words in str(info.value)
+
+
+def test_gaps_are_kept_and_rows_without_inputs_skipped(tmp_path: Path) -> None:
+    """SPEC §6: an empty or nan measured cell is a gap (the sample keeps its other channels);
+    a row with a missing input, or whose t is not after the previous row's, is skipped and
+    counted."""
+    rng = np.random.default_rng(1)
+    n = 12
+    t, L, F, tip = np.arange(n) * 0.1, rng.random((n, 4)), rng.random((n, 3)), rng.random((n, 3))
+    T, m = rng.random((n, 4)), rng.random((n, 2, 3))
+    tip[3] = np.nan  # a tracker dropout: written as empty cells
+    m[5, 1] = np.nan  # one marker out of view
+    T[7, 2] = np.nan
+    path = write_recording(tmp_path / "g.csv", t, L, F, tip, T, m)
+    lines = path.read_text().splitlines()
+    assert lines[4].split(",")[8:11] == ["", "", ""]
+    cells = lines[9].split(",")
+    cells[2] = "nan"  # row 8: a missing command
+    lines[9] = ",".join(cells)
+    cells = lines[11].split(",")
+    cells[0] = "0.5"  # row 10: t goes back
+    lines[11] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    r = read_recording(path)
+    assert len(r) == n - 2 and r.skipped_rows == (8, 10) and r.total_rows == n
+    assert list(r.rows) == [0, 1, 2, 3, 4, 5, 6, 7, 9, 11]
+    assert r.tip_missing.tolist() == [k == 3 for k in range(n - 2)]
+    assert np.isnan(r.markers[5, 1]).all() and np.isfinite(r.markers[5, 0]).all()
+    assert np.isnan(r.T[7, 2]) and np.isfinite(r.T[7, [0, 1, 3]]).all()
+    np.testing.assert_array_equal(r.L[8], L[9])
