@@ -33,9 +33,11 @@ def replay(pub: RobotPublisher, rec: Recording, speed: float = 1.0, rate: float 
             if delay > 0:
                 time.sleep(delay)
         pub.force(rec.F[k])
-        pub.lengths(rec.L[k], None if rec.T is None else rec.T[k])
+        T = None if rec.T is None or not np.isfinite(rec.T[k]).all() else rec.T[k]  # a gap: none
+        pub.lengths(rec.L[k], T)
         if measured:
-            pub.markers(rec.tip[k], None if rec.markers is None else rec.markers[k])
+            tip = rec.tip[k] if np.isfinite(rec.tip[k]).all() else None  # a tracker dropout
+            pub.markers(tip, None if rec.markers is None else rec.markers[k])
     return len(rec)
 
 

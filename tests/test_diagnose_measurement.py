@@ -110,7 +110,7 @@ def test_outliers_are_counted_and_move_nothing():
     messy = recording({"cable_friction": 0.1}, faults, seed=4)
     _, out_rows = outlier_and_dropout_rows(len(clean), faults, 4)
     rep0, _ = run(clean)
-    rep1, diag = run(messy)
+    rep1, _ = run(messy)
     s = rep1["samples"]
     assert s["outliers"] == out_rows.size and sorted(s["outlier_rows"]) == out_rows.tolist()
     assert rep1["verdict"] == rep0["verdict"] == "cable_friction"
