@@ -39,15 +39,11 @@ import sys
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from service.ros_types import ros_joint_names
 from solver.params import RobotParams
 
 #: body radius / hole radius when none is given (4.5 mm width for the 1.8 mm holes of the prototype)
 BODY_RADIUS_FACTOR = 1.25
-
-
-def joint_names(n: int) -> list[str]:
-    """URDF names of the 2n half-angle revolutes: joint_1_a, joint_1_b, ..., joint_n_b."""
-    return [f"joint_{i}_{h}" for i in range(1, n + 1) for h in "ab"]
 
 
 def _num(v: float) -> str:
@@ -113,18 +109,20 @@ def robot_urdf(p: RobotParams, name: str = "hrm", body_radius: float | None = No
     _inertial(base, p.segment_mass, r - h / 2, inertia)
     effort = _num(p.cable_rated_tension * p.hole_radius)
     half_limit = p.joint_limit / 2
+    names = iter(ros_joint_names(n))
     for i in range(1, n + 1):
         axis = "1 0 0" if i % 2 else "0 1 0"
         contact = f"contact_{i}"
         _link(robot, contact)
-        for half, parent, child, z in (("a", f"segment_{i - 1}", contact, 0.0 if i == 1 else -d),
-                                       ("b", contact, f"segment_{i}", 2 * r)):
-            j = _joint(robot, f"joint_{i}_{half}", "revolute", parent, child, z)
+        first = next(names)
+        for joint, parent, child, z in ((first, f"segment_{i - 1}", contact, 0.0 if i == 1 else -d),
+                                       (next(names), contact, f"segment_{i}", 2 * r)):
+            j = _joint(robot, joint, "revolute", parent, child, z)
             ET.SubElement(j, "axis", xyz=axis)
             ET.SubElement(j, "limit", lower=_num(-half_limit), upper=_num(half_limit),
                           effort=effort, velocity="0")
-            if half == "b":
-                ET.SubElement(j, "mimic", joint=f"joint_{i}_a", multiplier="1", offset="0")
+            if joint != first:
+                ET.SubElement(j, "mimic", joint=first, multiplier="1", offset="0")
         seg = _link(robot, f"segment_{i}")  # in {i_down}: lower contact -r, upper h - r
         _cylinder(seg, radius, -r, (max(h, p.tip_offset) if i == n else h) - r)
         _inertial(seg, p.segment_mass, h / 2 - r, inertia)

@@ -10,7 +10,8 @@ import pytest
 import yourdfpy
 
 from clients.cli import main
-from clients.urdf import joint_names, robot_urdf
+from clients.urdf import robot_urdf
+from service.ros_types import ros_joint_names
 from solver import RobotParams, forward_kinematics
 
 RNG = np.random.default_rng(10)
@@ -26,7 +27,9 @@ def test_forward_kinematics_equal_the_solvers(n):
     urdf = _load(robot_urdf(p))
     assert urdf.validate(), urdf.errors
     # the library sees one actuated joint per rolling joint: the b halves follow by their mimic
-    assert urdf.actuated_joint_names == [f"joint_{i}_a" for i in range(1, n + 1)]
+    assert urdf.actuated_joint_names == ros_joint_names(n)[0::2]
+    # and its revolutes are the joints the estimator's joint_states topic names
+    assert [j for j in urdf.joint_names if urdf.joint_map[j].type == "revolute"] == ros_joint_names(n)
     for trial in range(5):
         theta = RNG.uniform(-p.joint_limit, p.joint_limit, n)
         if trial == 0:
@@ -39,8 +42,13 @@ def test_forward_kinematics_equal_the_solvers(n):
         for i in range(1, n + 1):
             M = urdf.get_transform(f"marker_{i}", "segment_0")
             assert np.abs(M[:3, 3] - fk.markers[i - 1]).max() < 1e-12, f"marker {i}"
-            # segment i's frame is {i_down}: its rotation is that of {i_up}
-            assert np.abs(M[:3, :3] - fk.R_up[i]).max() < 1e-12
+            # segment i's frame is {i_down} = D_i = U_i·Tz(d), as the ROS tf topic's estimate/segment_i
+            S = urdf.get_transform(f"segment_{i}", "segment_0")
+            assert np.abs(S[:3, 3] - (fk.o_up[i] + p.d * fk.R_up[i][:, 2])).max() < 1e-12
+            assert np.abs(S[:3, :3] - fk.R_up[i]).max() < 1e-12
+            if i < n:  # its cylinder is centred between its contact points, at its centre of mass
+                centre = S @ urdf.link_map[f"segment_{i}"].visuals[0].origin[:, 3]
+                assert np.abs(centre[:3] - fk.com[i - 1]).max() < 1e-12
 
 
 def test_straight_pose_and_limits():
@@ -48,7 +56,7 @@ def test_straight_pose_and_limits():
     urdf = _load(robot_urdf(p))
     urdf.update_cfg(np.zeros(p.n_joints))
     assert urdf.get_transform("tip", "segment_0")[:3, 3] == pytest.approx([0, 0, p.straight_tip_z], abs=1e-15)
-    for name in joint_names(p.n_joints):
+    for name in ros_joint_names(p.n_joints):
         limit = urdf.joint_map[name].limit
         assert limit.lower == -p.joint_limit / 2 and limit.upper == p.joint_limit / 2
         assert urdf.joint_map[name].axis.tolist() == ([1, 0, 0] if int(name.split("_")[1]) % 2 else [0, 1, 0])
