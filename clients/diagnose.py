@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.bag import add_bag_arguments, bag_topics, is_bag, read_bag
 from clients.recording import read_recording
 from solver.diagnosis.fit import Fit
 from solver.diagnosis.pipeline import Diagnosis, diagnose
@@ -240,9 +241,13 @@ def run(args: argparse.Namespace) -> int:
     """Entry point of `hrm diagnose`."""
     t0 = time.perf_counter()
     p = RobotParams.from_toml(args.robot) if args.robot else RobotParams()
-    data = read_recording(args.recording)
+    data, alignment = (read_bag(args.recording, bag_topics(args)) if is_bag(args.recording)
+                       else (read_recording(args.recording), None))
     diag = run_diagnosis(p, data, not args.quiet)
     report = build_report(data, diag)
+    if alignment is not None:
+        print(alignment.text)
+        report["alignment"] = alignment.details
     report["elapsed_s"] = time.perf_counter() - t0
     print("\n".join(location_sentences(diag.location)))
     print(summary(report))
@@ -267,11 +272,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Compare the model with a SPEC §6 recording, locate the mismatch, fit a "
                     "library of physical effects, choose the simplest set that explains the data "
                     "to its noise, and write the report (SPEC §7), plots and a fitted model file.")
-    sp.add_argument("recording", help="SPEC §6 CSV recording")
+    sp.add_argument("recording", help="SPEC §6 CSV recording, or a rosbag2 bag (.mcap file or bag "
+                                      "directory; see docs/rosbag.md)")
     sp.add_argument("--robot", help="robot TOML file (default: SPEC §1 defaults)")
     sp.add_argument("--report", help="write the JSON report here")
     sp.add_argument("--plots", help="write PNG plots into this directory")
     sp.add_argument("--rerun", help="write a Rerun .rrd file of measured/nominal/fitted shapes")
     sp.add_argument("--model-out", help="write the fitted model file (for hrm serve --model)")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_bag_arguments(sp)
     sp.set_defaults(func=run)

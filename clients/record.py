@@ -1,6 +1,15 @@
-"""`hrm record FILE`: record a robot's traffic (inputs and estimates) to a SPEC §6 CSV.
+"""`hrm record FILE`: record a robot's traffic (inputs and estimates) to a SPEC §6 CSV or a rosbag2.
 
-One row per cable-length command received, in order of their times t:
+FILE ending in .mcap: a rosbag2 MCAP file (`ros2 bag play FILE`, Foxglove, `hrm diagnose`,
+`hrm replay`) holding every message received, as the ROS 2 messages of the live topics
+(docs/rosbag.md): the inputs `cable_lengths` (JointState) and `tip_force` (WrenchStamped),
+the measurements `tip_measured` (PointStamped) and `markers_measured` (PoseArray), and per
+estimate `joint_states`, `tip_pose`, `backbone`, `shape_markers`, `tf` and `diagnostics`.
+Header stamps are the messages' own t, log times their receipt. The estimate's frames need
+the robot's parameters: `--robot-file`, else those the estimator reports on its status
+queryable, else the SPEC §1 defaults (with a warning).
+
+Any other FILE: a CSV, one row per cable-length command received, in order of their times t:
 
 - `t`, `L_*`: the command's message time (s since the epoch) and lengths (m);
   `F_*`: the tip force the estimate used (else the newest one received), base frame, N;
@@ -20,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -28,10 +38,14 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from clients import bag
 from clients.recording import write_recording
 from clients.sim import open_session
+from clients.status import query_fleet
+from service import ros_types as ros
 from service import schema
 from service.config import add_zenoh_arguments
+from solver.params import RobotParams
 
 
 class Recorder:
@@ -44,6 +58,7 @@ class Recorder:
         self._shapes: dict[int, dict[str, Any]] = {}
         self._forces: dict[int, np.ndarray] = {}
         self._force = np.zeros(3)
+        self._force_msgs: list[tuple[float, schema.TipForce]] = []
         self._measurements: list[dict[str, Any]] = []
         handlers = {self.keys.cable_lengths: self._on_command, self.keys.tip_force: self._on_force,
                     self.keys.markers: self._on_markers, self.keys.shape: self._on_shape}
@@ -62,16 +77,19 @@ class Recorder:
     def _on_command(self, payload: bytes) -> None:
         cmd = schema.decode_cable_lengths(payload)
         with self._lock:
-            self.commands.append({"cmd": cmd, "F": self._force, "tip": None, "markers": None})
+            self.commands.append({"cmd": cmd, "F": self._force, "tip": None, "markers": None,
+                                  "received": time.time()})
 
     def _on_force(self, payload: bytes) -> None:
         f = schema.decode_tip_force(payload)
         with self._lock:
             self._force = f.force
             self._forces[f.seq] = f.force
+            self._force_msgs.append((time.time(), f))
 
     def _on_markers(self, payload: bytes) -> None:
         obs = schema.decode_map(payload)
+        obs["received"] = time.time()
         with self._lock:
             self._measurements.append(obs)
 
@@ -81,12 +99,57 @@ class Recorder:
         with self._lock:
             self._shapes[shape["input_seq"]["cable_lengths"]] = shape
 
+    def n_joints(self) -> int | None:
+        """Joints of the estimates received (None before the first)."""
+        with self._lock:
+            shape = next(iter(self._shapes.values()), None)
+        return None if shape is None else len(shape["joint_angles"])
+
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
 
-    def write(self, path: str | Path) -> int:
-        """Write the rows collected so far; returns their number."""
+    def write(self, path: str | Path, params: RobotParams | None = None, namespace: str = "") -> int:
+        """Write what was collected so far: a bag of every message when `path` ends in .mcap
+        (estimates drawn with robot `params`, topics under ROS `namespace`), else CSV rows;
+        returns the number of messages or rows."""
+        if bag.is_bag(path):
+            return bag.write_messages(path, self.bag_messages(params or RobotParams(), namespace))
+        return self._write_csv(path)
+
+    def bag_messages(self, params: RobotParams, namespace: str = "") -> list[tuple[float, str, Any]]:
+        """Every message collected as (receipt time s, ROS topic, ROS message); measurements
+        whose fields are not 3-vectors / (n, 3) arrays are left out."""
+        with self._lock:
+            commands = list(self.commands)
+            forces = list(self._force_msgs)
+            measurements = list(self._measurements)
+            shapes = list(self._shapes.values())
+        topics = bag.BagTopics.of(namespace)
+        outputs = ros.RosTopics(namespace).outputs()
+        out: list[tuple[float, str, Any]] = []
+        for r in commands:
+            c = r["cmd"]
+            msg = ros.cable_command_message(c.t, c.lengths, c.tensions)
+            out.append((r["received"], topics.cable_lengths, msg))
+        out += [(rcv, topics.tip_force, ros.tip_force_message(f.t, f.force, f.frame)) for rcv, f in forces]
+        for obs in measurements:
+            try:
+                tip, markers = (np.asarray(obs.get(k, []), dtype=float) for k in ("tip", "markers"))
+                float(obs["t"])
+            except (KeyError, TypeError, ValueError):
+                continue
+            if tip.shape == (3,):
+                out.append((obs["received"], topics.tip_measured, bag.tip_measured_message(obs["t"], tip)))
+            if markers.ndim == 2 and markers.shape[1] == 3:
+                out.append((obs["received"], topics.markers_measured,
+                            bag.markers_measured_message(obs["t"], markers)))
+        for shape in shapes:
+            for name, msg in ros.estimate_messages(params, ros.ShapeFields.from_shape(shape)).items():
+                out.append((shape["received"], outputs[name][0], msg))
+        return out
+
+    def _write_csv(self, path: str | Path) -> int:
         with self._lock:
             rows = sorted(self.commands, key=lambda r: r["cmd"].t)
             measurements = list(self._measurements)
@@ -143,12 +206,32 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("record", help="record a robot's inputs and estimates to CSV",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("file", help="output CSV (SPEC §6 columns plus estimate columns)")
+    p.add_argument("file", help="output: .mcap for a rosbag2 MCAP file, else a CSV (SPEC §6 columns "
+                                "plus estimate columns)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after this many seconds (default: at SIGINT/SIGTERM)")
     p.add_argument("--robot", default=schema.DEFAULT_ROBOT, help="robot id (default: %(default)s)")
+    g = p.add_argument_group("rosbag2 (.mcap) output")
+    g.add_argument("--ros-namespace", default="", metavar="NS", help="ROS namespace of the topics")
+    g.add_argument("--robot-file", metavar="TOML",
+                   help="robot parameters for the estimate's frames when no estimator reports them")
     add_zenoh_arguments(p, "client")
     p.set_defaults(func=run)
+
+
+def bag_params(session: zenoh.Session, args: argparse.Namespace, n_joints: int | None) -> RobotParams:
+    """The robot whose estimates a bag draws: --robot-file, else the estimator's (status
+    queryable), else the SPEC §1 defaults for `n_joints` joints (with a warning)."""
+    if args.robot_file:
+        return RobotParams.from_toml(args.robot_file)
+    replies = [r for r in query_fleet(session, args.robot, 1.0) if r.get("role", "active") == "active"]
+    if replies:
+        return RobotParams.from_dict(replies[0]["params"])
+    p = RobotParams() if n_joints is None else RobotParams(n_joints=n_joints)
+    if n_joints is not None:
+        print("hrm record: warning: no estimator reported its robot and no --robot-file: the "
+              "estimate's frames use the SPEC §1 defaults", file=sys.stderr)
+    return p
 
 
 def run(args: argparse.Namespace) -> int:
@@ -163,6 +246,12 @@ def run(args: argparse.Namespace) -> int:
         stop.wait(args.duration)
         time.sleep(0.1)  # the last estimates
         rec.close()
+        if bag.is_bag(args.file):
+            params = bag_params(session, args, rec.n_joints())
+    if bag.is_bag(args.file):
+        n = rec.write(args.file, params, args.ros_namespace)
+        print(f"hrm record: wrote {n} messages to {args.file}")
+        return 0
     n = rec.write(args.file)
     print(f"hrm record: wrote {n} rows to {args.file}")
     return 0
