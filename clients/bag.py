@@ -16,10 +16,16 @@ Message time: the header stamp, or the bag's log (receive) time when the stamp i
 
 Reading a bag for the diagnosis (`read_bag`) makes one sample per measurement (a
 `tip_measured` message; without that topic, a `markers_measured` one) and aligns the inputs
-to it: the cable commands (and their tensions) and the tip force are interpolated linearly
-between the two messages around the measurement time; across a silence longer than
-`HOLD_AFTER` times a stream's median spacing (a publisher that sends only on change, as
-`hrm replay` does for the force) and after its last message the previous value holds.
+to it (`--align`):
+
+- `interpolate` (default, for ROS 2 streams at their own rates): the cable commands (and
+  their tensions) and the tip force are interpolated linearly between the two messages
+  around the measurement time; across a silence longer than `HOLD_AFTER` times a stream's
+  median spacing and after its last message the previous value holds;
+- `hold`: the newest command and force at or before the measurement time, as the rows of
+  `hrm record`'s CSV are made; right for inputs published only on change (`hrm replay` and
+  `hrm sim` send the force only when it changes).
+
 Measurements before the first command (or the first force, when there is a force topic)
 are dropped and counted; without a force topic the force is zero. Markers are matched to
 the tip message nearest in time within half the median tip spacing, else NaN.
@@ -48,6 +54,8 @@ POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 TRACKER_FRAME = "tracker"
 #: a silence longer than this many median spacings of a stream holds its last value
 HOLD_AFTER = 10.0
+#: ways to align the inputs to the measurement times, the default first
+ALIGNMENTS = ("interpolate", "hold")
 #: the roles of the topics a bag is read by, in `--topics` order
 ROLES = ("cable_lengths", "tip_force", "tip_measured", "markers_measured")
 #: QoS rosbag2 records for each topic (reliable, keep last 10, volatile), so `ros2 bag play` offers it
@@ -86,9 +94,15 @@ class BagTopics:
         return cls(**names)
 
 
-def add_bag_arguments(p: argparse.ArgumentParser) -> None:
-    """The options that name a bag's topics (`--ros-namespace`, `--topics`)."""
+def add_bag_arguments(p: argparse.ArgumentParser, align: bool = False) -> None:
+    """The options that name a bag's topics (`--ros-namespace`, `--topics`), and with
+    `align` how its inputs are aligned to the measurements (`--align`)."""
     g = p.add_argument_group("rosbag2 (.mcap) recordings")
+    if align:
+        g.add_argument("--align", choices=ALIGNMENTS, default=ALIGNMENTS[0],
+                       help="inputs at each measurement time: interpolated linearly between the "
+                            "messages around it, or the newest one held (default: %(default)s; "
+                            "see docs/rosbag.md)")
     g.add_argument("--ros-namespace", default="", metavar="NS",
                    help="ROS namespace of the documented topics (default: none)")
     g.add_argument("--topics", nargs="+", default=(), metavar="ROLE=TOPIC",
@@ -259,19 +273,20 @@ def read_streams(path: str | Path, topics: BagTopics) -> dict[str, Stream]:
     return streams
 
 
-def sample_at(s: Stream, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_at(s: Stream, t: np.ndarray,
+              interpolate: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stream `s` at times t (M,): (values (M, k), interpolated (M,) bool, before_first (M,) bool).
 
-    Linear interpolation between the messages around each t when they are at most
-    `HOLD_AFTER` median spacings apart; otherwise, and after the last message, the
-    previous message's value holds. Rows before the first message are NaN."""
+    With `interpolate`, linear interpolation between the messages around each t when they
+    are at most `HOLD_AFTER` median spacings apart; otherwise, and after the last message,
+    the newest message at or before t holds. Rows before the first message are NaN."""
     k = np.searchsorted(s.t, t, side="right") - 1
     before = k < 0
     k0 = np.clip(k, 0, len(s) - 1)
     k1 = np.minimum(k0 + 1, len(s) - 1)
     gap = s.t[k1] - s.t[k0]
     spacing = float(np.median(np.diff(s.t))) if len(s) > 1 else 0.0
-    interp = ~before & (k1 > k0) & (gap <= HOLD_AFTER * spacing) & (gap > 0)
+    interp = interpolate & ~before & (k1 > k0) & (gap <= HOLD_AFTER * spacing) & (gap > 0)
     w = np.where(interp, (t - s.t[k0]) / np.where(gap > 0, gap, 1.0), 0.0)
     v = s.values[k0] + w[:, None] * (s.values[k1] - s.values[k0])
     v[before] = np.nan
@@ -301,8 +316,13 @@ def _describe(role: str, s: Stream | None) -> str:
     return f"{role}: {s.topic} ({s.msgtype.split('/')[-1]}) {len(s)} messages at {s.rate:.1f} Hz{extra}"
 
 
-def recording_of_streams(streams: dict[str, Stream]) -> tuple[Recording, Alignment]:
-    """The SPEC §6 samples of a bag's streams, one per measurement (see the module docstring)."""
+def recording_of_streams(streams: dict[str, Stream],
+                         align: str = "interpolate") -> tuple[Recording, Alignment]:
+    """The SPEC §6 samples of a bag's streams, one per measurement, inputs aligned by `align`
+    (one of `ALIGNMENTS`; see the module docstring)."""
+    if align not in ALIGNMENTS:
+        raise ValueError(f"align must be one of {', '.join(ALIGNMENTS)}, got {align!r}")
+    interpolate = align == "interpolate"
     cmd, force = streams["cable_lengths"], streams.get("tip_force")
     tip, marks = streams.get("tip_measured"), streams.get("markers_measured")
     meas = tip if tip is not None else marks
@@ -314,9 +334,9 @@ def recording_of_streams(streams: dict[str, Stream]) -> tuple[Recording, Alignme
                          "recording holds base-frame forces (SPEC §6)")
     t, first = np.unique(meas.t, return_index=True)  # one sample per measurement time
     duplicates = len(meas) - len(t)
-    L, L_interp, no_cmd = sample_at(cmd, t)
+    L, L_interp, no_cmd = sample_at(cmd, t, interpolate)
     if force is not None:
-        F, F_interp, no_force = sample_at(force, t)
+        F, F_interp, no_force = sample_at(force, t, interpolate)
     else:
         F, F_interp, no_force = np.zeros((len(t), 3)), np.zeros(len(t), bool), np.zeros(len(t), bool)
     keep = ~no_cmd & ~no_force
@@ -342,12 +362,13 @@ def recording_of_streams(streams: dict[str, Stream]) -> tuple[Recording, Alignme
                     None if markers is None else markers[keep])
     role = "tip_measured" if tip is not None else "markers_measured"
     lines = ["bag streams: " + "; ".join(_describe(r, streams.get(r)) for r in ROLES),
-             f"time alignment: one sample per {role} message ({n_keep} of {len(meas)}); cable commands"
-             f"{' and tip force' if force is not None else ''} interpolated linearly at each measurement "
-             f"time ({int(L_interp[keep].sum())} commands"
-             + (f", {int(F_interp[keep].sum())} forces" if force is not None else "")
-             + f" interpolated, the rest held: exact, after a silence > {HOLD_AFTER:g} spacings or "
-             f"after the last message)"]
+             f"time alignment ({align}): one sample per {role} message ({n_keep} of {len(meas)}); "
+             + (f"cable commands{' and tip force' if force is not None else ''} interpolated linearly "
+                f"at each measurement time ({int(L_interp[keep].sum())} commands"
+                + (f", {int(F_interp[keep].sum())} forces" if force is not None else "")
+                + f" interpolated; the rest held: exact, after a silence > {HOLD_AFTER:g} spacings or "
+                "after the last message)" if interpolate else
+                "the newest cable command and tip force at or before each measurement time")]
     dropped = []
     if no_cmd.any():
         dropped.append(f"{int(no_cmd.sum())} before the first command")
@@ -366,8 +387,10 @@ def recording_of_streams(streams: dict[str, Stream]) -> tuple[Recording, Alignme
         "streams": {r: ({"topic": s.topic, "type": s.msgtype, "messages": len(s), "rate_hz": s.rate,
                          "rejected": len(s.rejected)} if (s := streams.get(r)) is not None else None)
                     for r in ROLES},
-        "samples_from": role, "samples": n_keep, "method": "linear interpolation of the inputs at "
-        f"each measurement time; hold across a silence > {HOLD_AFTER:g} median spacings",
+        "samples_from": role, "samples": n_keep, "align": align,
+        "method": (f"linear interpolation of the inputs at each measurement time; hold across a silence "
+                   f"> {HOLD_AFTER:g} median spacings" if interpolate else
+                   "the newest input at or before each measurement time"),
         "interpolated": {"cable_lengths": int(L_interp[keep].sum()),
                          "tip_force": int(F_interp[keep].sum()) if force is not None else None},
         "dropped": {"before_first_command": int(no_cmd.sum()),
@@ -376,11 +399,12 @@ def recording_of_streams(streams: dict[str, Stream]) -> tuple[Recording, Alignme
     return rec, Alignment("\n".join(lines), details)
 
 
-def read_bag(path: str | Path, topics: BagTopics) -> tuple[Recording, Alignment]:
-    """A rosbag2/MCAP bag as a SPEC §6 `Recording`, and what the time alignment did."""
+def read_bag(path: str | Path, topics: BagTopics, align: str = "interpolate") -> tuple[Recording, Alignment]:
+    """A rosbag2/MCAP bag as a SPEC §6 `Recording` (inputs aligned by `align`), and what the
+    time alignment did."""
     streams = read_streams(path, topics)
     try:
-        return recording_of_streams(streams)
+        return recording_of_streams(streams, align)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
 

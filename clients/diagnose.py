@@ -241,7 +241,7 @@ def run(args: argparse.Namespace) -> int:
     """Entry point of `hrm diagnose`."""
     t0 = time.perf_counter()
     p = RobotParams.from_toml(args.robot) if args.robot else RobotParams()
-    data, alignment = (read_bag(args.recording, bag_topics(args)) if is_bag(args.recording)
+    data, alignment = (read_bag(args.recording, bag_topics(args), args.align) if is_bag(args.recording)
                        else (read_recording(args.recording), None))
     diag = run_diagnosis(p, data, not args.quiet)
     report = build_report(data, diag)
@@ -280,5 +280,5 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sp.add_argument("--rerun", help="write a Rerun .rrd file of measured/nominal/fitted shapes")
     sp.add_argument("--model-out", help="write the fitted model file (for hrm serve --model)")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_bag_arguments(sp)
+    add_bag_arguments(sp, align=True)
     sp.set_defaults(func=run)

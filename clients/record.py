@@ -12,7 +12,7 @@ queryable, else the SPEC §1 defaults (with a warning).
 Any other FILE: a CSV, one row per cable-length command received, in order of their times t:
 
 - `t`, `L_*`: the command's message time (s since the epoch) and lengths (m);
-  `F_*`: the tip force the estimate used (else the newest one received), base frame, N;
+  `F_*`: the tip force the estimate used (else the newest one sent before the command), base frame, N;
   `T_*`: the command's load-cell tensions, when the commands carry them (N).
 - `tip_*`, `m{i}_*`: the measured tip and markers from `sensor/markers` (m) when the
   traffic has them (a measurement belongs to the newest
@@ -155,10 +155,15 @@ class Recorder:
             measurements = list(self._measurements)
             shapes_by_seq = dict(self._shapes)
             forces = dict(self._forces)
+            sent = sorted((f.t, f.force) for _, f in self._force_msgs)
+        force_t = np.array([t for t, _ in sent])
         for r in rows:  # joined here: an estimate may arrive before its command's copy
             r["shape"] = shapes_by_seq.get(r["cmd"].seq)
             if r["shape"] is not None:
                 r["F"] = forces.get(r["shape"]["input_seq"]["tip_force"], r["F"])
+            else:  # the newest force sent before the command (keys may arrive out of order)
+                k = int(np.searchsorted(force_t, r["cmd"].t, side="right")) - 1
+                r["F"] = sent[k][1] if k >= 0 else np.zeros(3)
         times = np.array([r["cmd"].t for r in rows])
         for obs in measurements:  # a measurement belongs to the newest command sent before it
             k = int(np.searchsorted(times, obs["t"], side="right")) - 1
@@ -187,7 +192,7 @@ class Recorder:
             blank = np.full((len(m), 3), np.nan)
             markers = np.array([r["markers"] if r["markers"] is not None else blank for r in rows])
         est_T = np.array([s["tensions"] if s else nan4 for s in shapes])
-        theta = np.array([s["joint_angles"] if s else [np.nan] * n for s in shapes]).reshape(-1, n)
+        theta = np.array([s["joint_angles"] if s else [np.nan] * n for s in shapes]).reshape(len(rows), n)
         extra = {"seq": [r["cmd"].seq for r in rows], "tip_measured": measured.astype(float)}
         extra.update({f"est_tip_{a}": est_tip[:, i] for i, a in enumerate("xyz")})
         extra.update({f"est_T_{j}": est_T[:, j] for j in range(4)})
@@ -206,8 +211,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("record", help="record a robot's inputs and estimates to CSV",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("file", help="output: .mcap for a rosbag2 MCAP file, else a CSV (SPEC §6 columns "
-                                "plus estimate columns)")
+    p.add_argument("files", nargs="+", metavar="FILE",
+                   help="output: .mcap for a rosbag2 MCAP file, else a CSV (SPEC §6 columns plus "
+                        "estimate columns); several files get the same traffic")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after this many seconds (default: at SIGINT/SIGTERM)")
     p.add_argument("--robot", default=schema.DEFAULT_ROBOT, help="robot id (default: %(default)s)")
@@ -221,17 +227,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def bag_params(session: zenoh.Session, args: argparse.Namespace, n_joints: int | None) -> RobotParams:
     """The robot whose estimates a bag draws: --robot-file, else the estimator's (status
-    queryable), else the SPEC §1 defaults for `n_joints` joints (with a warning)."""
+    queryable), else the SPEC §1 defaults for `n_joints` joints (with a warning); without
+    estimates (`n_joints` None) there is nothing to draw."""
+    if n_joints is None:
+        return RobotParams()
     if args.robot_file:
         return RobotParams.from_toml(args.robot_file)
     replies = [r for r in query_fleet(session, args.robot, 1.0) if r.get("role", "active") == "active"]
     if replies:
         return RobotParams.from_dict(replies[0]["params"])
-    p = RobotParams() if n_joints is None else RobotParams(n_joints=n_joints)
-    if n_joints is not None:
-        print("hrm record: warning: no estimator reported its robot and no --robot-file: the "
-              "estimate's frames use the SPEC §1 defaults", file=sys.stderr)
-    return p
+    print("hrm record: warning: no estimator reported its robot and no --robot-file: the "
+          "estimate's frames use the SPEC §1 defaults", file=sys.stderr)
+    return RobotParams(n_joints=n_joints)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -240,18 +247,14 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     with open_session(args) as session:
         rec = Recorder(session, args.robot)
-        print(f"hrm record: recording {rec.keys.all} to {args.file} "
+        print(f"hrm record: recording {rec.keys.all} to {', '.join(args.files)} "
               f"({'Ctrl-C to stop' if args.duration is None else f'{args.duration} s'})",
               flush=True)
         stop.wait(args.duration)
         time.sleep(0.1)  # the last estimates
         rec.close()
-        if bag.is_bag(args.file):
-            params = bag_params(session, args, rec.n_joints())
-    if bag.is_bag(args.file):
-        n = rec.write(args.file, params, args.ros_namespace)
-        print(f"hrm record: wrote {n} messages to {args.file}")
-        return 0
-    n = rec.write(args.file)
-    print(f"hrm record: wrote {n} rows to {args.file}")
+        params = bag_params(session, args, rec.n_joints()) if any(map(bag.is_bag, args.files)) else None
+    for path in args.files:
+        n = rec.write(path, params, args.ros_namespace)
+        print(f"hrm record: wrote {n} {'messages' if bag.is_bag(path) else 'rows'} to {path}")
     return 0
