@@ -17,7 +17,7 @@ from service import serve
 #: top-level sub-commands, in --help order
 COMMANDS = ("clients.demo", "clients.sim", "clients.replay", "clients.record",
             "clients.diagnose", "clients.generate", "clients.paper", "clients.router",
-            "clients.certs", "clients.status", "clients.urdf")
+            "clients.certs", "clients.status", "clients.urdf", "clients.screenshot")
 #: `hrm bench ...` sub-commands
 BENCHES = ("clients.bench_latency", "clients.bench_solver", "clients.bench_tick", "clients.bench_load",
            "clients.bench_diagnose")

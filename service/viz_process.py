@@ -8,6 +8,10 @@ logger); the logger process, scheduled SCHED_IDLE so that it runs only on CPU ti
 else wants, wakes `rate` times a second, reads the rows written since, and draws them
 with `service.viz.RerunDrawer`.  A logger that falls a whole ring behind loses the oldest
 rows, never the estimator's time.  It stops when told, or when the service dies.
+
+Two smaller rings carry the tracker's measurements (`submit_measurement`, from a Zenoh
+thread; each measured tip is paired here with its estimate, `TipPairing`, for the tip-error
+plot) and the model health (`submit_health`).
 """
 
 from __future__ import annotations
@@ -36,6 +40,12 @@ SERIES_PERIOD = 0.2
 LOGGER_NICE = 10
 #: how long the service waits for the logger to open its sink (s); a cold start imports rerun
 START_TIMEOUT = 60.0
+#: rows of the measurement and health rings (a quarter second at 1 kHz: 8 draws at 30 Hz)
+SIDE_RING_ROWS = 256
+#: how long a measured tip waits for the estimate of its command (s of message time)
+PAIRING_WAIT = 0.5
+#: the model health states (SPEC §5 `estimator/health`), by their index in the health ring
+HEALTH_STATES = ("settling", "ok", "drift", "no_measurement")
 
 
 class RowRing:
@@ -112,6 +122,46 @@ def marker_columns(n: int) -> Columns:
                     ("markers", 3 * n)))
 
 
+#: a health report: its estimate's seq and t (s), normalised residual, threshold, state index
+HEALTH_COLUMNS = Columns((("seq", 1), ("t", 1), ("residual", 1), ("threshold", 1), ("state", 1)))
+
+
+class TipPairing:
+    """Pairs each measured tip with the estimate of the command sent just before it: the
+    newest estimate whose message time t is not later than the measurement's (a tracker
+    sample goes out after its command, as `hrm replay` sends them).  A measurement waits
+    until an estimate later than itself has come, or `PAIRING_WAIT` s, so that the estimate
+    of its own command, read in the same or the next draw, is not missed."""
+
+    def __init__(self, keep: int = 1024) -> None:
+        self.keep = keep
+        self._est = np.empty((0, 5))  # t, seq, tip x, y, z of recent estimates, by t
+        self._obs = np.empty((0, 4))  # t, tip x, y, z of measurements not yet paired
+
+    def add_estimates(self, t: np.ndarray, seq: np.ndarray, tip: np.ndarray) -> None:
+        """Estimates at command times t (m,) s with seq (m,) and estimated tips (m, 3) m."""
+        est = np.vstack([self._est, np.column_stack([t, seq, tip])])[-self.keep:]
+        self._est = est[np.argsort(est[:, 0], kind="stable")]
+
+    def add_measurements(self, t: np.ndarray, tip: np.ndarray) -> None:
+        """Measured tips (m, 3) m at times t (m,) s; rows with a missing (NaN) tip are skipped."""
+        rows = np.column_stack([t, tip])
+        self._obs = np.vstack([self._obs, rows[np.isfinite(rows).all(axis=1)]])[-self.keep:]
+
+    def pairs(self, now: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(seq, t, |measured - estimated tip| m) of the measurements ready at wall-clock
+        time `now` (s; None: all of them, at the end), at their estimates' seq and t."""
+        obs, est = self._obs, self._est
+        newest = est[-1, 0] if len(est) else -np.inf
+        ready = np.ones(len(obs), bool) if now is None else (obs[:, 0] < newest) | (
+            obs[:, 0] < now - PAIRING_WAIT)
+        self._obs = obs[~ready]
+        obs = obs[ready]
+        k = np.searchsorted(est[:, 0], obs[:, 0], side="right") - 1
+        obs, k = obs[k >= 0], k[k >= 0]
+        return est[k, 1], est[k, 0], np.linalg.norm(obs[:, 1:] - est[k, 2:], axis=1)
+
+
 def _frame_row(r: np.ndarray, n: int) -> VizRow:
     """The VizRow of one ring row."""
     c = estimate_columns(n).at
@@ -152,7 +202,7 @@ def lower_priority() -> None:
 
 
 def _logger_main(params: RobotParams, sink: str, rate: float, app_id: str, estimates: RowRing,
-                 measured: RowRing, stop: Any, status: Connection) -> None:
+                 measured: RowRing, health: RowRing, stop: Any, status: Connection) -> None:
     """The logger process: open the sink (say "ok" or why not), then draw until `stop`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the service's to handle
     lower_priority()  # before rerun starts its threads, which inherit it
@@ -163,17 +213,20 @@ def _logger_main(params: RobotParams, sink: str, rate: float, app_id: str, estim
         return
     status.send(("ok",))
     n, parent = params.n_joints, multiprocessing.parent_process()
-    k_rows = k_obs = 0
+    k_rows = k_obs = k_health = 0
+    ec, mc, hc = estimate_columns(n).at, marker_columns(n).at, HEALTH_COLUMNS.at
 
     pending: list[np.ndarray] = []  # rows not yet sent as series
     last_series = time.monotonic()
+    tips = TipPairing()
 
     def draw(final: bool = False) -> None:
-        nonlocal k_rows, k_obs, last_series
+        nonlocal k_rows, k_obs, k_health, last_series
         block, k_rows = estimates.read(k_rows)
         if len(block):
             pending.append(block)
             drawer.log_frame(_frame_row(block[-1], n))
+            tips.add_estimates(block[:, ec["t"]], block[:, ec["seq"]], block[:, ec["tip"]])
         if pending and (final or time.monotonic() - last_series >= SERIES_PERIOD):
             _log_series(drawer, np.concatenate(pending), n)
             pending.clear()
@@ -181,6 +234,12 @@ def _logger_main(params: RobotParams, sink: str, rate: float, app_id: str, estim
         obs, k_obs = measured.read(k_obs)
         if len(obs):
             drawer.log_measurement(_measurement(obs[-1], n))
+            with_tip = obs[obs[:, mc["has_tip"]] > 0]
+            tips.add_measurements(with_tip[:, mc["t"]], with_tip[:, mc["tip"]])
+        drawer.log_tip_errors(*tips.pairs(None if final else time.time()))
+        rows, k_health = health.read(k_health)
+        drawer.log_health(rows[:, hc["seq"]], rows[:, hc["t"]], rows[:, hc["residual"]],
+                          rows[:, hc["threshold"]], [HEALTH_STATES[int(i)] for i in rows[:, hc["state"]]])
 
     while not stop.wait(1.0 / rate):
         draw()
@@ -192,7 +251,8 @@ def _logger_main(params: RobotParams, sink: str, rate: float, app_id: str, estim
 
 class VizProcess:
     """The service's handle on its Rerun logger process: `submit` from the estimator thread,
-    `submit_measurement` from a Zenoh thread, `close` at shutdown (draws what is left)."""
+    `submit_measurement` from a Zenoh thread, `submit_health` from the health monitor,
+    `close` at shutdown (draws what is left)."""
 
     def __init__(self, params: RobotParams, sink: str, rate: float = 30.0, app_id: str = "hrm") -> None:
         ctx = multiprocessing.get_context("spawn")  # never fork a process with Zenoh threads
@@ -200,13 +260,16 @@ class VizProcess:
         self._n = n
         width = estimate_columns(n).width
         self._estimates = RowRing(ctx, max(256, min(RING_ROWS, RING_BYTES // (8 * width))), width)
-        self._measured = RowRing(ctx, 16, marker_columns(n).width)
+        self._measured = RowRing(ctx, SIDE_RING_ROWS, marker_columns(n).width)
         self._measured_lock = threading.Lock()
+        self._health = RowRing(ctx, SIDE_RING_ROWS, HEALTH_COLUMNS.width)
+        self._health_lock = threading.Lock()
         self._stop = ctx.Event()
         recv, send = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(
             target=_logger_main, name="hrm-rerun-logger", daemon=True,
-            args=(params, sink, rate, app_id, self._estimates, self._measured, self._stop, send))
+            args=(params, sink, rate, app_id, self._estimates, self._measured, self._health,
+                  self._stop, send))
         self._proc.start()
         send.close()
         try:
@@ -248,6 +311,17 @@ class VizProcess:
                                 ("markers", 0.0 if obs.markers is None else obs.markers.ravel())):
                 row[c[name]] = value
             self._measured.commit()
+
+    def submit_health(self, seq: int, t: float, residual: float, threshold: float, state: str) -> None:
+        """Copy a model-health report (SPEC §5 `estimator/health`) at an estimate's seq and
+        t (s): residual / noise level, its alarm threshold, and the state, one of
+        `HEALTH_STATES`; drawn on `service.viz.HEALTH_*`."""
+        if state not in HEALTH_STATES:
+            raise ValueError(f"unknown health state {state!r}: one of {', '.join(HEALTH_STATES)}")
+        with self._health_lock:
+            row = self._health.slot()
+            row[:] = (seq, t, residual, threshold, HEALTH_STATES.index(state))
+            self._health.commit()
 
     def close(self, timeout: float = 20.0) -> None:
         """Tell the logger to draw what is left, flush its sink and exit; wait for it."""

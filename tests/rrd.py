@@ -49,3 +49,38 @@ def column(batches: list, name: str) -> list:
     """Values of column `name` over the batches that have it (static style chunks do not)."""
     return [v for b in batches if name in b.schema.names
             for v in b.column(b.schema.names.index(name)).to_pylist()]
+
+
+CONTAINER_KINDS = {1: "tabs", 2: "horizontal", 3: "vertical", 4: "grid"}
+
+
+def read_layouts(path: Path) -> list[dict]:
+    """The viewport of each blueprint in a saved file, in file order, as a tree: a container
+    is {"kind": "horizontal" | "vertical" | ..., "shares": column or row shares or None,
+    "children": [...]}, a view {"class": "3D" | "TimeSeries" | ..., "name", "origin",
+    "contents": [entity path expressions]}."""
+    reader = rr.chunk.RrdReader(str(path))
+    layouts = []
+    for store in reader.blueprints():
+        fields: dict[str, dict[str, object]] = {}
+        for c in reader.store(store=store).stream().to_chunks():
+            b = c.to_record_batch()
+            for i, name in enumerate(b.schema.names):
+                if ":" in name:  # an archetype's component; keep the last value logged
+                    fields.setdefault(c.entity_path, {})[name.split(":")[1]] = b.column(i).to_pylist()[-1]
+        root = bytes(fields["/viewport"]["root_container"][0]).hex()
+        uuid = f"{root[:8]}-{root[8:12]}-{root[12:16]}-{root[16:20]}-{root[20:]}"
+        layouts.append(_layout_node(fields, f"container/{uuid}"))
+    return layouts
+
+
+def _layout_node(fields: dict[str, dict], ref: str) -> dict:
+    """The container or view `ref` of a blueprint's `fields` (see `read_layouts`)."""
+    f = fields[f"/{ref}"]
+    if ref.startswith("container/"):
+        return {"kind": CONTAINER_KINDS[f["container_kind"][0]],
+                "shares": f.get("col_shares") or f.get("row_shares"),
+                "children": [_layout_node(fields, r) for r in f.get("contents") or []]}
+    return {"class": f["class_identifier"][0], "name": (f.get("display_name") or [None])[0],
+            "origin": (f.get("space_origin") or [None])[0],
+            "contents": fields.get(f"/{ref}/ViewContents", {}).get("query")}

@@ -19,11 +19,11 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import free_port
-from rrd import column, read_entities, wait_entities
+from rrd import column, read_entities, read_layouts, wait_entities
 
 from clients.sim import RobotPublisher
-from service.viz import rotation_quaternions, serve_ports
-from service.viz_process import RowRing
+from service.viz import CABLE_COLOURS, TIP_ERROR, RerunDrawer, rotation_quaternions, serve_ports
+from service.viz_process import PAIRING_WAIT, RowRing, TipPairing
 from solver.cables import cable_lengths
 from solver.kinematics import forward_kinematics, kinematic_angles, tip_quaternion
 from solver.params import RobotParams
@@ -275,3 +275,81 @@ def test_row_ring_hands_over_rows_in_order_and_drops_lapped_ones():
     block, since = ring.read(since)  # 10 rows behind a ring of 4
     assert block[:, 0].tolist() == [10, 11, 12] and block[:, 1].tolist() == [-10, -11, -12]
     assert since == 13
+
+
+def view_of(layout: dict, name: str) -> dict:
+    """The view called `name` in a layout tree (`read_layouts`)."""
+    for child in layout.get("children", []):
+        if child.get("name") == name:
+            return child
+        found = view_of(child, name) if "children" in child else None
+        if found:
+            return found
+    return {}
+
+
+def test_the_rrd_carries_the_layout_and_the_tip_error(service_factory, client_factory,
+                                                      tmp_path: Path) -> None:
+    """The blueprint: the 3-D view on two thirds beside a column of plots (tensions,
+    latency + solve time, moment residual), then the tip-error plot once a tracker sends;
+    each measured tip is paired with the estimate of the command sent before it."""
+    rrd = tmp_path / "layout.rrd"
+    svc = service_factory("--rerun", str(rrd))
+    c = client_factory()
+    c.wait_ready()
+    shapes = drive(c, 40)  # a measured tip (the estimate's own) after commands 0, 10, 20, 30
+    assert svc.stop() == 0
+    layouts = read_layouts(rrd)
+    assert len(layouts) == 2  # at start, and when the first measured tip came
+    for layout in layouts:
+        assert layout["kind"] == "horizontal" and layout["shares"] == [2.0, 1.0]
+        robot, plots = layout["children"]
+        assert robot["class"] == "3D" and robot["origin"] == "robot"
+        assert plots["kind"] == "vertical"
+        assert all(v["class"] == "TimeSeries" for v in plots["children"])
+    first, last = (lay["children"][1]["children"] for lay in layouts)
+    assert [v["contents"] for v in first] == [
+        ["series/tension/**", "series/measured_tension/**"], ["series/latency", "series/solve_time"],
+        ["series/moment_residual"]]
+    assert last[:3] == first and last[3]["contents"] == [TIP_ERROR]
+    assert view_of(layouts[-1], "tip error, measured - estimated (m)")
+    ent = read_entities(rrd)
+    err = [v[0] for v in column(ent[f"/{TIP_ERROR}"], "Scalars:scalars")]
+    assert column(ent[f"/{TIP_ERROR}"], "seq") == [0, 10, 20, 30]
+    assert len(shapes) == 40 and max(err) < 1e-12  # the estimate's own tip: paired exactly
+
+
+def static_value(batches: list, name: str) -> Any:
+    """The value of component `name` in an entity's static chunk."""
+    return next(v for v in column(batches, name) if v is not None)
+
+
+def test_tension_series_are_named_and_coloured_like_their_cables(tmp_path: Path) -> None:
+    rrd = tmp_path / "styles.rrd"
+    RerunDrawer(P, str(rrd)).close()
+    ent = read_entities(rrd)
+    cable_colours = static_value(ent["/robot/cables"], "LineStrips3D:colors")
+    assert len(cable_colours) == 4 and len(set(cable_colours)) == 4
+    for j in range(4):
+        style = ent[f"/series/tension/{j}"]
+        assert static_value(style, "SeriesLines:names") == [f"cable {j}"]
+        assert static_value(style, "SeriesLines:colors") == [cable_colours[j]]
+    for j, rgb in enumerate(CABLE_COLOURS):  # packed 0xRRGGBBAA
+        assert cable_colours[j] == (int(rgb[0]) << 24 | int(rgb[1]) << 16 | int(rgb[2]) << 8 | 255)
+
+
+def test_tip_pairing_waits_for_the_estimate_of_its_command() -> None:
+    """A measured tip pairs with the newest estimate not later than itself, once an estimate
+    later than it (or PAIRING_WAIT) shows the right one cannot still be coming."""
+    tips = TipPairing()
+    tips.add_estimates(np.array([1.0, 2.0]), np.array([7, 8]), np.array([[0.0, 0, 0], [1.0, 0, 0]]))
+    tips.add_measurements(np.array([2.5, 1.5]), np.array([[1.0, 0.003, 0], [0.0, 0, 0.004]]))
+    seq, t, err = tips.pairs(now=2.6)  # 2.5 waits: the estimate of t = 2.5 may still come
+    assert seq.tolist() == [7] and t.tolist() == [1.0] and err.tolist() == pytest.approx([0.004])
+    tips.add_estimates(np.array([2.5, 3.0]), np.array([9, 10]), np.array([[1.0, 0, 0], [2.0, 0, 0]]))
+    seq, t, err = tips.pairs(now=3.1)
+    assert seq.tolist() == [9] and err.tolist() == pytest.approx([0.003])
+    tips.add_measurements(np.array([4.0, 5.0]), np.array([[2.0, 0, 0], [np.nan, 0, 0]]))
+    assert len(tips.pairs(now=4.1)[0]) == 0                    # waits
+    assert tips.pairs(now=4.0 + PAIRING_WAIT + 0.1)[0].tolist() == [10]  # then pairs; NaN dropped
+    assert len(tips.pairs(None)[0]) == 0
