@@ -22,8 +22,17 @@ from conftest import free_port
 from rrd import column, read_entities, read_layouts, wait_entities
 
 from clients.sim import RobotPublisher
-from service.viz import CABLE_COLOURS, TIP_ERROR, RerunDrawer, rotation_quaternions, serve_ports
-from service.viz_process import PAIRING_WAIT, RowRing, TipPairing
+from service.viz import (
+    CABLE_COLOURS,
+    HEALTH_RESIDUAL,
+    HEALTH_STATE,
+    HEALTH_THRESHOLD,
+    TIP_ERROR,
+    RerunDrawer,
+    rotation_quaternions,
+    serve_ports,
+)
+from service.viz_process import PAIRING_WAIT, RowRing, TipPairing, VizProcess
 from solver.cables import cable_lengths
 from solver.kinematics import forward_kinematics, kinematic_angles, tip_quaternion
 from solver.params import RobotParams
@@ -353,3 +362,25 @@ def test_tip_pairing_waits_for_the_estimate_of_its_command() -> None:
     assert len(tips.pairs(now=4.1)[0]) == 0                    # waits
     assert tips.pairs(now=4.0 + PAIRING_WAIT + 0.1)[0].tolist() == [10]  # then pairs; NaN dropped
     assert len(tips.pairs(None)[0]) == 0
+
+
+def test_health_reports_reach_their_panel(tmp_path: Path) -> None:
+    """`VizProcess.submit_health` (for the service's health monitor): residual and
+    threshold as series, the state as text where it changes, and a health panel added."""
+    rrd = tmp_path / "health.rrd"
+    viz = VizProcess(P, str(rrd), rate=50.0)
+    with pytest.raises(ValueError, match="unknown health state 'fine'"):
+        viz.submit_health(0, 1.0, 0.5, 3.0, "fine")
+    states = ["settling"] * 3 + ["ok"] * 4 + ["drift"] * 3
+    for k, state in enumerate(states):
+        viz.submit_health(k, 100.0 + k, 0.1 * k, 3.0, state)
+    viz.close()
+    ent = read_entities(rrd)
+    assert [v[0] for v in column(ent[f"/{HEALTH_RESIDUAL}"], "Scalars:scalars")] == pytest.approx(
+        [0.1 * k for k in range(10)])
+    assert column(ent[f"/{HEALTH_THRESHOLD}"], "seq") == list(range(10))
+    assert column(ent[f"/{HEALTH_STATE}"], "TextLog:text") == [["settling"], ["ok"], ["drift"]]
+    assert column(ent[f"/{HEALTH_STATE}"], "seq") == [0, 3, 7]
+    health = view_of(read_layouts(rrd)[-1], "model health (residual / noise)")
+    assert health["contents"] == [HEALTH_RESIDUAL, HEALTH_THRESHOLD]
+    assert view_of(read_layouts(rrd)[-1], "health state")["origin"] == HEALTH_STATE
