@@ -55,12 +55,12 @@ CONTAINER_KINDS = {1: "tabs", 2: "horizontal", 3: "vertical", 4: "grid"}
 
 
 def read_layouts(path: Path) -> list[dict]:
-    """The viewport of each blueprint in a saved file, in file order, as a tree: a container
+    """The viewport of each blueprint in a saved file, in the order sent, as a tree: a container
     is {"kind": "horizontal" | "vertical" | ..., "shares": column or row shares or None,
     "children": [...]}, a view {"class": "3D" | "TimeSeries" | ..., "name", "origin",
     "contents": [entity path expressions]}."""
     reader = rr.chunk.RrdReader(str(path))
-    layouts = []
+    layouts = []  # (log time of the viewport, its tree)
     for store in reader.blueprints():
         fields: dict[str, dict[str, object]] = {}
         for c in reader.store(store=store).stream().to_chunks():
@@ -68,10 +68,12 @@ def read_layouts(path: Path) -> list[dict]:
             for i, name in enumerate(b.schema.names):
                 if ":" in name:  # an archetype's component; keep the last value logged
                     fields.setdefault(c.entity_path, {})[name.split(":")[1]] = b.column(i).to_pylist()[-1]
+            if c.entity_path == "/viewport":
+                sent = b.column(b.schema.names.index("log_time")).cast("int64").to_pylist()[-1]
         root = bytes(fields["/viewport"]["root_container"][0]).hex()
         uuid = f"{root[:8]}-{root[8:12]}-{root[12:16]}-{root[16:20]}-{root[20:]}"
-        layouts.append(_layout_node(fields, f"container/{uuid}"))
-    return layouts
+        layouts.append((sent, _layout_node(fields, f"container/{uuid}")))
+    return [tree for _, tree in sorted(layouts, key=lambda x: x[0])]
 
 
 def _layout_node(fields: dict[str, dict], ref: str) -> dict:
