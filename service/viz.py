@@ -45,6 +45,9 @@ DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_GRPC_PORT = 9876                 # rerun's defaults for `serve`
 DEFAULT_WEB_PORT = 9090
 TRAIL_POINTS = 300
+#: slack and rated-tension colours of `tension_colours` (RGB)
+LOW_COLOUR = np.array([60, 120, 255])
+HIGH_COLOUR = np.array([255, 60, 40])
 #: cable j's colour in 3-D and in the tension plot (RGB)
 CABLE_COLOURS = np.array([[230, 90, 40], [50, 120, 230], [200, 60, 200], [30, 180, 160]], dtype=np.uint8)
 #: cable radius (m) at zero and at rated tension, for the 3-D view
@@ -165,6 +168,13 @@ def cable_radii(T: np.ndarray, rated: float) -> np.ndarray:
     already show)."""
     s = np.sqrt(np.clip(np.asarray(T, dtype=float) / rated, 0.0, 1.0))
     return CABLE_RADII[0] + s * (CABLE_RADII[1] - CABLE_RADII[0])
+
+
+def tension_colours(T: np.ndarray, rated: float) -> np.ndarray:
+    """RGB (m, 3) uint8 from blue (slack) to red (rated tension) for tensions T (m,) N
+    (the ROS markers' colours, `service.ros_types`)."""
+    s = np.clip(np.asarray(T, dtype=float) / rated, 0.0, 1.0)[:, None]
+    return ((1 - s) * LOW_COLOUR + s * HIGH_COLOUR).astype(np.uint8)
 
 
 def cable_paths(p: RobotParams, fk: Frames) -> np.ndarray:
