@@ -56,12 +56,14 @@ def bag_events(streams: dict[str, bag.Stream]) -> list[tuple[float, int, str, tu
     if (s := streams.get("tip_force")) is not None:
         events += [(t, 0, "force", (v, frame)) for t, v, frame in zip(s.t, s.values, s.frames, strict=True)]
     s = streams["cable_lengths"]
-    events += [(t, 1, "lengths", (v[:4], None if np.isnan(v[4:]).all() else v[4:]))
+    events += [(t, 1, "lengths", (v[:4], v[4:] if np.isfinite(v[4:]).all() else None))  # no gaps sent
                for t, v in zip(s.t, s.values, strict=True)]
     tips, marks = streams.get("tip_measured"), streams.get("markers_measured")
     measured: dict[float, list] = {}
     for k, s in enumerate((tips, marks)):
         for t, v in zip(s.t, s.values, strict=True) if s is not None else ():
+            if k == 0 and not np.isfinite(v).all():
+                continue  # a tracker dropout: no tip
             measured.setdefault(float(t), [None, None])[k] = v if k == 0 else v.reshape(-1, 3)
     events += [(t, 2, "markers", tuple(tm)) for t, tm in measured.items()]
     return sorted(events, key=lambda e: (e[0], e[1]))

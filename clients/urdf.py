@@ -39,7 +39,7 @@ import sys
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-from service.ros_types import ros_joint_names
+from service.ros_types import URDF_ROOT, ros_joint_names
 from solver.params import RobotParams
 
 #: body radius / hole radius when none is given (4.5 mm width for the 1.8 mm holes of the prototype)
@@ -104,7 +104,7 @@ def robot_urdf(p: RobotParams, name: str = "hrm", body_radius: float | None = No
     mat = ET.SubElement(robot, "material", name="steel")
     ET.SubElement(mat, "color", rgba="0.72 0.74 0.77 1")
     inertia = _cylinder_inertia(p.segment_mass, radius, h)
-    base = _link(robot, "segment_0")  # in {0_up}: lower contact r - h, upper contact r
+    base = _link(robot, URDF_ROOT)  # segment_0, in {0_up}: lower contact r - h, upper contact r
     _cylinder(base, radius, r - h, r)
     _inertial(base, p.segment_mass, r - h / 2, inertia)
     effort = _num(p.cable_rated_tension * p.hole_radius)

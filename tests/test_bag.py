@@ -34,8 +34,9 @@ def tip_at(t: np.ndarray) -> np.ndarray:
     return np.column_stack([np.sin(t - T0), np.cos(t - T0), t - T0]) * 1e-2
 
 
-def _foreign_bag(path: Path, n_markers: int = 4) -> dict[str, np.ndarray]:
-    """A rosbag2 directory written by rosbags' own Writer (MCAP storage) with typical ROS 2
+def _foreign_bag(path: Path, storage: StoragePlugin = StoragePlugin.MCAP,
+                 n_markers: int = 4) -> dict[str, np.ndarray]:
+    """A rosbag2 directory written by rosbags' own Writer (MCAP or sqlite3 storage) with typical ROS 2
     streams: commands 100 Hz (with tensions), force 50 Hz, tracker tip 30 Hz and markers
     30 Hz, each with header stamps, received (log time) 3 ms later, the tracker starting
     before the commands; one malformed command; the force silent for 1 s."""
@@ -44,7 +45,7 @@ def _foreign_bag(path: Path, n_markers: int = 4) -> dict[str, np.ndarray]:
     t_force = T0 + 0.205 + np.arange(100) / 50.0
     t_force = t_force[(t_force < T0 + 1.0) | (t_force > T0 + 2.0)]  # a silence
     t_tip = T0 + 0.1 + 0.0071 + np.arange(60) / 30.0  # starts before the first command
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+    with Writer(path, version=9, storage_plugin=storage) as w:
         conns = {role: w.add_connection(topic, typ, typestore=ts) for role, topic, typ in (
             ("cmd", TOPICS.cable_lengths, ros.JOINT_STATE),
             ("force", TOPICS.tip_force, ros.WRENCH_STAMPED),
@@ -72,8 +73,9 @@ def _foreign_bag(path: Path, n_markers: int = 4) -> dict[str, np.ndarray]:
     return {"cmd": t_cmd, "force": t_force, "tip": t_tip}
 
 
-def test_a_bag_from_another_writer_is_aligned_at_the_measurement_times(tmp_path: Path) -> None:
-    times = _foreign_bag(tmp_path / "ros_bag")
+@pytest.mark.parametrize("storage", [StoragePlugin.MCAP, StoragePlugin.SQLITE3])
+def test_a_bag_from_another_writer_is_aligned_at_the_measurement_times(tmp_path: Path, storage) -> None:
+    times = _foreign_bag(tmp_path / "ros_bag", storage)
     rec, how = read_bag(tmp_path / "ros_bag", TOPICS)
     # one sample per tip message after the first command; the 3 before it are dropped
     expected_t = times["tip"][times["tip"] >= times["cmd"][0]]

@@ -8,11 +8,13 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pytest
 import yourdfpy
+from scipy.spatial.transform import Rotation
 
 from clients.cli import main
 from clients.urdf import robot_urdf
-from service.ros_types import ros_joint_names
-from solver import RobotParams, forward_kinematics
+from service import ros_types as ros
+from service.ros_types import URDF_ROOT, ros_joint_names
+from solver import Estimator, RobotParams, cable_lengths, forward_kinematics, kinematic_angles
 
 RNG = np.random.default_rng(10)
 
@@ -49,6 +51,26 @@ def test_forward_kinematics_equal_the_solvers(n):
             if i < n:  # its cylinder is centred between its contact points, at its centre of mass
                 centre = S @ urdf.link_map[f"segment_{i}"].visuals[0].origin[:, 3]
                 assert np.abs(centre[:3] - fk.com[i - 1]).max() < 1e-12
+
+
+def test_the_ros_topics_draw_this_urdf():
+    """joint_states set in the URDF put every link where the tf topic's estimate frames are."""
+    p = RobotParams()
+    urdf = _load(robot_urdf(p))
+    est = Estimator(p).update(cable_lengths(p, kinematic_angles(p, 0.9, -0.4)), np.array([0.0, 0.05, 0.0]))
+    msgs = ros.estimate_messages(p, ros.ShapeFields.from_estimate(1.0, 0, est, (0, 0), "nominal"))
+    js = msgs["joint_states"]
+    urdf.update_cfg({name: q for name, q in zip(js.name, js.position, strict=True)
+                     if name in urdf.actuated_joint_names})
+    tf = {x.child_frame_id: x for x in msgs["tf"].transforms}
+    assert tf[URDF_ROOT].header.frame_id == ros.BASE_FRAME
+    _, segments, tip = ros.ros_frame_names(p.n_joints)
+    for link, frame in [*((f"segment_{i + 1}", s) for i, s in enumerate(segments)), ("tip", tip)]:
+        T = urdf.get_transform(link, URDF_ROOT)
+        tr = tf[frame].transform
+        assert np.abs(T[:3, 3] - [tr.translation.x, tr.translation.y, tr.translation.z]).max() < 1e-12
+        q = [tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w]
+        assert np.abs(T[:3, :3] - Rotation.from_quat(q).as_matrix()).max() < 1e-12, frame
 
 
 def test_straight_pose_and_limits():
