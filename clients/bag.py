@@ -365,9 +365,9 @@ def recording_of_streams(streams: dict[str, Stream],
              f"time alignment ({align}): one sample per {role} message ({n_keep} of {len(meas)}); "
              + (f"cable commands{' and tip force' if force is not None else ''} interpolated linearly "
                 f"at each measurement time ({int(L_interp[keep].sum())} commands"
-                + (f", {int(F_interp[keep].sum())} forces" if force is not None else "")
-                + f" interpolated; the rest held: exact, after a silence > {HOLD_AFTER:g} spacings or "
-                "after the last message)" if interpolate else
+                + (f" and {int(F_interp[keep].sum())} forces" if force is not None else "")
+                + f" between two messages; the others at a message's own time, after a silence > "
+                f"{HOLD_AFTER:g} spacings or after the last message: held)" if interpolate else
                 "the newest cable command and tip force at or before each measurement time")]
     dropped = []
     if no_cmd.any():
