@@ -1,17 +1,30 @@
-"""`hrm bench diagnose`: time `hrm diagnose` on a simulated 3,000-sample recording."""
+"""`hrm bench diagnose`: time `hrm diagnose` on a simulated 3,000-sample messy recording.
+
+The recording hides friction and a force bias behind a tracker that was not registered
+to the base (1.8 mm, 1.5 deg), drops 2 % of its rows and puts 1 % of its samples a few mm
+off (`--clean` for none of the tracker's faults).
+"""
 
 from __future__ import annotations
 
 import argparse
 import time
 
+import numpy as np
+
 from solver.generate import paper_protocol, simulate, truth_from_effects
+from solver.measurement import Registration
 from solver.params import RobotParams
 from solver.recording import Recording
+from solver.tracking import TrackerFaults, track
+
+MESSY = TrackerFaults(
+    Registration((1.2e-3, -0.9e-3, 1.0e-3), tuple(np.deg2rad(1.5) * np.array([0.6, 0.0, 0.8]))),
+    dropout=0.02, outliers=0.01)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Generate a recording with friction and a force bias, diagnose it, print the time."""
+    """Generate the recording, diagnose it, print the time and what was found."""
     from clients.diagnose import build_report, run_diagnosis
 
     p = RobotParams()
@@ -19,19 +32,31 @@ def run(args: argparse.Namespace) -> int:
     dt = sched.times[-1] / (args.samples - 1)
     sim = simulate(p, truth_from_effects({"cable_friction": 0.1, "force_bias": [0.0, 0.05, 0.0]}),
                    sched, dt=dt, seed=args.seed)
+    if not args.clean:
+        sim = track(sim, MESSY, args.seed)
     data = Recording.of(sim)
     t0 = time.perf_counter()
     diag = run_diagnosis(p, data)
     elapsed = time.perf_counter() - t0
     report = build_report(data, diag)
+    reg = report["measurement"][0]["parameters"]
+    s = report["samples"]
+    held = report["final"]["heldout_mean_tip_error"]
     print(f"diagnosed {len(data)} samples in {elapsed:.1f} s; verdict {report['verdict']}, "
-          f"effects {[f['effect'] for f in report['findings']]}")
+          f"effects {[f['effect'] for f in report['findings']]}; registration "
+          f"{np.linalg.norm(reg['translation']) * 1e3:.2f} mm, "
+          f"{np.rad2deg(np.linalg.norm(reg['rotation'])):.2f} deg; {s['missing_tip']} without a tip, "
+          f"{s['outliers']} outliers; held-out {held * 1e3:.3f} mm "
+          f"({held / report['noise']['tip_floor']:.1f}× the noise floor)")
     return 0
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     """Register `hrm bench diagnose`."""
-    sp = subparsers.add_parser("diagnose", help="time hrm diagnose on a 3,000-sample recording")
+    sp = subparsers.add_parser("diagnose", help="time hrm diagnose on a 3,000-sample messy recording",
+                               description=__doc__)
     sp.add_argument("--samples", type=int, default=3000)
     sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--clean", action="store_true",
+                    help="no tracker faults (registered, no gaps, no outliers)")
     sp.set_defaults(func=run)

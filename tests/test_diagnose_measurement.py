@@ -119,3 +119,22 @@ def test_outliers_are_counted_and_move_nothing():
     assert abs(rep1["final"]["heldout_mean_tip_error"] / rep0["final"]["heldout_mean_tip_error"] - 1) < 0.1
     assert held_within_noise(rep1)
     assert "outliers" in summary(rep1)
+
+
+
+def test_a_load_cell_off_is_unexplained_on_the_right_cable():
+    """Outside the library: cable 1's load cell reads 1 N high (its zero drifted).  No effect
+    explains a tension error on one cable alone, so the verdict must say so, and where."""
+    sim = simulate(P, truth_from_effects({}), SCHEDULE, dt=0.15, seed=6)
+    data = Recording.of(sim)
+    T = data.T.copy()
+    T[:, 1] += 1.0
+    rep, _ = run(data.with_measured(data.tip, data.markers, T))
+    assert rep["unexplained"] is True
+    where = rep["unexplained_location"]
+    assert where["cable"] == 1 and "Cable 1" in where["text"]
+    dT = np.abs(where["tension_error_mean_by_cable"])
+    assert dT[1] > 0.3 and dT[1] == dT.max()
+    assert any(c["cable"] == 1 for c in where["candidates"])
+    assert rep["rejected"]  # what was ruled out is listed
+    assert "UNEXPLAINED" in summary(rep)

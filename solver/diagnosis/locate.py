@@ -99,15 +99,16 @@ def _worst(bins: dict[str, float]) -> tuple[str, float] | None:
 
 
 def unexplained_location(
-    loc: dict[str, object], noise: Noise, heldout_error: float,
+    loc: dict[str, object], noise: Noise, heldout_error: float, excess: dict[str, float],
 ) -> dict[str, object]:
     """SPEC §7 `unexplained_location` from `locate` of the final model: the cable whose
     mean tension error exceeds twice the tension noise (the largest), the joint after
     which the marker error grows most (when it grows by more than twice the marker
     noise floor), and the bend, direction, load and motion where the tip error is largest."""
-    out: dict[str, object] = {"cable": None, "joint": None}
+    out: dict[str, object] = {"cable": None, "joint": None, "heldout_over_noise": excess}
     words = [f"The final model leaves a held-out tip error of {heldout_error * 1e3:.3f} mm, "
-             f"{heldout_error / noise.tip_floor:.1f}× the noise floor ({noise.tip_floor * 1e3:.3f} mm)."]
+             f"{heldout_error / noise.tip_floor:.1f}× the noise floor ({noise.tip_floor * 1e3:.3f} mm)"
+             + "".join(f", the {k} {v:.1f}× theirs" for k, v in excess.items() if k != "tip") + "."]
     if "tension_error_mean_by_cable" in loc and noise.tensions is not None:
         dT = np.asarray(loc["tension_error_mean_by_cable"])
         j = int(np.argmax(np.abs(dT)))

@@ -3,7 +3,8 @@
 On a quasi-static recording the model error (measured - model) changes smoothly or in
 steps with the inputs; noise is white.  A sample whose residual departs from the median
 of its neighbours' (a Hampel filter, k-h .. k+h without k) by more than `threshold` times
-the noise, and by more than 1.5 times the model's own motion between neighbouring
+the noise (or the neighbours' own spread, where the model error changes fast), and by
+more than 1.5 times the model's own motion between neighbouring
 samples (so a measurement lag at a load step is not mistaken for an outlier), is an
 outlier.  It is then treated as a gap: no noise estimate, fit, held-out figure or plot
 uses it.
@@ -23,14 +24,17 @@ HALF_WINDOW = 3
 THRESHOLD = 6.0
 
 
-def _neighbour_median(r: np.ndarray, h: int) -> np.ndarray:
-    """Median over k-h .. k+h except k of every sample of r (N, ..., 3), nan ignored."""
+def _neighbours(r: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Median over k-h .. k+h except k of every sample of r (N, ..., 3), and the spread of
+    the neighbours about it (1.4826·median of their distances to it), nan ignored."""
     pad = np.full((h, *r.shape[1:]), np.nan)
     win = sliding_window_view(np.concatenate([pad, r, pad]), 2 * h + 1, axis=0).copy()
     win[..., h] = np.nan
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # an all-gap window gives nan
-        return np.nanmedian(win, axis=-1)
+        med = np.nanmedian(win, axis=-1)
+        spread = 1.4826 * np.nanmedian(np.linalg.norm(win - med[..., None], axis=-2), axis=-1)
+    return med, spread
 
 
 def point_outliers(
@@ -38,10 +42,13 @@ def point_outliers(
     threshold: float = THRESHOLD, half_window: int = HALF_WINDOW,
 ) -> np.ndarray:
     """Outlying points of a measured point channel (N, ..., 3) against a model (same shape):
-    True where the residual leaves its neighbours' median by more than threshold·σ and by
-    more than 1.5× the model's motion to the neighbouring samples; gaps are never outliers."""
+    True where the residual leaves its neighbours' median by more than threshold × the
+    larger of σ and the neighbours' own spread, and by more than 1.5× the model's motion
+    to the neighbouring samples; gaps are never outliers."""
     r = measured - model
-    dev = np.linalg.norm(r - _neighbour_median(r, half_window), axis=-1)
+    med, spread = _neighbours(r, half_window)
+    dev = np.linalg.norm(r - med, axis=-1)
+    sigma = np.maximum(sigma, np.nan_to_num(spread))
     step = np.linalg.norm(np.diff(model, axis=0), axis=-1)
     zero = np.zeros((1, *step.shape[1:]))
     motion = np.maximum(np.concatenate([zero, step]), np.concatenate([step, zero]))

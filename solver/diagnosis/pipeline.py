@@ -31,8 +31,8 @@ from .select import BIC_TIE, Selection, chain, refit, select_effects
 
 #: smallest position noise (m) the outlier test assumes: no tracker resolves better
 OUTLIER_SIGMA_FLOOR = 1e-6
-#: the final model explains the recording when its held-out mean tip error is at most
-#: this many times the noise floor
+#: the final model explains the recording when every channel's held-out error is at most
+#: this many times its noise floor (`heldout_excess`)
 EXPLAINED = 2.0
 #: at most this many outlier rows are listed
 MAX_ROWS = 100
@@ -48,7 +48,8 @@ class Diagnosis:
     the fitted physical model; the measured data with outliers set to `nan` (`measured`)
     and the outlier mask; sample counts; held-out mean tip errors of the nominal model and
     of each accepted step, from full replays; whether the final model leaves more than
-    the noise, where, and the dictionary terms that would explain it.
+    the noise (and by how much per channel), where, and the dictionary terms that would
+    explain it.
     """
 
     noise: Noise
@@ -69,6 +70,7 @@ class Diagnosis:
     unexplained: bool = False
     unexplained_location: dict[str, object] | None = None
     candidates: list[dict[str, object]] = field(default_factory=list)
+    excess: dict[str, float] = field(default_factory=dict)
 
     @property
     def nominal_tracker(self) -> Channels:
@@ -107,6 +109,20 @@ def heldout_tip_error(data: Recording, pred: Channels, held: np.ndarray) -> floa
     err = np.linalg.norm(data.tip - pred.tip, axis=1)
     use = held & np.isfinite(err)
     return float(err[use].mean()) if use.any() else float("nan")
+
+
+def heldout_excess(data: Recording, pred: Channels, held: np.ndarray, noise: Noise) -> dict[str, float]:
+    """Held-out error of each measured channel over its noise floor: mean tip error and mean
+    marker error over 2σ√(2/π), tension RMS error over σ_T (1 = noise)."""
+    floor = 2 * np.sqrt(2 / np.pi)
+    out = {"tip": heldout_tip_error(data, pred, held) / noise.tip_floor}
+    if noise.markers is not None:
+        err = np.linalg.norm(data.markers[held] - pred.markers[held], axis=2)
+        out["markers"] = float(np.nanmean(err)) / (floor * noise.markers)
+    if noise.tensions is not None:
+        dT = data.T[held] - pred.tensions[held]
+        out["tensions"] = float(np.sqrt(np.nanmean(dT**2))) / noise.tensions
+    return out
 
 
 def _friction_slide_rule(
@@ -176,9 +192,11 @@ def diagnose(
     diag = Diagnosis(noise, nominal, fitted, base_nu, final.registration, final.registration_std,
                      held, sel, locate(p, clean, mapped(nominal, base_nu)), robot, effects, clean,
                      outliers, _samples(data, outliers), chain_held)
-    if chain_held[-1] > EXPLAINED * noise.tip_floor:
+    diag.excess = heldout_excess(clean, diag.fitted_tracker, held, noise)
+    if max(diag.excess.values()) > EXPLAINED:
         diag.unexplained = True
-        where = unexplained_location(locate(p, clean, diag.fitted_tracker), noise, chain_held[-1])
+        where = unexplained_location(locate(p, clean, diag.fitted_tracker), noise, chain_held[-1],
+                                     diag.excess)
         diag.candidates = explain_residual(p, clean, idx, final, slide, noise)
         where["candidates"] = diag.candidates
         for key in ("cable", "joint"):
