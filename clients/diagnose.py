@@ -230,7 +230,7 @@ def summary(report: dict[str, object]) -> str:
 
 
 def run_diagnosis(p: RobotParams, data: Recording, show_progress: bool = True) -> Diagnosis:
-    """`identify.diagnose` with a tqdm progress bar (stderr) counting replayed samples."""
+    """`diagnosis.pipeline.diagnose` with a tqdm progress bar (stderr) counting replayed samples."""
     from tqdm import tqdm
     with tqdm(desc="diagnose", unit="solve", file=sys.stderr, disable=not show_progress,
               mininterval=0.5) as bar:
