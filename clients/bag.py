@@ -34,6 +34,7 @@ the tip message nearest in time within half the median tip spacing, else NaN.
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +44,7 @@ import numpy as np
 from mcap.writer import Writer
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
+from tqdm import tqdm
 
 from service import ros_types as ros
 from service.schema import SchemaError
@@ -412,6 +414,8 @@ def read_bag(path: str | Path, topics: BagTopics, align: str = "interpolate") ->
 def write_messages(path: str | Path, messages: Sequence[tuple[float, str, Any]]) -> int:
     """Write (log time s, topic, message) triples to an MCAP bag in log-time order; returns their number."""
     with BagWriter(path) as w:
-        for log_time, topic, msg in sorted(messages, key=lambda m: m[0]):
+        for log_time, topic, msg in tqdm(sorted(messages, key=lambda m: m[0]), desc=f"writing {path}",
+                                         unit="msg", file=sys.stderr, disable=len(messages) < 10000,
+                                         mininterval=0.5):
             w.write(topic, msg, log_time)
         return w.count

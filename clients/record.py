@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
+from tqdm import tqdm
 
 from clients import bag
 from clients.recording import write_recording
@@ -144,7 +145,8 @@ class Recorder:
             if markers.ndim == 2 and markers.shape[1] == 3:
                 out.append((obs["received"], topics.markers_measured,
                             bag.markers_measured_message(obs["t"], markers)))
-        for shape in shapes:
+        for shape in tqdm(shapes, desc="estimates -> ROS messages", unit="estimate", file=sys.stderr,
+                          disable=len(shapes) < 1000, mininterval=0.5):
             for name, msg in ros.estimate_messages(params, ros.ShapeFields.from_shape(shape)).items():
                 out.append((shape["received"], outputs[name][0], msg))
         return out

@@ -193,3 +193,21 @@ def test_cli_help_explains_bags(capsys) -> None:
         out = capsys.readouterr().out
         assert ".mcap" in out and "--ros-namespace" in out
     assert "--topics" in out and "tip_measured" in out
+
+
+def test_a_bag_with_markers_only_and_no_force(tmp_path: Path) -> None:
+    """Without a tip topic the markers set the samples (tip NaN); without a force topic F = 0."""
+    t_cmd = T0 + np.arange(20) / 100.0
+    t_m = T0 + 0.0123 + np.arange(5) / 30.0
+    msgs = [(t, TOPICS.cable_lengths, ros.cable_command_message(t, L))
+            for t, L in zip(t_cmd, lengths_at(t_cmd), strict=True)]
+    markers = np.arange(5 * 6 * 3, dtype=float).reshape(5, 6, 3) * 1e-3
+    msgs += [(t, TOPICS.markers_measured, bag.markers_measured_message(t, m))
+             for t, m in zip(t_m, markers, strict=True)]
+    bag.write_messages(tmp_path / "m.mcap", msgs)
+    rec, how = read_bag(tmp_path / "m.mcap", TOPICS)
+    np.testing.assert_array_equal(rec.t, t_m)
+    np.testing.assert_array_equal(rec.markers, markers)
+    assert np.isnan(rec.tip).all() and not rec.F.any() and rec.T is None
+    np.testing.assert_allclose(rec.L, lengths_at(t_m), atol=1e-9, rtol=0)
+    assert "one sample per markers_measured message" in how.text and "the force is zero" in how.text
