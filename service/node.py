@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
@@ -44,6 +44,9 @@ from . import schema
 from .config import ZenohOptions, model_name
 from .conflation import LatestWins
 from .election import Election
+
+if TYPE_CHECKING:
+    from .ros2 import Ros2Options  # imported (with rosbags) only when --ros2 is given
 from .schema import CableCommand, Keys, SchemaError, TipForce
 
 
@@ -61,6 +64,7 @@ class ServiceConfig:
     seq_timeout: float = 1.0
     spin: float = 0.002
     stale_timeout: float = 0.5
+    ros2: Ros2Options | None = None  # ROS 2 topics on the same session (`service.ros2`)
 
     def describe(self) -> dict[str, Any]:
         """Plain-value summary for the status queryable."""
@@ -72,6 +76,7 @@ class ServiceConfig:
             "zenoh": {"mode": z.mode, "listen": list(z.listen), "connect": list(z.connect),
                       "config_file": z.config_file, "multicast": z.multicast,
                       "lease": z.effective_lease},
+            "ros2": None if self.ros2 is None else self.ros2.describe(),
         }
 
 
@@ -142,6 +147,7 @@ class Service:
         self.viz = None
         self._election: Election | None = None
         self._alive: Any = None  # the `alive` liveliness token, held while active
+        self.ros: Any = None  # the ROS 2 node (`service.ros2.RosBridge`) with --ros2
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> Service:
@@ -179,6 +185,11 @@ class Service:
             s.declare_subscriber(k.markers, self._on_markers),
             s.declare_queryable(k.status, self._on_status),
         ]
+        if self.config.ros2 is not None:
+            from .ros2 import RosBridge
+
+            self.ros = RosBridge(s, self.config.ros2, self.params, k, self.model,
+                                 self.config.seq_timeout, self._reject).start()
         self._election = Election(s, self.config.robot, self._set_role)
         return self
 
@@ -195,6 +206,8 @@ class Service:
         elif not active and self._alive is not None:
             self._alive.undeclare()
             self._alive = None
+        if self.ros is not None:
+            self.ros.set_active(active)  # the ROS graph shows the active estimator only
         print(f"hrm serve: robot {self.config.robot!r}: "
               f"{'active' if active else 'standby (another estimator is active)'}, "
               f"{others} other estimator(s) for this robot id", flush=True)
@@ -215,6 +228,8 @@ class Service:
         if self._alive is not None:
             self._alive.undeclare()
             self._alive = None
+        if self.ros is not None:
+            self.ros.close()
         for d in reversed(self._declared):
             d.undeclare()
         self._declared = []
@@ -393,6 +408,8 @@ class Service:
         if self.active:  # a standby keeps its state warm but never double-publishes
             self._shape_pub.put(schema.encode_shape(now, self._estimated, est, input_seq,
                                                     input_t, self.model))
+            if self.ros is not None:
+                self.ros.submit(self._estimated, est, input_seq, input_t)
         done = time.perf_counter()
         self._estimated += 1
         self._statuses[est.status] += 1
@@ -460,6 +477,7 @@ class Service:
             "latency": self.latency.summary(),
             "service_time": self.service_time.summary(),
             "solve_time": self.solve_time.summary(),
+            "ros2": None if self.ros is None else self.ros.status(),
         }
 
     def _on_status(self, query: zenoh.Query) -> None:

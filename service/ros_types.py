@@ -277,6 +277,12 @@ def joint_state(t: float, joint_angles: np.ndarray) -> Any:
                            velocity=np.zeros(0), effort=np.zeros(0))
 
 
+def joint_angles_from_joint_state(msg: Any, n: int) -> np.ndarray:
+    """θ (n,) rad of an estimate's JointState: the sum of each rolling joint's two halves."""
+    pos = dict(zip(msg.name, np.asarray(msg.position, dtype=float).tolist(), strict=True))
+    return np.array([pos[f"joint_{i}_a"] + pos[f"joint_{i}_b"] for i in range(1, n + 1)])
+
+
 def estimate_messages(params: RobotParams, shape: ShapeFields,
                       which: frozenset[str] | None = None) -> dict[str, Any]:
     """The ROS messages of one estimate, keyed as `RosTopics.outputs()` (all of them, or

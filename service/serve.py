@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from types import FrameType
+from typing import Any
 
 from solver.effects import NOMINAL
 from solver.model_file import load_model
@@ -50,7 +52,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="after this many seconds without a cable command the input is "
                              "flagged stale (status `input.state`, one message on errors) "
                              "(default: %(default)s)")
+    ros = parser.add_argument_group(
+        "ROS 2", "ROS 2 topics on the same Zenoh session, as rmw_zenoh maps them: a ROS 2 system "
+        "with RMW_IMPLEMENTATION=rmw_zenoh_cpp sees the node hrm_estimator and its topics "
+        "(docs/ros2.md); the msgpack keys stay as they are")
+    ros.add_argument("--ros2", action="store_true",
+                     help="publish the estimate as ROS 2 topics and take cable commands and tip "
+                          "forces from ROS 2 topics too")
+    ros.add_argument("--ros-domain", type=int, default=None, metavar="N",
+                     help="ROS domain id (default: $ROS_DOMAIN_ID, else 0)")
+    ros.add_argument("--ros-namespace", default="", metavar="NS",
+                     help="ROS namespace of the node and its topics, e.g. /robot1 "
+                          "(default: none, so /joint_states, /tf, ...)")
+    ros.add_argument("--ros-rate", type=float, default=1000.0, metavar="HZ",
+                     help="most messages per second on joint_states, tip_pose and tf; the newest "
+                          "estimate wins (default: %(default)s)")
+    ros.add_argument("--ros-viz-rate", type=float, default=30.0, metavar="HZ",
+                     help="most messages per second on backbone, shape_markers and diagnostics "
+                          "(default: %(default)s)")
     add_zenoh_arguments(parser, "service")
+
+
+def ros2_options(args: argparse.Namespace) -> Any:
+    """`service.ros2.Ros2Options` from the ROS 2 options, or None without --ros2."""
+    if not args.ros2:
+        return None
+    from .ros2 import Ros2Options  # rosbags is imported only with --ros2
+
+    domain = args.ros_domain if args.ros_domain is not None else int(os.environ.get("ROS_DOMAIN_ID", "0"))
+    return Ros2Options(domain=domain, namespace=args.ros_namespace, rate=args.ros_rate,
+                       viz_rate=args.ros_viz_rate)
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
@@ -63,7 +94,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         zenoh=zenoh_options(args, "service"),
         rerun=None if args.rerun == "off" else args.rerun,
         viz_rate=args.viz_rate, seq_timeout=args.seq_timeout, spin=args.spin,
-        stale_timeout=args.stale_timeout,
+        stale_timeout=args.stale_timeout, ros2=ros2_options(args),
     )
 
 
@@ -79,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
     service.start()
     z = service.config.zenoh
     print(f"hrm serve: robot {args.robot!r}, model {service.model}, "
-          f"listen {list(z.listen)}, connect {list(z.connect)}, rerun {args.rerun}; "
+          f"listen {list(z.listen)}, connect {list(z.connect)}, rerun {args.rerun}, "
+          f"ros2 {'off' if service.ros is None else service.ros.topics.namespace or '/'}; "
           "ready (Ctrl-C to stop)", flush=True)
     try:
         while not service.wait(0.5):
