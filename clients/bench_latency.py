@@ -16,6 +16,11 @@ A second table splits each latency into its legs from the timestamps the message
 solve (the hop in, decoding, any wait behind the previous tick), "solve" (the estimate's
 solve_time) and "back" from the estimate's t to its receipt (encoding, the hop back, the
 client's callback).
+
+With --ros2 it measures twice in the same run, the service without and then with
+`hrm serve --ros2` (a subscriber on every ROS output topic, so the CDR messages are built,
+serialised and sent), and prints what the ROS topics cost the msgpack latency, per rate,
+and how many ROS messages per second each topic carried.
 """
 
 from __future__ import annotations
@@ -184,6 +189,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rerun", default=None, metavar="SINK",
                    help="the service's Rerun sink (`hrm serve --rerun`, e.g. bench.rrd), to "
                         "measure with live visualisation on (default: off)")
+    p.add_argument("--ros2", action="store_true",
+                   help="measure twice, without and with `hrm serve --ros2` (ROS topics subscribed), "
+                        "and print what the ROS topics cost")
     p.add_argument("--serve-args", default="", metavar="ARGS",
                    help="more `hrm serve` options for the service, as one string, e.g. "
                         "'--viz-rate 10 --stale-timeout 1'")
@@ -196,7 +204,78 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+class RosCounter:
+    """Subscribes to every ROS output of `hrm serve --ros2` (domain 0, no namespace) and
+    counts the messages per output."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        from service.ros2 import data_keyexpr
+        from service.ros_types import RosTopics
+
+        self.counts = dict.fromkeys(RosTopics().outputs(), 0)
+        self._subs = [session.declare_subscriber(data_keyexpr(0, topic, msgtype),
+                                                 lambda s, name=name: self._count(name))
+                      for name, (topic, msgtype) in RosTopics().outputs().items()]
+
+    def _count(self, name: str) -> None:
+        self.counts[name] += 1
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+def measure(args: argparse.Namespace, endpoint: str, service_args: list[str], ros: bool
+            ) -> tuple[dict[str, float], list[dict[str, Any]]]:
+    """Start the service (unless --connect), ping-pong, then every rate; with `ros` the
+    service runs --ros2 and every row gets its ROS messages per second per output."""
+    proc = None if args.connect else start_service(endpoint, args.robot,
+                                                   [*service_args, *(["--ros2"] if ros else [])])
+    keys = schema.Keys(args.robot)
+    try:
+        with ZenohOptions(mode="peer", connect=(endpoint,)).open() as session:
+            wait_for_service(session, keys)
+            probe = Probe(session, keys)
+            counter = RosCounter(session) if ros else None
+            pub = RobotPublisher(session, args.robot)
+            L = trajectory("pan", 1000.0, 2.0).commands(RobotParams())
+            run_rate(session, pub, probe, L, 200.0, 0.5)  # warm-up
+            ping = percentiles(ping_pong(session, keys, probe, args.pings))
+            rows = []
+            for r in args.rates:
+                before = dict(counter.counts) if counter else {}
+                rows.append(run_rate(session, pub, probe, L, r, args.duration))
+                if counter is not None:
+                    rows[-1]["ros_per_s"] = {k: (counter.counts[k] - before[k]) / args.duration
+                                             for k in counter.counts}
+            probe.close()
+            if counter is not None:
+                counter.close()
+            pub.undeclare()
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(10)
+    return ping, rows
+
+
+def format_ros_cost(off: list[dict[str, Any]], on: list[dict[str, Any]]) -> str:
+    """msgpack latency without / with --ros2 per rate (µs), and the ROS messages per second."""
+    us = 1e6
+    names = list(on[0]["ros_per_s"])
+    lines = ["what --ros2 costs the msgpack latency (same run), µs; ROS messages/s per topic",
+             f"{'rate Hz':>8} {'p50 off':>8} {'p50 on':>7} {'p99 off':>8} {'p99 on':>7} {'thru on':>8}  "
+             + " ".join(f"{n:>13}" for n in names)]
+    for a, b in zip(off, on, strict=True):
+        lines.append(f"{a['rate']:>8.0f} {a['p50'] * us:>8.0f} {b['p50'] * us:>7.0f} "
+                     f"{a['p99'] * us:>8.0f} {b['p99'] * us:>7.0f} {b['throughput']:>8.0f}  "
+                     + " ".join(f"{b['ros_per_s'][n]:>13.0f}" for n in names))
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.ros2 and args.connect:
+        raise SystemExit("hrm bench latency: --ros2 starts the service twice; it cannot go with --connect")
     endpoint = args.connect or f"tcp/127.0.0.1:{args.port}"
     service_args = ["--iterations", str(args.iterations)]
     if args.spin is not None:
@@ -205,29 +284,21 @@ def run(args: argparse.Namespace) -> int:
     if args.rerun is not None:
         service_args += ["--rerun", os.path.abspath(args.rerun) if args.rerun.endswith(".rrd")
                          else args.rerun]
-    proc = None if args.connect else start_service(endpoint, args.robot, service_args)
-    keys = schema.Keys(args.robot)
-    try:
-        with ZenohOptions(mode="peer", connect=(endpoint,)).open() as session:
-            wait_for_service(session, keys)
-            probe = Probe(session, keys)
-            pub = RobotPublisher(session, args.robot)
-            L = trajectory("pan", 1000.0, 2.0).commands(RobotParams())
-            run_rate(session, pub, probe, L, 200.0, 0.5)  # warm-up
-            ping = percentiles(ping_pong(session, keys, probe, args.pings))
-            rows = [run_rate(session, pub, probe, L, r, args.duration) for r in args.rates]
-            probe.close()
-            pub.undeclare()
-    finally:
-        if proc is not None:
-            proc.terminate()
-            proc.wait(10)
+    ping, rows = measure(args, endpoint, service_args, ros=False)
     spin = "" if args.spin is None else f", --spin {args.spin:g} s"
     spin += "" if args.rerun is None else f", Rerun to {args.rerun}"
     print(f"hrm bench latency: service in its own process at {endpoint}, "
           f"{args.iterations} SQP iterations per tick{spin}, {os.cpu_count()} cores")
     print(format_table(ping, rows))
+    results: dict[str, Any] = {"ping": ping, "rates": rows}
+    if args.ros2:
+        ping_on, rows_on = measure(args, endpoint, service_args, ros=True)
+        print("\nthe same with --ros2 (every ROS output subscribed):")
+        print(format_table(ping_on, rows_on))
+        print()
+        print(format_ros_cost(rows, rows_on))
+        results["ros2"] = {"ping": ping_on, "rates": rows_on}
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"ping": ping, "rates": rows}, fh, indent=2)
+            json.dump(results, fh, indent=2)
     return 0

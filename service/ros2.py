@@ -166,7 +166,7 @@ class Ros2Options:
     domain: int = 0
     namespace: str = ""
     node_name: str = "hrm_estimator"
-    rate: float = 1000.0
+    rate: float = 100.0
     viz_rate: float = 30.0
 
     def __post_init__(self) -> None:
@@ -248,8 +248,9 @@ class RosBridge:
         self._wake = threading.Condition()
         self._stop = False
         self._thread: threading.Thread | None = None
-        self.published = 0
-        self.skipped = 0  # estimates replaced by a newer one before the thread took them
+        self._next_due = 0.0  # monotonic time when the first output is due again
+        self.published = 0  # estimates shown on ROS
+        self.replaced = 0  # estimates due but replaced by a newer one before the thread took them
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> RosBridge:
@@ -304,7 +305,7 @@ class RosBridge:
     def status(self) -> dict[str, Any]:
         """Options, topics and keys, counters (for the status queryable)."""
         return {**self.options.describe(), "node_token": self.node.token(),
-                "published": self.published, "skipped": self.skipped,
+                "published": self.published, "replaced": self.replaced,
                 "outputs": {name: {"topic": o.topic, "type": o.msgtype, "key": o.key, "count": o.seq}
                             for name, o in self.outputs.items()},
                 "inputs": {name: {"topic": i.topic, "type": i.msgtype, "key": i.key,
@@ -313,10 +314,13 @@ class RosBridge:
 
     # -- outputs ------------------------------------------------------------------------------
     def submit(self, seq: int, est: Any, input_seq: tuple[int, int], input_t: float) -> None:
-        """Hand over an estimate just published on msgpack (cheap: the thread converts it)."""
+        """Hand over an estimate just published on msgpack: nothing when no output is due,
+        else the ROS thread is woken to convert it (the newest one wins)."""
+        if time.monotonic() < self._next_due:
+            return
         with self._wake:
             if self._pending is not None:
-                self.skipped += 1
+                self.replaced += 1
             self._pending = (seq, est, input_seq, input_t)
             self._wake.notify()
 
@@ -342,6 +346,7 @@ class RosBridge:
             out.seq += 1
             out.next_t = out.next_t + out.period if out.next_t + out.period >= now else now + out.period
             out.publisher.put(rt.serialize(msg), attachment=attachment(out.seq, t_ns, out.gid))
+        self._next_due = min(o.next_t for o in self.outputs.values())
         self.published += 1
 
     # -- inputs (Zenoh callback threads) --------------------------------------------------------

@@ -64,9 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ros.add_argument("--ros-namespace", default="", metavar="NS",
                      help="ROS namespace of the node and its topics, e.g. /robot1 "
                           "(default: none, so /joint_states, /tf, ...)")
-    ros.add_argument("--ros-rate", type=float, default=1000.0, metavar="HZ",
-                     help="most messages per second on joint_states, tip_pose and tf; the newest "
-                          "estimate wins (default: %(default)s)")
+    ros.add_argument("--ros-rate", type=float, default=100.0, metavar="HZ",
+                     help="most messages per second on joint_states, tip_pose and tf, from the "
+                          "newest estimate; every one costs the estimator's process ~0.2 ms of "
+                          "Python (default: %(default)s)")
     ros.add_argument("--ros-viz-rate", type=float, default=30.0, metavar="HZ",
                      help="most messages per second on backbone, shape_markers and diagnostics "
                           "(default: %(default)s)")

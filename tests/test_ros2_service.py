@@ -69,7 +69,9 @@ class RosPeer:
 
 @pytest.fixture
 def ros_service(service_factory, client_factory):
-    svc = service_factory("--ros2", "--ros-domain", str(DOMAIN), "--ros-namespace", NS)
+    # a long stale timeout: no "input stale" error between a test's messages on a loaded machine
+    svc = service_factory("--ros2", "--ros-domain", str(DOMAIN), "--ros-namespace", NS,
+                          "--stale-timeout", "60")
     client = client_factory()
     status = client.wait_ready()
     peer = RosPeer(client)
@@ -86,6 +88,16 @@ def wait_tokens(session: zenoh.Session, count: int, timeout: float = 10.0) -> li
         if len(keys) >= count or time.monotonic() > deadline:
             return keys
         time.sleep(0.1)
+
+
+def eventually(condition, timeout: float = 5.0) -> bool:
+    """Poll `condition()` until it holds (the service counts just after it publishes)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
 
 
 def next_matching(q: queue.Queue, predicate, timeout: float = 5.0):
@@ -152,7 +164,7 @@ def test_ros_inputs_give_estimates(ros_service):
     msg.name = [msg.name[i] for i in (2, 0, 3, 1)]  # names in any order
     peer.publish(topics.cable_lengths, msg, 1)
     shape = client.next_shape()
-    # the same command by msgpack gives the same shape
+    # the shape with no tip force, then the same command under a tip force in the tip frame
     ref = np.array(shape["joint_angles"])
     peer.publish(topics.tip_force, rt.tip_force_message(time.time(), [0.0, 0.2, 0.0], "tip"), 1)
     time.sleep(0.3)
@@ -160,11 +172,10 @@ def test_ros_inputs_give_estimates(ros_service):
     loaded = client.next_shape()
     assert loaded["input_seq"]["tip_force"] >= 0
     assert np.abs(np.array(loaded["joint_angles"]) - ref).max() > 1e-3  # the force bent it
-    client.send_force([0.0, 0.0, 0.0])  # msgpack and ROS inputs meet in the same estimator
     st = client.status()
     assert st["ros2"]["inputs"]["cable_lengths"]["forwarded"] == 2
     assert st["ros2"]["inputs"]["tip_force"]["forwarded"] == 1
-    assert st["counters"]["estimated"] == 2
+    assert eventually(lambda: client.status()["counters"]["estimated"] == 2)
 
 
 @pytest.mark.parametrize("bad", ["missing name", "nan", "garbage", "frame", "repeated seq"])
@@ -197,7 +208,8 @@ def test_bad_ros_input_is_an_error_and_changes_nothing(ros_service, bad):
     after = client.next_shape()
     np.testing.assert_allclose(after["joint_angles"], before["joint_angles"], atol=1e-9)
     assert after["input_seq"]["tip_force"] == -1
-    assert client.status()["counters"]["estimated"] == 2
+    assert eventually(lambda: client.status()["counters"]["estimated"] == 2)
+    assert client.errors.empty()
 
 
 def test_graph_tokens(ros_service):
@@ -222,3 +234,17 @@ def test_graph_tokens(ros_service):
     assert found == expected
     ids = [int(k.split("/")[4]) for k in keys]
     assert len(set(ids)) == len(ids) == 9
+
+
+def test_without_ros2_nothing_of_it_is_loaded():
+    """--ros2 off costs nothing: the service modules import neither rosbags nor the bridge."""
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    code = ("import sys, service.serve as s; a = s.argparse.ArgumentParser(); s.add_arguments(a); "
+            "c = s.config_from_args(a.parse_args([])); "
+            "print(c.ros2, 'rosbags' in sys.modules, 'service.ros2' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.stdout.split() == ["None", "False", "False"], out.stderr
