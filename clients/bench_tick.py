@@ -35,7 +35,7 @@ PARTS = (
     ("moments", "moments M and tensions T for the inputs", 2),
     ("residual", "moment residual max |M|", 2),
     ("stiffness", "stiffness K = dM/dtheta", 1),
-    ("step", "QP step (Hessian, convexification, OSQP)", 1),
+    ("step", "QP step (Hessian, convexification, solve)", 1),
 )
 #: repetitions of each cheap part per tick, to time it above the clock's resolution
 REPEATS = 5

@@ -133,9 +133,10 @@ def hole_count(n_joints: int) -> int:
 
 def friction_factors(
     theta: np.ndarray, mu: float, slide: np.ndarray, with_derivative: bool = True
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """Capstan factors exp(-μ E_ij) (n,4) of every span and cable and ∂E_ij/∂θ_m (n,n,4)
-    (None unless `with_derivative`).
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    """Capstan factors exp(-μ E_ij) (n,4) of every span and cable and the generators
+    (both, first) (n,4 each) of ∂E_ij/∂θ_m (None unless `with_derivative`):
+    ∂E_ij/∂θ_m = both_mj for m < i, first_ij for m = i, 0 for m > i.
 
     Hole q (0..2n-2) wraps w_q = |θ_{q//2}|/2; span i lies beyond holes q <= 2i, so its
     exposure is E_ij = Σ_{q<=2i} s_qj·w_q with s_qj the cable's sliding direction at the
@@ -153,7 +154,4 @@ def friction_factors(
     s_pad = np.vstack([s, np.zeros((1, 4))])
     both = (s_pad[0::2] + s_pad[1::2]) * (da / 2)[:, None]  # (n,4): joint m's two holes
     first = s_pad[0::2] * (da / 2)[:, None]  # (n,4): joint m's exit hole only
-    dE = np.where(np.tril(np.ones((n, n), dtype=bool), -1)[:, :, None], both[None, :, :], 0.0)
-    idx = np.arange(n)
-    dE[idx, idx] = first
-    return np.exp(-mu * E), dE
+    return np.exp(-mu * E), (both, first)

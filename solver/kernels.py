@@ -11,7 +11,9 @@ on-disk cache next to this file, or in `NUMBA_CACHE_DIR`):
   the cable spans g_ij with dg/dθ_i and d²g/dθ_i², the tip Jacobian rows, the contact
   rolling ω × ∂c/∂θ and the gravity moments and their Jacobian: `statics.configuration_terms`;
 - `moments_kernel` and `stiffness_kernel`: tensions T, moments M and K = ∂M/∂θ for the
-  inputs L, F: `statics.combine_terms` and `statics.with_stiffness_terms`.
+  inputs L, F: `statics.combine_terms` and `statics.with_stiffness_terms`; K in its O(n)
+  generator form (`structured.Stiffness`: a diagonal, the symmetric pair [g | ω],
+  [-k·g | J × F + Q] and, for a follower force, the pair (F × J, ω)).
 
 They write into a `TickWorkspace` allocated once per estimator, in the manner of
 Pinocchio's model/data split: the robot's constants are an immutable float vector, and
@@ -24,32 +26,20 @@ Set HRM_NO_JIT=1 (or run without numba) to use the numpy path everywhere: `avail
 
 from __future__ import annotations
 
-import os
 import warnings
 
 import numpy as np
 
 from .cables import cable_geometry
 from .effects import NOMINAL, Effects, friction_factors
+from .jit import NO_JIT_VARIABLE as NO_JIT_VARIABLE  # re-exported: the switch's name
+from .jit import NUMBA, available
 from .kinematics import Frames
 from .params import RobotParams
-from .statics import Geometry, StaticsTerms, _has_friction
+from .statics import Geometry, StaticsTerms, _has_friction, with_stiffness_terms
+from .structured import Stiffness
 
-#: environment variable that switches the compiled kernels off ("1"): the numpy path runs
-NO_JIT_VARIABLE = "HRM_NO_JIT"
-
-
-def _numba():  # -> the numba module, or None when it is missing or switched off
-    if os.environ.get(NO_JIT_VARIABLE, "").strip() not in ("", "0"):
-        return None
-    try:
-        import numba
-    except ImportError:
-        return None
-    return numba
-
-
-_NUMBA = _numba()
+_NUMBA = NUMBA
 
 
 def _kernel(signature: str):
@@ -72,11 +62,6 @@ def _kernel(signature: str):
     return decorate
 
 
-def available() -> bool:
-    """True when the compiled kernels run (numba importable and HRM_NO_JIT not set)."""
-    return _NUMBA is not None
-
-
 #: numba types of the kernels' arguments: C-contiguous float64 vectors and matrices
 _V, _A = "float64[::1]", "float64[:, ::1]"
 
@@ -95,19 +80,22 @@ def model_vector(p: RobotParams) -> np.ndarray:
 #: fields of a slot buffer in order, with their shapes for n joints
 _FIELDS = ("theta", "R_up", "o_up", "axes", "contacts", "markers", "com", "tip", "spans",
            "lengths", "dg", "d2g", "tip_jacobian", "contact_roll", "gravity_moments",
-           "gravity_stiffness", "moments", "tensions", "stiffness")
+           "gravity_q", "gravity_diag", "moments", "tensions", "stiff_d", "sym_S", "sym_T", "follow_X")
+#: generators of K's symmetric part: 4 cables, then the 3 of the loads on the axes ω
+_RANK = 7
 
 
 def _shapes(n: int) -> tuple[tuple[int, ...], ...]:
     return ((n,), (n + 1, 3, 3), (n + 1, 3), (n, 3), (n, 3), (n, 3), (n, 3), (3,), (n, 4), (4,),
-            (n, 4), (n, 4), (n, 3), (n, 3), (n,), (n, n), (n,), (4,), (n, n))
+            (n, 4), (n, 4), (n, 3), (n, 3), (n,), (n, 3), (n,), (n,), (4,), (n,), (n, _RANK),
+            (n, _RANK), (n, 3))
 
 
 @_kernel("int64[::1](int64)")
 def _offsets(n):
     """Start of every field of `_FIELDS` in a slot buffer, and its total size (last entry)."""
     sizes = (n, 9 * (n + 1), 3 * (n + 1), 3 * n, 3 * n, 3 * n, 3 * n, 3, 4 * n, 4, 4 * n, 4 * n,
-             3 * n, 3 * n, n, n * n, n, 4, n * n)
+             3 * n, 3 * n, n, 3 * n, n, n, 4, n, 7 * n, 7 * n, 3 * n)
     out = np.zeros(len(sizes) + 1, dtype=np.int64)
     for i in range(len(sizes)):
         out[i + 1] = out[i] + sizes[i]
@@ -133,9 +121,10 @@ def _add_weight(p, m, g, PxF, PF):
         PF[a, 2] += p[a] * f2
 
 
-@_kernel(f"void({_V}, {_V}, {_A}, {_A}, {_A}, {_A}, {_V}, {_A})")
-def _gravity_terms(model, tip, w, c, com, roll, M, K):
-    """Gravity moments M (n,) and their Jacobian K (n,n) into M, K (see `configuration_kernel`)."""
+@_kernel(f"void({_V}, {_V}, {_A}, {_A}, {_A}, {_A}, {_V}, {_A}, {_V})")
+def _gravity_terms(model, tip, w, c, com, roll, M, Qout, diag):
+    """Gravity moments M (n,) and their Jacobian's generators into M, Qout (n,3) and diag
+    (n,): K_ab = ω_a·Q_b (a < b), mirrored, K_bb = diag_b (see `configuration_kernel`)."""
     n = w.shape[0]
     g = model[6:9]
     m_seg, m_tip = model[4], model[5]
@@ -162,11 +151,10 @@ def _gravity_terms(model, tip, w, c, com, roll, M, K):
         trace = G[0, 0] + G[1, 1] + G[2, 2]
         for a in range(3):
             Q[a] = G[a, 0] * w[b, 0] + G[a, 1] * w[b, 1] + G[a, 2] * w[b, 2] - trace * w[b, a]
-        for a in range(b + 1):
-            v = w[a, 0] * Q[0] + w[a, 1] * Q[1] + w[a, 2] * Q[2]
-            K[a, b] = v
-            K[b, a] = v
-        K[b, b] -= Fs[0] * roll[b, 0] + Fs[1] * roll[b, 1] + Fs[2] * roll[b, 2]
+        for a in range(3):
+            Qout[b, a] = Q[a]
+        diag[b] = (w[b, 0] * Q[0] + w[b, 1] * Q[1] + w[b, 2] * Q[2]
+                   - Fs[0] * roll[b, 0] - Fs[1] * roll[b, 1] - Fs[2] * roll[b, 2])
 
 
 @_kernel(f"void({_V}, {_V}, int64[::1], {_V})")
@@ -237,7 +225,7 @@ def configuration_kernel(theta, model, o, buf):
     if model[9] != 0.0:
         _gravity_terms(model, buf[TIP_:TIP_ + 3], _field(buf, o, 3, n, 3), _field(buf, o, 4, n, 3),
                        _field(buf, o, 6, n, 3), _field(buf, o, 13, n, 3), buf[o[14]:o[15]],
-                       _field(buf, o, 15, n, n))
+                       _field(buf, o, 15, n, 3), buf[o[16]:o[17]])
 
 
 @_kernel(f"void({_V}, int64[::1], int64, {_V}, boolean, {_V})")
@@ -259,7 +247,7 @@ def moments_kernel(model, o, buf, L, F, tip_frame, kappa, fac):
     commands L (m), tip force F (N; `tip_frame`: a follower force) and the capstan factors
     `fac` (n,4) (ones without friction): `statics.combine_terms`."""
     n = fac.shape[0]
-    t_, LEN_, DG_, J_, GM_, M_, T_ = o[0], o[9], o[10], o[12], o[14], o[16], o[17]
+    t_, LEN_, DG_, J_, GM_, M_, T_ = o[0], o[9], o[10], o[12], o[14], o[17], o[18]
     pre, k = model[10], model[11]
     for j in range(4):
         buf[T_ + j] = max(0.0, pre + k * (buf[LEN_ + j] - L[j]))
@@ -277,60 +265,49 @@ def moments_kernel(model, o, buf, L, F, tip_frame, kappa, fac):
         buf[M_ + i] = m - kappa * buf[t_ + i]
 
 
-@_kernel(f"void({_V}, int64[::1], {_V}, {_V}, boolean, float64, {_A})")
-def stiffness_kernel(model, o, buf, F, tip_frame, kappa, fac):
-    """K = ∂M/∂θ (n,n) N·m/rad into the slot buffer, from the tensions `moments_kernel` left
-    there: springs -fac_aj·∂g_aj·k[T_j>0]·∂g_bj and the spans' own curvature, the tip force
-    F·∂²p_tip/∂θ_a∂θ_b = ω_a·(J_b × F) (a <= b) with its contact rolling, the follower
-    force's turn (F_base × J_a)·ω_b, gravity and -κ: `statics.with_stiffness_terms` (without
-    friction's wrap-angle derivative, which the caller adds)."""
-    n = fac.shape[0]
-    W_, DG_, D2G_, J_, ROLL_, GK_, T_, K_ = o[3], o[10], o[11], o[12], o[13], o[15], o[17], o[18]
+@_kernel(f"void({_V}, int64[::1], {_V}, {_V}, boolean, float64)")
+def stiffness_kernel(model, o, buf, F, tip_frame, kappa):
+    """K = ∂M/∂θ N·m/rad in generator form into the slot buffer, O(n), from the tensions
+    `moments_kernel` left there (no friction): the diagonal d, the symmetric pair
+    S = [g' | ω], T = [-k[T_j>0]·g' | J × F_base + Q_grav] (K_ab = K_ba = S_a·T_b, a < b:
+    the springs' rank 4 and the loads', the tip force F·∂²p_tip/∂θ_a∂θ_b = ω_a·(J_b × F))
+    and, for a follower force, X = F_base × J (K += X ωᵀ): `statics.with_stiffness_terms`."""
+    n = o[1] - o[0]
+    W_, DG_, D2G_, J_, ROLL_, GQ_, GD_ = o[3], o[10], o[11], o[12], o[13], o[15], o[16]
+    T_, D_, S_, TT_, X_ = o[18], o[19], o[20], o[21], o[22]
     k = model[11]
-    T = buf[T_:T_ + 4]
-    dT0, dT1, dT2, dT3 = (k if T[0] > 0 else 0.0), (k if T[1] > 0 else 0.0), \
-        (k if T[2] > 0 else 0.0), (k if T[3] > 0 else 0.0)
-    for a in range(n):
-        g, row = DG_ + 4 * a, K_ + n * a
-        w0, w1 = fac[a, 0] * buf[g] * dT0, fac[a, 1] * buf[g + 1] * dT1
-        w2, w3 = fac[a, 2] * buf[g + 2] * dT2, fac[a, 3] * buf[g + 3] * dT3
-        for b in range(n):
-            e = DG_ + 4 * b
-            buf[row + b] = -(w0 * buf[e] + w1 * buf[e + 1] + w2 * buf[e + 2] + w3 * buf[e + 3])
-        c = D2G_ + 4 * a
-        buf[row + a] -= (T[0] * fac[a, 0] * buf[c] + T[1] * fac[a, 1] * buf[c + 1]
-                         + T[2] * fac[a, 2] * buf[c + 2] + T[3] * fac[a, 3] * buf[c + 3])
     Fb = np.empty(3)
     _base_force(buf, o, n, F, tip_frame, Fb)
     f0, f1, f2 = Fb[0], Fb[1], Fb[2]
-    if f0 != 0.0 or f1 != 0.0 or f2 != 0.0:
-        for b in range(n):
-            J = J_ + 3 * b
-            v0 = buf[J + 1] * f2 - buf[J + 2] * f1  # J_b × F
-            v1 = buf[J + 2] * f0 - buf[J] * f2
-            v2 = buf[J] * f1 - buf[J + 1] * f0
-            for a in range(b + 1):
-                w = W_ + 3 * a
-                v = buf[w] * v0 + buf[w + 1] * v1 + buf[w + 2] * v2
-                buf[K_ + n * a + b] += v
-                if a != b:
-                    buf[K_ + n * b + a] += v
-            rl = ROLL_ + 3 * b
-            buf[K_ + (n + 1) * b] -= buf[rl] * f0 + buf[rl + 1] * f1 + buf[rl + 2] * f2
-        if tip_frame:
-            for a in range(n):
-                J = J_ + 3 * a
-                x0 = f1 * buf[J + 2] - f2 * buf[J + 1]  # F_base × J_a
-                x1 = f2 * buf[J] - f0 * buf[J + 2]
-                x2 = f0 * buf[J + 1] - f1 * buf[J]
-                for b in range(n):
-                    w = W_ + 3 * b
-                    buf[K_ + n * a + b] += x0 * buf[w] + x1 * buf[w + 1] + x2 * buf[w + 2]
-    if model[9] != 0.0:
-        for e in range(n * n):
-            buf[K_ + e] += buf[GK_ + e]
+    gravity = model[9] != 0.0
     for a in range(n):
-        buf[K_ + (n + 1) * a] -= kappa
+        g, c, S, T = DG_ + 4 * a, D2G_ + 4 * a, S_ + _RANK * a, TT_ + _RANK * a
+        d = -kappa
+        for j in range(4):
+            tj = buf[T_ + j]
+            dT = k if tj > 0 else 0.0
+            buf[S + j] = buf[g + j]
+            buf[T + j] = -dT * buf[g + j]
+            d -= dT * buf[g + j] * buf[g + j] + tj * buf[c + j]
+        w, J, rl = W_ + 3 * a, J_ + 3 * a, ROLL_ + 3 * a
+        v0 = buf[J + 1] * f2 - buf[J + 2] * f1  # J_a × F
+        v1 = buf[J + 2] * f0 - buf[J] * f2
+        v2 = buf[J] * f1 - buf[J + 1] * f0
+        d += buf[w] * v0 + buf[w + 1] * v1 + buf[w + 2] * v2
+        d -= buf[rl] * f0 + buf[rl + 1] * f1 + buf[rl + 2] * f2
+        if gravity:
+            q = GQ_ + 3 * a
+            v0, v1, v2 = v0 + buf[q], v1 + buf[q + 1], v2 + buf[q + 2]
+            d += buf[GD_ + a]
+        buf[S + 4], buf[S + 5], buf[S + 6] = buf[w], buf[w + 1], buf[w + 2]
+        buf[T + 4], buf[T + 5], buf[T + 6] = v0, v1, v2
+        if tip_frame:
+            X = X_ + 3 * a
+            buf[X] = f1 * buf[J + 2] - f2 * buf[J + 1]  # F_base × J_a
+            buf[X + 1] = f2 * buf[J] - f0 * buf[J + 2]
+            buf[X + 2] = f0 * buf[J + 1] - f1 * buf[J]
+            d += buf[X] * buf[w] + buf[X + 1] * buf[w + 1] + buf[X + 2] * buf[w + 2]
+        buf[D_ + a] = d
 
 
 @_kernel(f"float64({_V}, {_V}, float64, float64)")
@@ -363,12 +340,22 @@ class _Slot:
             assert v.base is self.buffer  # a view, so the kernels' writes show through
         frames = Frames(views["R_up"], views["o_up"], views["axes"], views["contacts"],
                         views["markers"], views["com"], views["tip"])
-        gravity = (views["gravity_moments"], views["gravity_stiffness"]) if p.has_gravity else None
+        gravity = None
+        if p.has_gravity:
+            gravity = (views["gravity_moments"],
+                       Stiffness.symmetric(views["gravity_diag"], views["axes"], views["gravity_q"]))
         self.geometry = Geometry(views["theta"], frames, views["spans"], views["lengths"],
                                  views["dg"], views["d2g"], views["tip_jacobian"],
                                  views["contact_roll"], gravity)
         self.terms = StaticsTerms(views["moments"], None, views["tensions"], frames)
-        self.stiff_terms = StaticsTerms(views["moments"], views["stiffness"], views["tensions"], frames)
+        K = Stiffness.symmetric(views["stiff_d"], views["sym_S"], views["sym_T"])
+        turn = (views["follow_X"], views["axes"])  # the follower force's X ωᵀ
+        follower = Stiffness(K.d, K.sym, turn, turn)
+        #: the statics with K, for a base-frame and a tip-frame force
+        self.stiff_terms = {
+            frame: StaticsTerms(views["moments"], stiffness, views["tensions"], frames)
+            for frame, stiffness in (("base", K), ("tip", follower))
+        }
 
 
 class TickWorkspace:
@@ -422,15 +409,12 @@ class TickWorkspace:
         self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str,
         slide: np.ndarray | None = None,
     ) -> StaticsTerms:
-        """`terms` (from `terms` at `geo`, same inputs) with K = ∂M/∂θ: `statics.with_stiffness_terms`."""
-        if terms.stiffness is not None:
+        """`terms` (from `terms` at `geo`, same inputs) with K = ∂M/∂θ: `statics.with_stiffness_terms`
+        (by numpy with friction: its wrap-angle derivative adds a lower triangle)."""
+        if terms.jacobian is not None:
             return terms
+        if _has_friction(self.effects, slide):
+            return with_stiffness_terms(self.params, geo, terms, F, frame, self.effects, slide)
         slot = self._slot_of(geo)
-        fac, dE = self._friction(geo, slide, True)
-        stiffness_kernel(self.model, self.layout, slot.buffer, F, frame == "tip", self._kappa, fac)
-        if dE is not None:  # T_ij·∂g_ij/∂θ_i · ∂E_ij/∂θ_m, the wrap angle's own derivative
-            K = slot.stiff_terms.stiffness
-            K += self.effects.cable_friction * np.einsum("ij,imj->im", terms.tensions * fac * geo.dg, dE)
-        return slot.stiff_terms
-
-
+        stiffness_kernel(self.model, self.layout, slot.buffer, F, frame == "tip", self._kappa)
+        return slot.stiff_terms[frame]

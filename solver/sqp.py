@@ -45,11 +45,14 @@ from .statics import (
     tension_switch,
     with_stiffness_terms,
 )
+from .structured import Hessian, Stiffness, box_qp, warm_up
 
 #: max |M| (N·m) below which `solve_equilibrium` stops.
 EQUILIBRIUM_TOLERANCE = 1e-9
 #: max |M| (N·m) below which a real-time tick reports status "ok".
 TICK_TOLERANCE = 1e-6
+#: the tip error a tick stops at, relative to the robot's length (`Estimator.tip_tolerance`)
+TIP_TOLERANCE = 2e-7
 #: a joint closer than this to its limit counts as resting on it (rad).
 LIMIT_SLACK = 1e-9
 #: largest joint move (rad) of the step that leaves an unstable equilibrium (buckling).
@@ -73,6 +76,11 @@ class Estimate:
     iterations: int
     status: str
     solve_time: float
+    #: step QPs solved in this update (up to ACTIVE_SET_ROUNDS per SQP iteration)
+    qp_solves: int = 0
+    #: their iterations in all: active-set rounds (one O(n) factorisation each) of the
+    #: structured step, ADMM iterations of the dense reference
+    qp_iterations: int = 0
 
     @property
     def tip_quaternion(self) -> np.ndarray:
@@ -122,6 +130,81 @@ def kinematic_guess(p: RobotParams, L: np.ndarray) -> np.ndarray:
     return np.clip(np.where(pan, ab[0], ab[1]), -p.joint_limit, p.joint_limit)
 
 
+def joints_on_stops(moments: np.ndarray, theta: np.ndarray, limit: float) -> np.ndarray:
+    """Mask of the joints resting on a stop with their moment pushing into it."""
+    upper = (theta >= limit - LIMIT_SLACK) & (moments > 0)
+    return upper | ((theta <= -limit + LIMIT_SLACK) & (moments < 0))
+
+
+def _continuing(v: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Of the two equivalent ways ±v off a saddle, the one that continues the current bend
+    (or bends +)."""
+    return -v if (v @ theta < 0 or (v @ theta == 0 and v[np.argmax(np.abs(v))] < 0)) else v
+
+
+def convexified_hessian(H: Hessian, held: np.ndarray) -> tuple[Hessian, bool]:
+    """The QP Hessian from H = -sym(K): joints `held` by their stops are decoupled (their step
+    is zero, so only the free block shapes the step), then the smallest multiple of I that
+    makes it ≥ floor·I (floor = 1e-6 of the mean diagonal) is added, found by the LDLᵀ
+    inertia; also whether that shift was needed (H not safely positive definite)."""
+    floor = 1e-6 * max(float(H.d.sum()) / H.n, 1e-9)
+    if held.any():
+        H = H.decoupled(held, max(float(H.d[~held].sum()) / max(1, int((~held).sum())), floor))
+    if H.is_positive_definite(floor):
+        return H, False
+    return H.shifted(floor - H.lowest_eigenvalue_below()), True
+
+
+def unstable_direction(K: Stiffness, theta: np.ndarray, limit: float) -> np.ndarray | None:
+    """The direction of steepest energy descent at an equilibrium that is not a minimum of U
+    (eigenvector of -sym(K)'s most negative eigenvalue over the joints off their stops, by
+    `structured.Hessian.lowest_eigenpair`), or None when the equilibrium is stable."""
+    free = np.abs(theta) < limit - LIMIT_SLACK
+    pair = K.hessian().lowest_eigenpair(free)
+    return None if pair is None else _continuing(pair[1], theta)
+
+
+class StructuredStep:
+    """The step QP in O(n): H = -sym(K) in generator form (`structured.Hessian`), its
+    convexification by LDLᵀ inertia, and `structured.box_qp`'s active-set solve, every
+    round of which is one O(n r²) factorisation."""
+
+    #: active-set rounds per QP at most (each one factorisation); a QP cut short still
+    #: returns a feasible descent step, which the energy test then judges
+    MAX_ROUNDS = 24
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        warm_up()
+
+    @staticmethod
+    def hessian(K: Stiffness, held: np.ndarray) -> tuple[Hessian, bool]:
+        """The convexified QP Hessian of K (`convexified_hessian`) and whether it was shifted."""
+        return convexified_hessian(K.hessian(), held)
+
+    def solve(
+        self, H: Hessian, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
+    ) -> tuple[np.ndarray, float, int] | None:
+        """(δ, δᵀHδ, rounds) for the QP of H, M on [lo, hi] with the joints `held` by their
+        stops fixed; None on a numerical failure."""
+        side = np.where(held, np.where(hi <= 0.0, 1, -1), 0).astype(np.int8)
+        try:
+            step, rounds, _ = box_qp(H, M, lo, hi, side, self.MAX_ROUNDS)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.isfinite(step).all():
+            return None
+        return step, float(step @ H.matvec(step)), rounds
+
+    @staticmethod
+    def newton_step(H: Hessian, M: np.ndarray, held: np.ndarray) -> np.ndarray:
+        """H⁻¹M on the joints off their stops (zero on the `held` ones): the next step's
+        prediction, O(n)."""
+        return H.solve(M, ~held)
+
+    unstable_direction = staticmethod(unstable_direction)
+
+
 #: OSQP outcomes whose iterate is a usable step: ADMM stopped at its iteration cap still
 #: holds a feasible-box, descent-direction iterate that the energy test then judges.
 _USABLE = (
@@ -131,9 +214,10 @@ _USABLE = (
 )
 
 
-class _QP:
-    """One OSQP instance of fixed sparsity (dense upper-triangular P, A = I) and the Hessian
-    it currently holds."""
+class DenseStep:
+    """The reference step: the dense H (n×n) on OSQP (dense upper-triangular P, A = I), set
+    up once and afterwards only updated and warm-started; O(n³) per factorisation.  The
+    structured step is checked against it."""
 
     def __init__(self, n: int) -> None:
         P = sp.csc_matrix(np.triu(np.ones((n, n))))
@@ -148,72 +232,69 @@ class _QP:
         # Calls go to the OSQP 1.x extension object directly: the Python wrapper's `update`
         # and `solve` rebuild dictionaries on every call and cost 3x the solve itself here.
         self._native = self.solver._solver
-        self.hessian = np.eye(n)
-        self.scale = 1.0
 
-    def set_hessian(self, H: np.ndarray) -> None:
-        """Load a positive definite H, scaled to unit mean diagonal; OSQP refactorises."""
-        self.scale = max(float(H.trace()) / H.shape[0], 1e-12)
-        P_x = H.take(self._entries)
-        P_x /= self.scale
-        self._native.update_data_mat(P_x=P_x, P_i=None, A_x=None, A_i=None)
-        self.hessian = H
+    @staticmethod
+    def hessian(K: Stiffness, held: np.ndarray) -> tuple[np.ndarray, bool]:
+        """As `StructuredStep.hessian`, dense."""
+        Kd = K.dense()
+        H = -0.5 * (Kd + Kd.T)
+        floor = 1e-6 * max(float(H.trace()) / H.shape[0], 1e-9)
+        if held.any():
+            H[held, :] = 0.0
+            H[:, held] = 0.0
+            H[held, held] = max(float(H.trace()) / max(1, int((~held).sum())), floor)
+        trial = H.copy()
+        diagonal(trial)[:] -= floor
+        shifted = dpotrf(trial, overwrite_a=1, clean=0)[1] != 0  # no Cholesky of H - floor·I
+        if shifted:
+            diagonal(H)[:] += floor - np.linalg.eigvalsh(H)[0]
+        return H, shifted
 
-    def solve(self, M: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
-        """argmin ½δᵀHδ - Mᵀδ on the box [lo, hi]; None if OSQP did not solve it."""
+    @staticmethod
+    def newton_step(H: np.ndarray, M: np.ndarray, held: np.ndarray) -> np.ndarray:
+        """As `StructuredStep.newton_step`, dense."""
+        free = ~held
+        out = np.zeros_like(M)
+        out[free] = np.linalg.solve(H[np.ix_(free, free)], M[free])
+        return out
+
+    def solve(
+        self, H: np.ndarray, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
+    ) -> tuple[np.ndarray, float, int] | None:
+        """As `StructuredStep.solve`, the iterations being OSQP's ADMM iterations."""
+        scale = max(float(H.trace()) / H.shape[0], 1e-12)
         native = self._native
-        native.update_data_vec(q=-M / self.scale, l=lo, u=hi)
+        native.update_data_mat(P_x=H.take(self._entries) / scale, P_i=None, A_x=None, A_i=None)
+        native.update_data_vec(q=-M / scale, l=lo, u=hi)
         native.solve()
         if native.info.status_val not in _USABLE:
             return None
         x = native.solution.x
         if not np.isfinite(x).all():
             return None
-        return np.minimum(np.maximum(x, lo), hi)
+        x = np.minimum(np.maximum(x, lo), hi)
+        return x, float(x @ H @ x), int(native.info.iter)
+
+    @staticmethod
+    def unstable_direction(K: Stiffness, theta: np.ndarray, limit: float) -> np.ndarray | None:
+        """See `unstable_direction`, by a dense eigendecomposition."""
+        free = np.abs(theta) < limit - LIMIT_SLACK
+        if not free.any():
+            return None
+        Kd = K.dense()
+        H = -0.5 * (Kd + Kd.T)[np.ix_(free, free)]
+        try:
+            np.linalg.cholesky(H)
+            return None
+        except np.linalg.LinAlgError:
+            vec = np.linalg.eigh(H)[1]
+        v = np.zeros_like(theta)
+        v[free] = vec[:, 0]
+        return _continuing(v, theta)
 
 
-def joints_on_stops(moments: np.ndarray, theta: np.ndarray, limit: float) -> np.ndarray:
-    """Mask of the joints resting on a stop with their moment pushing into it."""
-    upper = (theta >= limit - LIMIT_SLACK) & (moments > 0)
-    return upper | ((theta <= -limit + LIMIT_SLACK) & (moments < 0))
-
-
-def convexified_hessian(H: np.ndarray, floor: float, held: np.ndarray) -> tuple[np.ndarray, bool]:
-    """The QP Hessian from H = -sym(K): joints `held` by their stops are decoupled (their step
-    is zero, so only the free block shapes the step), then the smallest multiple of I that
-    makes it ≥ `floor`·I is added; also whether that shift was needed (H not safely PD)."""
-    if held.any():
-        H = H.copy()
-        H[held, :] = 0.0
-        H[:, held] = 0.0
-        H[held, held] = max(float(H.trace()) / max(1, int((~held).sum())), floor)
-    shifted = H.copy()
-    diagonal(shifted)[:] -= floor
-    if dpotrf(shifted, overwrite_a=1, clean=0)[1] == 0:  # Cholesky of H - floor·I exists
-        return H, False
-    lam = np.linalg.eigvalsh(H)[0]
-    shifted = H.copy()
-    diagonal(shifted)[:] += floor - lam
-    return shifted, True
-
-
-def unstable_direction(K: np.ndarray, theta: np.ndarray, limit: float) -> np.ndarray | None:
-    """The direction of steepest energy descent at an equilibrium that is not a minimum of U
-    (eigenvector of -sym(K)'s most negative eigenvalue over the joints off their stops), or
-    None when the equilibrium is stable."""
-    free = np.abs(theta) < limit - LIMIT_SLACK
-    H = -0.5 * (K + K.T)[np.ix_(free, free)]
-    if not free.any():
-        return None
-    try:
-        np.linalg.cholesky(H)
-        return None
-    except np.linalg.LinAlgError:
-        vec = np.linalg.eigh(H)[1]
-    v = np.zeros_like(theta)
-    v[free] = vec[:, 0]
-    # of the two equivalent ways off the saddle, continue the current bend (or bend +)
-    return -v if (v @ theta < 0 or (v @ theta == 0 and v[np.argmax(np.abs(v))] < 0)) else v
+#: the step QP solvers by name: "structured" (O(n), the default) and "dense" (the reference)
+STEPS = {"structured": StructuredStep, "dense": DenseStep}
 
 
 class Estimator:
@@ -221,8 +302,11 @@ class Estimator:
 
     State is the previous estimate θ (the warm start), the trust radius (shrunk by a
     rejected step, doubled by an accepted one up to `trust_radius`, and carried to the next
-    tick, so that a budget of one step per tick still converges), the OSQP workspace and,
-    with friction on, each cable's last sliding direction.
+    tick, so that a budget of one step per tick still converges), the step QP solver's
+    workspace (`step`: "structured", O(n), the default with numba; "dense", the OSQP
+    reference, the default without) and, with friction on, each cable's last sliding direction.
+    A tick stops when max |M| <= `tolerance` and the next step would move the tip by at
+    most `tip_tolerance` (default 2e-7 of the robot's length), or when its budget is spent.
     """
 
     def __init__(
@@ -235,6 +319,8 @@ class Estimator:
         ok_tolerance: float = TICK_TOLERANCE,
         trust_radius: float = 0.15,
         compiled: bool | None = None,
+        step: str | None = None,
+        tip_tolerance: float | None = None,
     ) -> None:
         if max_iterations < 1:
             raise ValueError("max_iterations must be >= 1")
@@ -242,13 +328,21 @@ class Estimator:
             compiled = kernels.available()
         if compiled and not kernels.available():
             raise ValueError("compiled=True needs numba, and HRM_NO_JIT unset")
+        if step is None:
+            step = "structured" if kernels.available() else "dense"
+        if step not in STEPS:
+            raise ValueError(f"step must be one of {sorted(STEPS)}, got {step!r}")
         self.params = params
         self.effects = effects
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
         self.ok_tolerance = float(ok_tolerance)
         self.trust_radius = float(trust_radius)
-        self._qp = _QP(params.n_joints)
+        #: a tick goes on past `tolerance` while the next step would move the tip by more (m)
+        self.tip_tolerance = float(
+            TIP_TOLERANCE * params.straight_tip_z if tip_tolerance is None else tip_tolerance)
+        self._qp = STEPS[step](params.n_joints)
+        self._qp_solves = self._qp_iterations = 0
         #: the compiled kernels' data, or None: the numpy reference tick
         self._workspace = kernels.TickWorkspace(params, effects) if compiled else None
         self._theta: np.ndarray | None = None
@@ -351,7 +445,7 @@ class Estimator:
 
     def _stiffened(self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str) -> StaticsTerms:
         """`terms` at `geo` with the stiffness K added (when not there yet)."""
-        if terms.stiffness is not None:
+        if terms.jacobian is not None:
             return terms
         if self._workspace is None:
             return with_stiffness_terms(self.params, geo, terms, F, frame, self.effects, self._slide)
@@ -396,6 +490,7 @@ class Estimator:
         elif self.effects.cable_friction > 0:
             self._update_slide(L)
         theta = kinematic_guess(p, L) if self._theta is None else self._theta
+        self._qp_solves = self._qp_iterations = 0
         try:
             theta, terms, res, it, degraded = self._iterate(theta, L, F, frame, budget, tol)
         except ValueError:
@@ -410,6 +505,7 @@ class Estimator:
         return Estimate(
             theta.copy(), fk.tip.copy(), fk.tip_rotation.copy(), fk.markers.copy(),
             terms.tensions.copy(), terms.moments.copy(), res, it, status, time.perf_counter() - t0,
+            self._qp_solves, self._qp_iterations,
         )
 
     def _iterate(
@@ -430,15 +526,16 @@ class Estimator:
         radius = self._radius
         loaded = bool(F.any() or p.has_gravity)
         it, degraded, shifted = 0, False, False
+        last_H = None  # the Hessian of the last accepted step
         self.unstable = False
         while it < budget:
-            if res <= tol:
+            if res <= tol and self._tip_settled(geo, terms, F, frame, theta, res, tol, last_H):
                 # converged: a load can make this a saddle of U (buckling); the last QP's
                 # Hessian vouches for stability unless it needed a shift or there was none
                 if not loaded or (it > 0 and not shifted):
                     break
                 terms = self._stiffened(geo, terms, F, frame)
-                v = unstable_direction(terms.stiffness, theta, lim)
+                v = self._qp.unstable_direction(terms.jacobian, theta, lim)
                 if v is None:
                     break
                 it += 1
@@ -455,7 +552,7 @@ class Estimator:
             if found is None:
                 degraded = True
                 break
-            step, model_moments, H, shifted = found
+            step, model_moments, H, curvature, shifted = found
             trial_geo = self._configuration(theta + step, keep=geo)
             trial = trial_geo.theta
             trial_terms = self._terms(trial_geo, L, F, frame, with_stiffness=False)
@@ -470,24 +567,41 @@ class Estimator:
                 if energy is None:
                     energy = potential_at(p, geo, L, F, self.effects)
                 trial_energy = potential_at(p, trial_geo, L, F, self.effects)
-                promised = float(model_moments @ step - 0.5 * step @ H @ step)
+                promised = float(model_moments @ step) - 0.5 * curvature
                 noise = 1e-13 * (abs(energy) + 1e-12)  # round-off in U
                 if energy - trial_energy < 0.1 * promised - noise:
                     radius = max(float(np.abs(step).max()) / 4, 1e-6)
                     continue
                 energy = trial_energy
             theta, geo, terms, res = trial, trial_geo, trial_terms, trial_res
+            last_H = H
             radius = min(2 * radius, self.trust_radius)
             self.unstable = False
         self._geometry = geo
         self._radius = radius
         return theta, terms, res, it, degraded
 
+    def _tip_settled(
+        self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str, theta: np.ndarray,
+        res: float, tol: float, H: Hessian | np.ndarray | None,
+    ) -> bool:
+        """Whether the tip the next Newton step would move, |Jᵀ H⁻¹ M|, is within
+        `tip_tolerance`: a residual within `tol` leaves a long, compliant robot's tip further
+        from its equilibrium than a short one's.  H is the last step's Hessian, or (none yet
+        this tick) the current one; a residual 1000x below `tol` needs no test."""
+        if res <= 1e-3 * tol:
+            return True
+        held = joints_on_stops(terms.moments, theta, self.params.joint_limit)
+        if H is None:
+            H = self._qp.hessian(self._stiffened(geo, terms, F, frame).jacobian, held)[0]
+        correction = geo.tip_jacobian.T @ self._qp.newton_step(H, terms.moments, held)
+        return bool(np.linalg.norm(correction) <= self.tip_tolerance)
+
     def _step(
         self, geo: Geometry, terms: StaticsTerms, L: np.ndarray, theta: np.ndarray, radius: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool] | None:
-        """The QP step δ from θ and the model it minimised: (δ, model M, convexified H,
-        whether H needed a shift), or None if OSQP failed.
+    ) -> tuple[np.ndarray, np.ndarray, Hessian | np.ndarray, float, bool] | None:
+        """The QP step δ from θ and the model it minimised: (δ, model M, the convexified H,
+        δᵀHδ, whether H needed a shift), or None if the QP failed.
 
         A cable whose linearised tension T_pre + k(l + Gᵀδ - L) changes sign over the step
         is re-modelled on the side of the kink it ends on (`tension_switch`) and the QP
@@ -498,24 +612,25 @@ class Estimator:
         lim = p.joint_limit
         lo = np.maximum(-lim - theta, -radius)
         hi = np.minimum(lim - theta, radius)
-        M, K = terms.moments, terms.stiffness
+        M, K = terms.moments, terms.jacobian
         T_lin = spring_tensions(p, geo, L)
         taut = terms.tensions > 0
         for _ in range(ACTIVE_SET_ROUNDS):
-            H = -0.5 * (K + K.T)
-            floor = 1e-6 * max(float(H.trace()) / p.n_joints, 1e-9)
-            H, shifted = convexified_hessian(H, floor, joints_on_stops(M, theta, lim))
-            self._qp.set_hessian(H)
-            step = self._qp.solve(M, lo, hi)
-            if step is None:
+            held = joints_on_stops(M, theta, lim)
+            H, shifted = self._qp.hessian(K, held)
+            found = self._qp.solve(H, M, lo, hi, held)
+            if found is None:
                 return None
+            step, curvature, iterations = found
+            self._qp_solves += 1
+            self._qp_iterations += iterations
             ends_taut = T_lin + p.k * (step @ geo.dg) > 0
             if np.array_equal(ends_taut, taut):
                 break
             taut = ends_taut
             dM, dK = tension_switch(p, geo, terms, L, taut, self.effects, self._slide)
-            M, K = terms.moments + dM, terms.stiffness + dK
-        return step, M, H, shifted
+            M, K = terms.moments + dM, terms.jacobian + dK
+        return step, M, H, curvature, shifted
 
 
 def solve_equilibrium(
@@ -528,11 +643,13 @@ def solve_equilibrium(
     tolerance: float = EQUILIBRIUM_TOLERANCE,
     max_iterations: int = 200,
     slide: np.ndarray | None = None,
+    step: str | None = None,
 ) -> Estimate:
     """The stable equilibrium reached from `theta0` (default: the kinematic guess).
 
     Iterates the SQP until max |M| < `tolerance` N·m; status "ok", else
-    "not_converged" (or "degraded" on a numerical failure).
+    "not_converged" (or "degraded" on a numerical failure).  `step` names the QP solver
+    (`STEPS`; by default the structured one, the dense one without numba).
     """
-    est = Estimator(p, effects, theta0, max_iterations, tolerance, tolerance)
+    est = Estimator(p, effects, theta0, max_iterations, tolerance, tolerance, step=step)
     return est.update(L, F, frame, slide=slide)

@@ -19,7 +19,6 @@ stiffness) enter as extra terms here.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
@@ -27,6 +26,7 @@ from .cables import cable_lengths, span_terms
 from .effects import NOMINAL, Effects, friction_factors
 from .kinematics import Frames, cross, forward_kinematics
 from .params import RobotParams
+from .structured import Stiffness
 
 FRAMES = ("base", "tip")
 
@@ -79,12 +79,13 @@ def _suffix_sum(per_segment: np.ndarray) -> np.ndarray:
 def load_moments_and_stiffness(
     fk: Frames, contact_roll: np.ndarray, F_seg: np.ndarray, PxF_seg: np.ndarray,
     PF_seg: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, Stiffness]:
     """M_b = Σ_{s >= b} f·(ω_b × (p - c_b)) and ∂M/∂θ for base-frame forces fixed to segments.
 
     With suffix sums over the carrying segment, ∂²p/∂θ_a∂θ_b = ω_a × (ω_b × (p - c_b))
-    (a < b) sums to K_ab = ω_a·Q_b, Q_b = (G_b - tr(G_b)·I)·ω_b, G_b = Σ (p - c_b) fᵀ;
-    the diagonal adds the contact point's own rolling, `contact_roll` = ω_b × ∂c_b/∂θ_b.
+    (a < b) sums to K_ab = ω_a·Q_b, Q_b = (G_b - tr(G_b)·I)·ω_b, G_b = Σ (p - c_b) fᵀ:
+    semiseparable on the generators (ω, Q); the diagonal adds the contact point's own
+    rolling, `contact_roll` = ω_b × ∂c_b/∂θ_b.
     """
     Fs, PxF, PF = _suffix_sum(F_seg), _suffix_sum(PxF_seg), _suffix_sum(PF_seg)
     w, c = fk.axes, fk.contacts
@@ -92,10 +93,8 @@ def load_moments_and_stiffness(
     G = PF - c[:, :, None] * Fs[:, None, :]
     trace = np.einsum("nii->n", G)
     Q = np.einsum("nij,nj->ni", G, w) - trace[:, None] * w
-    A = w @ Q.T
-    upper = np.triu(A, 1)
-    diag = np.diag(A) - np.einsum("ni,ni->n", Fs, contact_roll)
-    return M, upper + upper.T + np.diag(diag)
+    diag = np.einsum("ni,ni->n", w, Q) - np.einsum("ni,ni->n", Fs, contact_roll)
+    return M, Stiffness.symmetric(diag, w, Q)
 
 
 def diagonal(K: np.ndarray) -> np.ndarray:
@@ -103,24 +102,21 @@ def diagonal(K: np.ndarray) -> np.ndarray:
     return K.reshape(-1)[:: K.shape[0] + 1]
 
 
-@lru_cache(maxsize=32)
-def _upper_mask(n: int) -> np.ndarray:
-    """(n, n) mask of a <= b, to mirror a symmetric matrix's upper triangle."""
-    mask = np.triu(np.ones((n, n), dtype=bool))
-    mask.setflags(write=False)
-    return mask
+def tip_force_stiffness(geo: Geometry, F: np.ndarray) -> Stiffness:
+    """F·∂²p_tip/∂θ_a∂θ_b, N·m/rad, for a base-frame force F fixed in direction.
 
-
-def tip_force_stiffness(geo: Geometry, F: np.ndarray) -> np.ndarray:
-    """F·∂²p_tip/∂θ_a∂θ_b (n,n), N·m/rad, for a base-frame force F fixed in direction.
-
-    For a <= b the Hessian is ω_a × J_b, so the contraction is ω_a·(J_b × F): one matrix
-    product; the diagonal adds -F·(ω_a × ∂c_a/∂θ_a), the rolling of the contact point.
+    For a <= b the Hessian is ω_a × J_b, so the contraction is ω_a·(J_b × F): semiseparable
+    on the generators (ω, J × F); the diagonal adds -F·(ω_a × ∂c_a/∂θ_a), the rolling of
+    the contact point.
     """
-    A = geo.frames.axes @ cross(geo.tip_jacobian, F).T
-    K = np.where(_upper_mask(A.shape[0]), A, A.T)
-    diagonal(K)[:] -= geo.contact_roll @ F
-    return K
+    w, v = geo.frames.axes, cross(geo.tip_jacobian, F)
+    return Stiffness.symmetric(np.einsum("ni,ni->n", w, v) - geo.contact_roll @ F, w, v)
+
+
+def follower_force_stiffness(geo: Geometry, F_base: np.ndarray) -> Stiffness:
+    """J_a·∂F/∂θ_b = (F × J_a)·ω_b (N·m/rad) of a tip-frame force (F_base its base-frame
+    value), which turns with the tip: the rank-3 product (F × J) ωᵀ."""
+    return Stiffness.low_rank(cross(F_base, geo.tip_jacobian), geo.frames.axes)
 
 
 @dataclass(frozen=True)
@@ -129,7 +125,8 @@ class Geometry:
 
     frames; spans g_ij (n,4) and path lengths l (4,) m; dg_ij/dθ_i and d²g_ij/dθ_i² (n,4); the tip Jacobian
     rows J_a = ω_a × (p_tip - c_a) (n,3) m/rad; ω_a × ∂c_a/∂θ_a (n,3) m/rad², the
-    contact point's own rolling; the gravity moments (n,) and their Jacobian (n,n), or None.
+    contact point's own rolling; the gravity moments (n,) and their Jacobian (generator
+    form, `structured.Stiffness`), or None.
     """
 
     theta: np.ndarray
@@ -140,7 +137,7 @@ class Geometry:
     d2g: np.ndarray
     tip_jacobian: np.ndarray
     contact_roll: np.ndarray
-    gravity: tuple[np.ndarray, np.ndarray] | None
+    gravity: tuple[np.ndarray, Stiffness] | None
 
 
 def configuration_terms(p: RobotParams, theta: np.ndarray) -> Geometry:
@@ -159,13 +156,19 @@ def configuration_terms(p: RobotParams, theta: np.ndarray) -> Geometry:
 
 @dataclass(frozen=True)
 class StaticsTerms:
-    """Moments M (n,) N·m, their Jacobian K = ∂M/∂θ (n,n) N·m/rad (None when not asked
-    for), actuator-side tensions (4,) N, frames."""
+    """Moments M (n,) N·m, their Jacobian K = ∂M/∂θ N·m/rad in O(n) generator form
+    (`structured.Stiffness`; None when not asked for), actuator-side tensions (4,) N, frames."""
 
     moments: np.ndarray
-    stiffness: np.ndarray | None
+    jacobian: Stiffness | None
     tensions: np.ndarray
     frames: Frames
+
+    @property
+    def stiffness(self) -> np.ndarray | None:
+        """K as a dense (n,n) array, built on each access in O(n²): for callers that need
+        the matrix itself (sensitivities, tests); the solver uses `jacobian`."""
+        return None if self.jacobian is None else self.jacobian.dense()
 
 
 def spring_tensions(p: RobotParams, geo: Geometry, L: np.ndarray) -> np.ndarray:
@@ -216,28 +219,51 @@ def with_stiffness_terms(
     effects: Effects = NOMINAL,
     slide: np.ndarray | None = None,
 ) -> StaticsTerms:
-    """`terms` (from `combine_terms` at `geo` for the same inputs) with K = ∂M/∂θ added."""
-    G, T, fk = geo.dg, terms.tensions, geo.frames
-    dT = p.k * (T > 0)  # ∂T_j/∂l_j
-    if _has_friction(effects, slide):
-        mu = effects.cable_friction
-        fac, dE = friction_factors(geo.theta, mu, slide, True)
-        K = -(fac * G * dT) @ G.T
-        diagonal(K)[:] -= (T * fac * geo.d2g).sum(axis=1)
-        K += mu * np.einsum("ij,imj->im", T * fac * G, dE)  # T_ij·∂g_ij/∂θ_i · ∂E_ij/∂θ_m
-    else:
-        K = -(G * dT) @ G.T
-        diagonal(K)[:] -= geo.d2g @ T
+    """`terms` (from `combine_terms` at `geo` for the same inputs) with K = ∂M/∂θ added, in
+    O(n) generator form (`structured.Stiffness`, `.dense()` for the matrix)."""
+    T, fk = terms.tensions, geo.frames
+    K = cable_stiffness(p, geo, T, p.k * (T > 0), effects, slide)
     F_base = fk.tip_rotation @ F if frame == "tip" else F
+    loads = None
     if F_base.any():
-        K += tip_force_stiffness(geo, F_base)
+        loads = tip_force_stiffness(geo, F_base)
         if frame == "tip":
-            K += cross(F_base, geo.tip_jacobian) @ fk.axes.T
+            K = K + follower_force_stiffness(geo, F_base)
     if geo.gravity is not None:
-        K += geo.gravity[1]
+        loads = geo.gravity[1] if loads is None else loads + geo.gravity[1]
+    if loads is not None:
+        K = K + loads
     if effects.joint_stiffness:
-        diagonal(K)[:] -= effects.joint_stiffness
+        K = K.plus_diagonal(-effects.joint_stiffness)
     return StaticsTerms(terms.moments, K, T, fk)
+
+
+def cable_stiffness(
+    p: RobotParams,
+    geo: Geometry,
+    T: np.ndarray,
+    dT: np.ndarray,
+    effects: Effects = NOMINAL,
+    slide: np.ndarray | None = None,
+    switched: np.ndarray | None = None,
+) -> Stiffness:
+    """∂M/∂θ of the cable moments M = -Σ_j T_ij·g'_ij for span tensions T_ij = T_j (or
+    T_j·exp(-μE_ij) with friction) and ∂T_j/∂l_j = dT (4,): -Σ_j dT_j·g_j g_jᵀ (rank 4,
+    g_j = ∂l_j/∂θ, rows weighted by the friction factors), the diagonal -Σ_j T_ij·g''_ij,
+    and with friction μ·Σ_j T_ij·g'_ij·∂E_ij/∂θ_m, strictly lower triangular on the
+    generators of `friction_factors` plus its diagonal.  `switched` (4,) scales the rank-4
+    part per cable instead of dT's mask (the tension switch's change)."""
+    G = geo.dg
+    dT = dT if switched is None else p.k * switched
+    if not _has_friction(effects, slide):
+        return Stiffness.symmetric(-(G * G) @ dT - geo.d2g @ T, G, -G * dT)
+    mu = effects.cable_friction
+    fac, (both, first) = friction_factors(geo.theta, mu, slide, True)
+    C = T * fac * G
+    K = Stiffness.low_rank(-fac * G * dT, G)
+    lower = Stiffness.strictly_lower(mu * np.einsum("ij,ij->i", C, first) - (T * fac * geo.d2g).sum(axis=1),
+                                     mu * C, both)
+    return K + lower
 
 
 def tension_switch(
@@ -248,27 +274,20 @@ def tension_switch(
     taut: np.ndarray,
     effects: Effects = NOMINAL,
     slide: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(ΔM, ΔK) (n,) N·m and (n,n) N·m/rad that turn `terms` at `geo` into the moments and
-    Jacobian of the springs taken on the other side of their kink: cables in the mask
-    `taut` (4,) carry T = T_pre + k(l - L) (negative while slack), the others none.
+) -> tuple[np.ndarray, Stiffness]:
+    """(ΔM, ΔK) (n,) N·m and N·m/rad (generator form) that turn `terms` at `geo` into the
+    moments and Jacobian of the springs taken on the other side of their kink: cables in
+    the mask `taut` (4,) carry T = T_pre + k(l - L) (negative while slack), the others none.
 
     The tension max(0, ·) is piecewise linear; a step that makes a slack cable taut (or a
     taut one slack) is modelled on the piece it ends on (an active-set step)."""
     T_model = np.where(taut, spring_tensions(p, geo, L), 0.0)
     dT = T_model - terms.tensions
     switched = taut.astype(float) - (terms.tensions > 0)
-    C, arc = geo.dg, geo.d2g  # ∂M/∂T_j and its own-joint derivative, per span
     friction = _has_friction(effects, slide)
-    if friction:
-        fac, dE = friction_factors(geo.theta, effects.cable_friction, slide, True)
-        C, arc = fac * C, fac * arc
+    C = geo.dg * friction_factors(geo.theta, effects.cable_friction, slide, False)[0] if friction else geo.dg
     dM = -C @ dT
-    dK = -p.k * (C * switched) @ geo.dg.T
-    diagonal(dK)[:] -= arc @ dT
-    if friction:
-        dK += effects.cable_friction * np.einsum("ij,imj->im", C * dT, dE)
-    return dM, dK
+    return dM, cable_stiffness(p, geo, dT, dT, effects, slide, switched)
 
 
 def moments_and_stiffness(

@@ -73,7 +73,7 @@ def test_configuration_kernel_equals_numpy_reference(p):
         if p.has_gravity:
             assert np.abs(ref.gravity[0]).max() > 1e-4  # gravity really loads the joints
             assert_round_off(geo.gravity[0], ref.gravity[0], "gravity moments")
-            assert_round_off(geo.gravity[1], ref.gravity[1], "gravity stiffness")
+            assert_round_off(geo.gravity[1].dense(), ref.gravity[1].dense(), "gravity stiffness")
 
 
 @pytest.mark.parametrize("p", ROBOTS.values(), ids=ROBOTS.keys())
@@ -213,5 +213,6 @@ def test_without_numba_the_numpy_path_runs(prelude, env):
     assert got["available"] is False and got["compiled"] is False and got["refused"] is True
     assert got["numba_loaded"] is False
     p = RobotParams()
-    e = Estimator(p, compiled=True).update(cable_lengths(p, np.full(10, 0.1)), [0.0, 0.3, 0.0])
+    # without numba the step is the dense reference's too (`sqp.STEPS`)
+    e = Estimator(p, compiled=True, step="dense").update(cable_lengths(p, np.full(10, 0.1)), [0.0, 0.3, 0.0])
     assert np.abs(np.array(got["theta"]) - e.joint_angles).max() < 1e-10

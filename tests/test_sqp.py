@@ -12,6 +12,7 @@ from solver import (
     forward_kinematics,
     kinematic_angles,
     moments_and_stiffness,
+    potential_energy,
     solve_equilibrium,
 )
 from solver.baselines import kinematic_shape, slsqp_equilibrium
@@ -208,3 +209,65 @@ def test_one_step_per_tick_converges_under_load():
         for _ in range(60):
             e = est.update(L, F)
         assert e.status == "ok", (bx, by, F, e.moment_residual)
+
+
+def long_cases(n):
+    """Inputs scaled to a robot of n joints (a bend of the same angle per joint): joints on
+    their limits, slack cables, loads, and axial loads above the buckling load."""
+    p, s = RobotParams(n_joints=n), n / 10
+    return p, {
+        "limits+load": (kinematic_command(p, 110 * s, 30 * s), np.array([0.0, 0.2, 0.0])),
+        "slack+load": (kinematic_command(p, 60 * s, -20 * s), np.array([0.0, 0.3, 0.0])),
+        "load": (kinematic_command(p, 0), np.array([0.2, 0.1, 0.0])),
+        "buckling": (kinematic_command(p, 0), np.array([0.0, 0.0, -4.0 / s])),
+        "buckling-onto-limits": (kinematic_command(p, 0), np.array([0.0, 0.0, -15.0 / s])),
+    }
+
+
+@pytest.mark.parametrize("n", [10, 50, 200])
+def test_structured_step_reaches_the_dense_steps_equilibria(n):
+    """The O(n) step and the dense OSQP reference converge to the same equilibria (to
+    1e-9 N·m) with joints on limits, slack cables, loads and buckling; a buckled shape may
+    come out as its mirror image (tilt joints negated), which has the same energy."""
+    p, cases = long_cases(n)
+    seen = set()
+    for name, (L, F) in cases.items():
+        a = solve_equilibrium(p, L, F)
+        b = solve_equilibrium(p, L, F, step="dense")
+        assert a.status == b.status == "ok", name
+        assert a.moment_residual < 1e-9 and b.moment_residual < 1e-9, name
+        assert np.abs(np.abs(a.joint_angles) - np.abs(b.joint_angles)).max() < 1e-7, name
+        assert potential_energy(p, a.joint_angles, L, F) == pytest.approx(
+            potential_energy(p, b.joint_angles, L, F), rel=1e-10, abs=1e-12)
+        if "buckling" in name:  # the straight robot is a saddle, the result a stable shape
+            K0 = moments_and_stiffness(p, np.zeros(n), L, F).stiffness
+            assert np.linalg.eigvalsh(-(K0 + K0.T) / 2).min() < 0
+            K = moments_and_stiffness(p, a.joint_angles, L, F).stiffness
+            free = np.abs(a.joint_angles) < p.joint_limit - 1e-9
+            assert np.linalg.eigvalsh(-(K + K.T)[np.ix_(free, free)] / 2).min() > 0
+        on_limit = np.abs(a.joint_angles) >= p.joint_limit - 1e-9
+        seen |= {"limits"} if on_limit.any() else set()
+        seen |= {"slack"} if (a.tensions == 0).any() else set()
+    assert seen == {"limits", "slack"}
+
+
+@pytest.mark.parametrize("n", [50, 200])
+def test_long_robot_tracks_a_sweep_with_bounded_qp_work(n):
+    """A 2-iteration tick on a fast sweep (0 → 90° in 0.3 s, a rising tip load) of a long robot
+    stays within 1e-6 of the robot's length of the converged tip; each QP takes a few
+    active-set rounds, at most 3 QPs per step."""
+    p = RobotParams(n_joints=n)
+    est = Estimator(p)
+    worst, rounds = 0.0, []
+    for k in range(0, 301):
+        s = 0.5 - 0.5 * np.cos(np.pi * k / 300)
+        L = kinematic_command(p, 90 * s, 30 * s)
+        F = np.array([0.0, 0.4 * s, 0.0])
+        e = est.update(L, F)
+        assert e.qp_solves <= 3 * e.iterations
+        rounds.append(e.qp_iterations / max(e.qp_solves, 1))
+        if k % 30 == 0:
+            ref = solve_equilibrium(p, L, F, theta0=e.joint_angles)
+            worst = max(worst, np.linalg.norm(ref.tip - e.tip))
+    assert worst < 1e-6 * p.straight_tip_z
+    assert max(rounds) <= 6

@@ -87,7 +87,7 @@ def switched_model(p, theta, L, F, effects, slide, taut):
     geo = configuration_terms(p, theta)
     terms = combine_terms(p, geo, L, F, "base", effects, slide)
     dM, dK = tension_switch(p, geo, terms, L, taut, effects, slide)
-    return terms.moments + dM, terms.stiffness + dK
+    return terms.moments + dM, (terms.jacobian + dK).dense()
 
 
 @pytest.mark.parametrize(
