@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from solver.diagnosis.locate import bend_of
 from solver.diagnosis.pipeline import Diagnosis
 from solver.diagnosis.registration import as_registration
+from solver.identify import Channels
 from solver.params import RobotParams
 from solver.recording import Recording
 from solver.sqp import kinematic_guess
@@ -91,20 +93,101 @@ def write_plots(out: Path, p: RobotParams, data: Recording, diag: Diagnosis) -> 
     return paths
 
 
+#: colours of the diagnosis' shapes and series (RGB): measured (as the live view's), nominal, fitted
+DIAGNOSE_COLOURS = {"measured": (0, 230, 110), "nominal": (150, 150, 160), "fitted": (240, 140, 40)}
+
+
+def diagnose_blueprint() -> Any:
+    """The layout of `hrm diagnose --rerun`: measured, nominal and fitted shapes in 3-D on
+    two thirds of the window, beside the tip error of the nominal and the fitted model
+    along the recording (with the noise floor), the fitted model's residual per axis, and
+    the modelled bend for context."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    everything = rrb.TimeAxis(view_range=rr.encodings.TimeRange(
+        start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()))
+
+    def plot(name: str, origin: str, legend: bool = True) -> Any:
+        return rrb.TimeSeriesView(name=name, origin=origin, axis_x=everything,
+                                  plot_legend=rrb.PlotLegend(corner="LeftTop", visible=legend))
+
+    shapes = rrb.Spatial3DView(
+        name="shapes and tip paths: measured (green), nominal (grey), fitted (orange)", origin="shape",
+        eye_controls=rrb.EyeControls3D(position=(0.065, -0.08, 0.065), look_target=(0.0, 0.005, 0.03),
+                                       eye_up=(0.0, 0.0, 1.0)))
+    plots = rrb.Vertical(plot("tip error before and after (m)", "tip_error"),
+                         plot("fitted model's residual, base frame (m)", "residual"),
+                         plot("modelled bend (rad)", "bend", legend=False), row_shares=[3, 3, 2])
+    return rrb.Blueprint(rrb.Horizontal(shapes, plots, column_shares=[2, 1]),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(state="collapsed", timeline="time"), auto_views=False)
+
+
+def finite_runs(points: np.ndarray) -> list[np.ndarray]:
+    """The runs of two or more consecutive finite rows of points (N, 3): a path broken
+    where a point is missing."""
+    ok = np.isfinite(points).all(axis=1)
+    edges = np.flatnonzero(np.diff(np.r_[False, ok, False].astype(int)))
+    return [points[a:b] for a, b in zip(edges[::2], edges[1::2], strict=True) if b - a > 1]
+
+
 def write_rerun(path: Path, data: Recording, diag: Diagnosis, max_frames: int = 600) -> None:
-    """Measured, nominal and fitted shapes side by side over time (decimated)."""
+    """A Rerun file of the diagnosis: measured, nominal and fitted shapes over time in the
+    base frame (the measurements mapped in by the fitted registration; `shape/*`, decimated
+    to `max_frames`) with their whole tip paths (`shape/*/tip_path`, static; the measured
+    one as points), and on every sample the tip errors |measured - model| in the tracker
+    frame, each model by its own registration, as `write_plots` draws them
+    (`tip_error/nominal`, `tip_error/fitted`, `tip_error/noise_floor`), the fitted model's
+    residual per base axis (`residual/{x,y,z}`) and the modelled bending angle (`bend`).
+    Outliers are left out.  Lengths m, angles rad; timeline `time` (s from the first
+    sample); the layout is `diagnose_blueprint`."""
     import rerun as rr
 
-    rr.init("hrm_diagnose", recording_id="diagnose")
-    rr.save(str(path))
+    rec = rr.RecordingStream("hrm_diagnose", recording_id="diagnose")
+    rec.save(str(path))
+    rec.send_blueprint(diagnose_blueprint())
+    meas = diag.measured
+    to_base = as_registration(diag.registration).to_base
+    measured_base = Channels(to_base(meas.tip), np.empty(0) if meas.markers is None
+                             else to_base(meas.markers), diag.fitted.tensions, diag.fitted.theta)
+    styles = {"shape/measured": ("measured", DIAGNOSE_COLOURS["measured"]),
+              "tip_error/nominal": ("nominal model", DIAGNOSE_COLOURS["nominal"]),
+              "tip_error/fitted": ("fitted model", DIAGNOSE_COLOURS["fitted"]),
+              "tip_error/noise_floor": ("noise floor", (230, 60, 60)),
+              "residual/x": ("x", (230, 90, 80)), "residual/y": ("y", (90, 200, 90)),
+              "residual/z": ("z", (80, 140, 240)), "bend": ("bend", (200, 200, 200))}
+    shapes = {"nominal": diag.nominal, "fitted": diag.fitted, "measured": measured_base}
+    for name, colour in DIAGNOSE_COLOURS.items():
+        rec.log(f"shape/{name}", rr.LineStrips3D.from_fields(radii=2e-4, colors=colour), static=True)
+        rec.log(f"shape/{name}/points", rr.Points3D.from_fields(radii=4e-4, colors=colour), static=True)
+        tip = shapes[name].tip
+        rec.log(f"shape/{name}/tip_path", rr.Points3D(tip[np.isfinite(tip).all(axis=1)], radii=1.2e-4,
+                                                      colors=colour) if name == "measured"
+                else rr.LineStrips3D(finite_runs(tip), radii=8e-5, colors=colour), static=True)
+    for entity, (name, colour) in styles.items():
+        if not entity.startswith("shape/"):
+            rec.log(entity, rr.SeriesLines(names=name, colors=colour), static=True)
+
+    t = data.t - data.t[0]
+    time = [rr.TimeColumn("time", duration=t)]
+    residual = measured_base.tip - diag.fitted.tip
+    series = {"tip_error/nominal": np.linalg.norm(meas.tip - diag.nominal_tracker.tip, axis=1),
+              "tip_error/fitted": np.linalg.norm(meas.tip - diag.fitted_tracker.tip, axis=1),
+              "tip_error/noise_floor": np.full(len(t), diag.noise.tip_floor),
+              "residual/x": residual[:, 0], "residual/y": residual[:, 1], "residual/z": residual[:, 2],
+              "bend": bend_of(diag.robot, diag.nominal.theta)[0]}
+    for entity, values in series.items():
+        rec.send_columns(entity, indexes=time, columns=rr.Scalars.columns(scalars=values))
+
     step = max(1, len(data) // max_frames)
     for k in range(0, len(data), step):
-        rr.set_time("time", duration=float(data.t[k] - data.t[0]))
-        for name, tip, marks in (
-            ("nominal", diag.nominal.tip[k], diag.nominal.markers[k] if diag.nominal.markers.size else None),
-            ("fitted", diag.fitted.tip[k], diag.fitted.markers[k] if diag.fitted.markers.size else None),
-            ("measured", data.tip[k], None if data.markers is None else data.markers[k]),
-        ):
-            pts = np.vstack([np.zeros(3), marks, tip]) if marks is not None else np.vstack([np.zeros(3), tip])
-            rr.log(f"shape/{name}", rr.LineStrips3D([pts]))
-    rr.disconnect()
+        rec.set_time("time", duration=float(t[k]))
+        for name, ch in shapes.items():
+            marks = ch.markers[k] if ch.markers.size else None
+            pts = np.vstack([np.zeros((1, 3)), *(() if marks is None else (marks,)), ch.tip[k][None]])
+            pts = pts[np.isfinite(pts).all(axis=1)]  # outliers and missing markers left out
+            rec.log(f"shape/{name}", rr.LineStrips3D.from_fields(strips=[pts]))
+            rec.log(f"shape/{name}/points", rr.Points3D.from_fields(positions=pts[1:]))
+    rec.flush()
+    rec.disconnect()

@@ -21,6 +21,7 @@ import pytest
 from conftest import free_port
 from rrd import column, read_entities, read_layouts, wait_entities
 
+from clients.diagnose_plots import write_rerun
 from clients.sim import RobotPublisher
 from service.viz import (
     CABLE_COLOURS,
@@ -34,8 +35,11 @@ from service.viz import (
 )
 from service.viz_process import PAIRING_WAIT, RowRing, TipPairing, VizProcess
 from solver.cables import cable_lengths
+from solver.diagnosis.pipeline import diagnose as run_diagnose
+from solver.generate import paper_protocol, simulate, truth_from_effects
 from solver.kinematics import forward_kinematics, kinematic_angles, tip_quaternion
 from solver.params import RobotParams
+from solver.recording import Recording
 
 P = RobotParams()
 ENTITIES = ("/robot/segments", "/robot/backbone", "/robot/cables", "/robot/markers",
@@ -384,3 +388,33 @@ def test_health_reports_reach_their_panel(tmp_path: Path) -> None:
     health = view_of(read_layouts(rrd)[-1], "model health (residual / noise)")
     assert health["contents"] == [HEALTH_RESIDUAL, HEALTH_THRESHOLD]
     assert view_of(read_layouts(rrd)[-1], "health state")["origin"] == HEALTH_STATE
+
+
+def test_diagnose_rerun_file_has_its_layout_and_series(tmp_path: Path) -> None:
+    """`hrm diagnose --rerun`: shapes in 3-D on two thirds beside tip error before/after,
+    the fitted model's residual and the bend, on every sample; the residual (base frame)
+    has the length of the fitted tip error (tracker frame): one rigid registration."""
+    sim = simulate(P, truth_from_effects({"pretension": 6.5}), paper_protocol(sweep_time=3.0, step_time=0.6),
+                   dt=0.3, seed=3)
+    data = Recording.of(sim)
+    diag = run_diagnose(P, data, max_fit_samples=80)
+    rrd = tmp_path / "diagnose.rrd"
+    write_rerun(rrd, data, diag)
+    (layout,) = read_layouts(rrd)
+    assert layout["kind"] == "horizontal" and layout["shares"] == [2.0, 1.0]
+    shapes, plots = layout["children"]
+    assert shapes["class"] == "3D" and shapes["origin"] == "shape"
+    assert [(v["class"], v["origin"]) for v in plots["children"]] == [
+        ("TimeSeries", "tip_error"), ("TimeSeries", "residual"), ("TimeSeries", "bend")]
+    ent = read_entities(rrd)
+    n = len(data)
+    series = {k: np.array([v[0] for v in column(ent[f"/{k}"], "Scalars:scalars")])
+              for k in ("tip_error/nominal", "tip_error/fitted", "residual/x", "residual/y", "residual/z")}
+    assert all(len(v) == n for v in series.values())
+    residual = np.linalg.norm([series[f"residual/{a}"] for a in "xyz"], axis=0)
+    ok = np.isfinite(residual)
+    assert ok.sum() >= n - diag.outliers.sum()
+    np.testing.assert_allclose(residual[ok], series["tip_error/fitted"][ok], rtol=1e-9, atol=1e-12)
+    assert np.nanmean(series["tip_error/fitted"]) < np.nanmean(series["tip_error/nominal"])
+    for name in ("measured", "nominal", "fitted"):
+        assert f"/shape/{name}" in ent and f"/shape/{name}/tip_path" in ent
