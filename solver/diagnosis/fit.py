@@ -196,7 +196,7 @@ def fit(
                 improved = True
                 break
             lam *= 10
-        if not improved or rel < 1e-5:
+        if not improved or rel < 1e-4:
             break
     held = ~train
     n_tr = int(valid[train].sum())

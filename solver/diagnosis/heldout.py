@@ -4,8 +4,8 @@ Each sample gets a stratum from its inputs alone: the commanded bend growing, sh
 or held; the bending direction (quadrant of (Θ_x, Θ_y), or straight); loaded or not.
 A *phase* is a run of samples with one stratum (one leg of a sweep in one direction,
 one load level at one pose).  Every phase is cut into `every` contiguous parts and one
-of them is held out, a different one from phase to phase; a phase too short to cut is
-held out whole every `every`-th time.  So sweeps in each direction, bending up and down,
+of them is held out, a different one from one phase of a stratum to the next; a phase
+too short to cut is held out whole every `every`-th time its stratum comes.  So sweeps in each direction, bending up and down,
 and every load are all represented, in about 1/`every` of the samples.
 """
 
@@ -49,9 +49,12 @@ def heldout_blocks(codes: np.ndarray, every: int = 4) -> np.ndarray:
     starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
     ends = np.r_[starts[1:], n]
     held = np.zeros(n, dtype=bool)
-    for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
+    seen: dict[int, int] = {}  # phases of each stratum so far, so every stratum rotates
+    for a, b in zip(starts, ends, strict=True):
+        k = seen.get(int(codes[a]), 0)
+        seen[int(codes[a])] = k + 1
         m = b - a
-        if m >= 2 * every:
+        if m >= every:
             part = k % every
             held[a + part * m // every: a + (part + 1) * m // every] = True
         elif k % every == every - 1:

@@ -152,7 +152,7 @@ def _samples(data: Recording, outliers: np.ndarray) -> dict[str, object]:
 def diagnose(
     p: RobotParams,
     data: Recording,
-    max_fit_samples: int = 160,
+    max_fit_samples: int = 140,
     progress: Callable[[int], None] | None = None,
 ) -> Diagnosis:
     """Baseline, location, attribution, registration and the fitted model for `data`."""
