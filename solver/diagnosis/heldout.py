@@ -5,8 +5,9 @@ or held; the bending direction (quadrant of (Θ_x, Θ_y), or straight); loaded o
 A *phase* is a run of samples with one stratum (one leg of a sweep in one direction,
 one load level at one pose).  Every phase is cut into `every` contiguous parts and one
 of them is held out, a different one from one phase of a stratum to the next; a phase
-too short to cut is held out whole every `every`-th time its stratum comes.  So sweeps in each direction, bending up and down,
-and every load are all represented, in about 1/`every` of the samples.
+shorter than `every` samples is held out whole every `every`-th time its stratum comes.
+So sweeps in each direction, bending up and down, and every load are all represented,
+in about 1/`every` of the samples.
 """
 
 from __future__ import annotations
