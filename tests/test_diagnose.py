@@ -91,6 +91,7 @@ def test_gravity_horizontal_robot():
     assert_modelled_to_noise(rep)
 
 
+@pytest.mark.slow
 def test_friction_from_tip_positions_only():
     rep = diagnose({"cable_friction": 0.15}, tip_only=True, dt=0.1)
     assert rep["verdict"] == "cable_friction"
@@ -98,6 +99,7 @@ def test_friction_from_tip_positions_only():
     assert_modelled_to_noise(rep)
 
 
+@pytest.mark.slow
 def test_two_effects_found():
     rep = diagnose({"cable_stiffness": 0.8, "force_bias": [0.0, 0.06, 0.0]})
     names = {f["effect"] for f in rep["findings"]}
@@ -136,6 +138,7 @@ def plain_capstan_recording(mu: float, dt: float = 0.15, seed: int = 3) -> Recor
     return Recording(t, L, F, tip)
 
 
+@pytest.mark.slow
 def test_friction_of_a_plain_capstan_simulator():
     """Friction whose slide follows the command alone is recognised as such and its μ
     recovered closely, with the slide rule written to the model the service runs."""

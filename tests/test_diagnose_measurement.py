@@ -8,6 +8,7 @@ tracker's faults are applied after the physics (`solver.tracking`).
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from clients.diagnose import build_report, fitted_model_text, summary
 from clients.recording import read_recording, write_recording
@@ -76,6 +77,7 @@ def test_registration_alone_is_measurement_not_physics(tmp_path):
     assert np.nanmean(np.linalg.norm(base - diag.nominal.tip, axis=1)) <= 2 * rep["noise"]["tip_floor"]
 
 
+@pytest.mark.slow
 def test_registration_and_friction_tip_only_gives_both():
     data = recording({"cable_friction": 0.15}, TrackerFaults(REGISTRATION), tip_only=True, dt=0.1)
     rep, _ = run(data)
@@ -104,6 +106,7 @@ def test_dropouts_are_accepted_and_counted(tmp_path):
     assert np.isfinite(rep["final"]["mean_tip_error"])
 
 
+@pytest.mark.slow
 def test_outliers_are_counted_and_move_nothing():
     clean = recording({"cable_friction": 0.1}, TrackerFaults(), seed=4)
     faults = TrackerFaults(outliers=0.02)
@@ -122,6 +125,7 @@ def test_outliers_are_counted_and_move_nothing():
 
 
 
+@pytest.mark.slow
 def test_a_load_cell_off_is_unexplained_on_the_right_cable():
     """Outside the library: cable 1's load cell reads 1 N high (its zero drifted).  No effect
     explains a tension error on one cable alone, so the verdict must say so, and where."""
