@@ -27,6 +27,7 @@ Set HRM_NO_JIT=1 (or run without numba) to use the numpy path everywhere: `avail
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -37,7 +38,7 @@ from .jit import NUMBA, available
 from .kinematics import Frames
 from .params import RobotParams
 from .statics import Geometry, StaticsTerms, _has_friction, with_stiffness_terms
-from .structured import Stiffness
+from .structured import Hessian, Stiffness
 
 _NUMBA = NUMBA
 
@@ -80,7 +81,8 @@ def model_vector(p: RobotParams) -> np.ndarray:
 #: fields of a slot buffer in order, with their shapes for n joints
 _FIELDS = ("theta", "R_up", "o_up", "axes", "contacts", "markers", "com", "tip", "spans",
            "lengths", "dg", "d2g", "tip_jacobian", "contact_roll", "gravity_moments",
-           "gravity_q", "gravity_diag", "moments", "tensions", "stiff_d", "sym_S", "sym_T", "follow_X")
+           "gravity_q", "gravity_diag", "moments", "tensions", "stiff_d", "sym_S", "sym_T", "follow_X",
+           "hess_d", "hess_Y", "hess_X_tip", "hess_Y_tip")
 #: generators of K's symmetric part: 4 cables, then the 3 of the loads on the axes ω
 _RANK = 7
 
@@ -88,14 +90,14 @@ _RANK = 7
 def _shapes(n: int) -> tuple[tuple[int, ...], ...]:
     return ((n,), (n + 1, 3, 3), (n + 1, 3), (n, 3), (n, 3), (n, 3), (n, 3), (3,), (n, 4), (4,),
             (n, 4), (n, 4), (n, 3), (n, 3), (n,), (n, 3), (n,), (n,), (4,), (n,), (n, _RANK),
-            (n, _RANK), (n, 3))
+            (n, _RANK), (n, 3), (n,), (n, _RANK), (n, _RANK + 6), (n, _RANK + 6))
 
 
 @_kernel("int64[::1](int64)")
 def _offsets(n):
     """Start of every field of `_FIELDS` in a slot buffer, and its total size (last entry)."""
     sizes = (n, 9 * (n + 1), 3 * (n + 1), 3 * n, 3 * n, 3 * n, 3 * n, 3, 4 * n, 4, 4 * n, 4 * n,
-             3 * n, 3 * n, n, 3 * n, n, n, 4, n, 7 * n, 7 * n, 3 * n)
+             3 * n, 3 * n, n, 3 * n, n, n, 4, n, 7 * n, 7 * n, 3 * n, n, 7 * n, 13 * n, 13 * n)
     out = np.zeros(len(sizes) + 1, dtype=np.int64)
     for i in range(len(sizes)):
         out[i + 1] = out[i] + sizes[i]
@@ -271,10 +273,12 @@ def stiffness_kernel(model, o, buf, F, tip_frame, kappa):
     `moments_kernel` left there (no friction): the diagonal d, the symmetric pair
     S = [g' | ω], T = [-k[T_j>0]·g' | J × F_base + Q_grav] (K_ab = K_ba = S_a·T_b, a < b:
     the springs' rank 4 and the loads', the tip force F·∂²p_tip/∂θ_a∂θ_b = ω_a·(J_b × F))
-    and, for a follower force, X = F_base × J (K += X ωᵀ): `statics.with_stiffness_terms`."""
+    and, for a follower force, X = F_base × J (K += X ωᵀ): `statics.with_stiffness_terms`.
+    Also the step's H = -sym(K) in the generator form of `structured.Hessian`."""
     n = o[1] - o[0]
     W_, DG_, D2G_, J_, ROLL_, GQ_, GD_ = o[3], o[10], o[11], o[12], o[13], o[15], o[16]
     T_, D_, S_, TT_, X_ = o[18], o[19], o[20], o[21], o[22]
+    HD_, HB_, HX_, HY_ = o[23], o[24], o[25], o[26]
     k = model[11]
     Fb = np.empty(3)
     _base_force(buf, o, n, F, tip_frame, Fb)
@@ -308,6 +312,22 @@ def stiffness_kernel(model, o, buf, F, tip_frame, kappa):
             buf[X + 2] = f0 * buf[J + 1] - f1 * buf[J]
             d += buf[X] * buf[w] + buf[X + 1] * buf[w + 1] + buf[X + 2] * buf[w + 2]
         buf[D_ + a] = d
+        # the step's H = -½(K + Kᵀ) (`Stiffness.hessian`): d_H = -d, H_ab = X_a·Y_b (a < b) with
+        # X = S, Y = -T; a follower force adds the columns X += [F×J | ω], Y += -[ω/2 | F×J/2]
+        buf[HD_ + a] = -d
+        if tip_frame:
+            X, Y = HX_ + (_RANK + 6) * a, HY_ + (_RANK + 6) * a
+            for c in range(_RANK):
+                buf[X + c] = buf[S + c]
+                buf[Y + c] = -buf[T + c]
+            for c in range(3):
+                buf[X + _RANK + c] = buf[X_ + 3 * a + c]
+                buf[X + _RANK + 3 + c] = buf[w + c]
+                buf[Y + _RANK + c] = -0.5 * buf[w + c]
+                buf[Y + _RANK + 3 + c] = -0.5 * buf[X_ + 3 * a + c]
+        else:
+            for c in range(_RANK):
+                buf[HB_ + _RANK * a + c] = -buf[T + c]
 
 
 @_kernel(f"float64({_V}, {_V}, float64, float64)")
@@ -324,6 +344,52 @@ def moment_residual_kernel(moments, theta, limit, slack):
         if not abs(m) <= out:  # also propagates NaN
             out = abs(m)
     return out
+
+
+@_kernel(f"void({_V}, {_V}, float64, float64, boolean[::1])")
+def on_stops_kernel(moments, theta, limit, slack, held):
+    """held_i: joint i rests on a stop with its moment pushing into it (`sqp.joints_on_stops`)."""
+    for i in range(theta.shape[0]):
+        held[i] = ((theta[i] >= limit - slack and moments[i] > 0)
+                   or (theta[i] <= -limit + slack and moments[i] < 0))
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, float64, float64, float64, float64, {_V}, {_V}, {_V}, boolean[::1])")
+def step_frame_kernel(theta, lengths, L, T, limit, radius, pre, k, lo, hi, T_lin, taut):
+    """The step QP's box lo, hi = max(-θ_max - θ, -Δ), min(θ_max - θ, Δ), the cables' spring
+    law T_pre + k(l - L) before the clamp and which cables are taut (T > 0)."""
+    for i in range(theta.shape[0]):
+        lo[i] = max(-limit - theta[i], -radius)
+        hi[i] = min(limit - theta[i], radius)
+    for j in range(4):
+        T_lin[j] = pre + k * (lengths[j] - L[j])
+        taut[j] = T[j] > 0
+
+
+@_kernel(f"boolean({_V}, float64, {_V}, {_A}, boolean[::1], boolean[::1])")
+def cables_crossing_kernel(T_lin, k, step, dg, taut, ends_taut):
+    """ends_taut_j: cable j taut after the step by its linearised tension
+    T_lin_j + k·Σ_i dg_ij δ_i; returns whether that differs from `taut` (a cable crossed the
+    kink of max(0, ·))."""
+    changed = False
+    for j in range(4):
+        t = 0.0
+        for i in range(step.shape[0]):
+            t += step[i] * dg[i, j]
+        ends_taut[j] = T_lin[j] + k * t > 0
+        changed = changed or ends_taut[j] != taut[j]
+    return changed
+
+
+@dataclass(frozen=True)
+class _Prepared(Stiffness):
+    """A slot's K whose H = -sym(K) `stiffness_kernel` has built along with it."""
+
+    prepared: Hessian | None = None
+
+    def hessian(self) -> Hessian:
+        """H = -½(K + Kᵀ) as `Stiffness.hessian` builds it, without building it."""
+        return self.prepared
 
 
 class _Slot:
@@ -348,9 +414,12 @@ class _Slot:
                                  views["dg"], views["d2g"], views["tip_jacobian"],
                                  views["contact_roll"], gravity)
         self.terms = StaticsTerms(views["moments"], None, views["tensions"], frames)
-        K = Stiffness.symmetric(views["stiff_d"], views["sym_S"], views["sym_T"])
-        turn = (views["follow_X"], views["axes"])  # the follower force's X ωᵀ
-        follower = Stiffness(K.d, K.sym, turn, turn)
+        sym, turn = (views["sym_S"], views["sym_T"]), (views["follow_X"], views["axes"])
+        K = _Prepared(views["stiff_d"], sym,
+                      prepared=Hessian(views["hess_d"], views["sym_S"], views["hess_Y"]))
+        # the follower force's X ωᵀ above and below the diagonal
+        follower = _Prepared(views["stiff_d"], sym, turn, turn,
+                             prepared=Hessian(views["hess_d"], views["hess_X_tip"], views["hess_Y_tip"]))
         #: the statics with K, for a base-frame and a tip-frame force
         self.stiff_terms = {
             frame: StaticsTerms(views["moments"], stiffness, views["tensions"], frames)
@@ -376,6 +445,31 @@ class TickWorkspace:
         self._slots = (_Slot(p), _Slot(p))
         self._ones = np.ones((p.n_joints, 4))  # the capstan factors without friction
         self._kappa = float(effects.joint_stiffness)
+        self._k = p.k
+        self._held = np.zeros(p.n_joints, dtype=bool)
+        n = p.n_joints
+        self._frame = (np.empty(n), np.empty(n), np.empty(4), np.empty(4, dtype=bool))
+
+    def held(self, moments: np.ndarray, theta: np.ndarray, slack: float) -> np.ndarray:
+        """`sqp.joints_on_stops` (a joint within `slack` rad of its limit is on it) into the
+        workspace's mask (valid until the next call)."""
+        on_stops_kernel(moments, theta, self.params.joint_limit, slack, self._held)
+        return self._held
+
+    def step_frame(self, geo: Geometry, terms: StaticsTerms, L: np.ndarray, theta: np.ndarray,
+                   radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The step's box (lo, hi), spring law and taut cables (`step_frame_kernel`) into
+        the workspace's arrays (valid until the next call)."""
+        p = self.params
+        step_frame_kernel(theta, geo.lengths, L, terms.tensions, p.joint_limit, radius, p.pretension,
+                          self._k, *self._frame)
+        return self._frame
+
+    def cables_crossing(self, T_lin: np.ndarray, step: np.ndarray, geo: Geometry,
+                        taut: np.ndarray) -> tuple[bool, np.ndarray]:
+        """Whether the step takes a cable across its kink, and the cables taut after it."""
+        ends_taut = np.empty(4, dtype=bool)
+        return cables_crossing_kernel(T_lin, self._k, step, geo.dg, taut, ends_taut), ends_taut
 
     def _slot_of(self, geo: Geometry) -> _Slot | None:
         for slot in self._slots:

@@ -187,7 +187,9 @@ class StructuredStep:
     ) -> tuple[np.ndarray, float, int] | None:
         """(δ, δᵀHδ, rounds) for the QP of H, M on [lo, hi] with the joints `held` by their
         stops fixed; None on a numerical failure."""
-        side = np.where(held, np.where(hi <= 0.0, 1, -1), 0).astype(np.int8)
+        side = np.zeros(held.shape[0], dtype=np.int8)
+        if held.any():
+            side[held] = np.where(hi[held] <= 0.0, 1, -1)
         try:
             step, rounds, _ = box_qp(H, M, lo, hi, side, self.MAX_ROUNDS)
         except np.linalg.LinAlgError:
@@ -451,6 +453,34 @@ class Estimator:
             return with_stiffness_terms(self.params, geo, terms, F, frame, self.effects, self._slide)
         return self._workspace.stiffened(geo, terms, F, frame, self._slide)
 
+    def _held(self, moments: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """`joints_on_stops` at the joint limit of this robot (compiled: valid until the next call)."""
+        if self._workspace is None:
+            return joints_on_stops(moments, theta, self.params.joint_limit)
+        return self._workspace.held(moments, theta, LIMIT_SLACK)
+
+    def _step_frame(
+        self, geo: Geometry, terms: StaticsTerms, L: np.ndarray, theta: np.ndarray, radius: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The step's box lo <= δ <= hi (joint limits, trust radius), the springs' law
+        T_pre + k(l - L) before the clamp and the mask of taut cables."""
+        if self._workspace is not None:
+            return self._workspace.step_frame(geo, terms, L, theta, radius)
+        lim = self.params.joint_limit
+        lo = np.maximum(-lim - theta, -radius)
+        hi = np.minimum(lim - theta, radius)
+        return lo, hi, spring_tensions(self.params, geo, L), terms.tensions > 0
+
+    def _cables_crossing(
+        self, T_lin: np.ndarray, step: np.ndarray, geo: Geometry, taut: np.ndarray
+    ) -> tuple[bool, np.ndarray]:
+        """Whether step δ takes a cable across the kink of max(0, ·) by its linearised
+        tension T_lin + k·Gᵀδ, and the mask of the cables taut after it."""
+        if self._workspace is not None:
+            return self._workspace.cables_crossing(T_lin, step, geo, taut)
+        ends_taut = T_lin + self.params.k * (step @ geo.dg) > 0
+        return not np.array_equal(ends_taut, taut), ends_taut
+
     def _residual(self, moments: np.ndarray, theta: np.ndarray) -> float:
         """`moment_residual` at the joint limit of this robot."""
         if self._workspace is None:
@@ -591,7 +621,7 @@ class Estimator:
         this tick) the current one; a residual 1000x below `tol` needs no test."""
         if res <= 1e-3 * tol:
             return True
-        held = joints_on_stops(terms.moments, theta, self.params.joint_limit)
+        held = self._held(terms.moments, theta)
         if H is None:
             H = self._qp.hessian(self._stiffened(geo, terms, F, frame).jacobian, held)[0]
         correction = geo.tip_jacobian.T @ self._qp.newton_step(H, terms.moments, held)
@@ -609,14 +639,10 @@ class Estimator:
         makes taut is missing from H, the step overshoots and the energy test rejects it.
         """
         p = self.params
-        lim = p.joint_limit
-        lo = np.maximum(-lim - theta, -radius)
-        hi = np.minimum(lim - theta, radius)
+        lo, hi, T_lin, taut = self._step_frame(geo, terms, L, theta, radius)
         M, K = terms.moments, terms.jacobian
-        T_lin = spring_tensions(p, geo, L)
-        taut = terms.tensions > 0
         for _ in range(ACTIVE_SET_ROUNDS):
-            held = joints_on_stops(M, theta, lim)
+            held = self._held(M, theta)
             H, shifted = self._qp.hessian(K, held)
             found = self._qp.solve(H, M, lo, hi, held)
             if found is None:
@@ -624,8 +650,8 @@ class Estimator:
             step, curvature, iterations = found
             self._qp_solves += 1
             self._qp_iterations += iterations
-            ends_taut = T_lin + p.k * (step @ geo.dg) > 0
-            if np.array_equal(ends_taut, taut):
+            crossing, ends_taut = self._cables_crossing(T_lin, step, geo, taut)
+            if not crossing:
                 break
             taut = ends_taut
             dM, dK = tension_switch(p, geo, terms, L, taut, self.effects, self._slide)

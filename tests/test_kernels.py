@@ -14,8 +14,9 @@ import pytest
 
 from solver import Effects, Estimator, RobotParams, cable_lengths, kernels, kinematic_angles
 from solver.effects import hole_count
-from solver.sqp import moment_residual
-from solver.statics import combine_terms, configuration_terms
+from solver.sqp import LIMIT_SLACK, joints_on_stops, moment_residual
+from solver.statics import combine_terms, configuration_terms, spring_tensions
+from solver.structured import Stiffness
 from tests.conftest import ROOT
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba missing or HRM_NO_JIT set")
@@ -216,3 +217,61 @@ def test_without_numba_the_numpy_path_runs(prelude, env):
     # without numba the step is the dense reference's too (`sqp.STEPS`)
     e = Estimator(p, compiled=True, step="dense").update(cable_lengths(p, np.full(10, 0.1)), [0.0, 0.3, 0.0])
     assert np.abs(np.array(got["theta"]) - e.joint_angles).max() < 1e-10
+
+
+@pytest.mark.parametrize("p", [ROBOTS["n10"], ROBOTS["n20-gravity"]], ids=["n10", "n20-gravity"])
+@pytest.mark.parametrize("frame", FRAMES)
+def test_prepared_hessian_is_the_stiffness_hessian(p, frame):
+    """The step's H = -sym(K) that the stiffness kernel builds equals `Stiffness.hessian` of
+    its K, and -½(K + Kᵀ) of the reference's dense K."""
+    ws = kernels.TickWorkspace(p)
+    theta, L, F = random_inputs(p, slack=True)
+    geo = ws.configuration(theta)
+    K = ws.stiffened(geo, ws.terms(geo, L, F, frame), F, frame).jacobian
+    built = Stiffness(K.d, K.sym, K.upper, K.lower).hessian()
+    assert K.hessian().X.shape == built.X.shape
+    assert_round_off(K.hessian().dense(), built.dense(), "H")
+    Kd = combine_terms(p, configuration_terms(p, theta), L, F, frame).stiffness
+    assert_round_off(K.hessian().dense(), -0.5 * (Kd + Kd.T), "H = -sym(K)")
+
+
+def test_step_glue_kernels_equal_numpy():
+    """The compiled joints-on-stops mask, step box, spring law and kink crossing equal the
+    numpy expressions the reference step uses, with joints on both stops and slack cables."""
+    p = RobotParams()
+    ws = kernels.TickWorkspace(p)
+    lim = p.joint_limit
+    crossed = 0
+    for _ in range(200):
+        theta, L, F = random_inputs(p, slack=bool(RNG.integers(2)))
+        theta[RNG.integers(p.n_joints, size=3)] = lim * RNG.choice([-1.0, 1.0], size=3)
+        geo = ws.configuration(theta)
+        terms = ws.terms(geo, L, F, "base")
+        M = RNG.normal(0, 1e-3, p.n_joints)
+        assert np.array_equal(ws.held(M, geo.theta, LIMIT_SLACK), joints_on_stops(M, theta, lim))
+        radius = RNG.uniform(1e-3, 0.15)
+        lo, hi, T_lin, taut = ws.step_frame(geo, terms, L, geo.theta, radius)
+        assert np.array_equal(lo, np.maximum(-lim - theta, -radius))
+        assert np.array_equal(hi, np.minimum(lim - theta, radius))
+        assert_round_off(T_lin, spring_tensions(p, configuration_terms(p, theta), L), "spring law")
+        assert np.array_equal(taut, terms.tensions > 0)
+        step = RNG.uniform(lo, hi)
+        changed, ends = ws.cables_crossing(T_lin, step, geo, taut)
+        expected = T_lin + p.k * (step @ geo.dg) > 0
+        assert np.array_equal(ends, expected) and changed == (not np.array_equal(expected, taut))
+        crossed += changed
+    assert crossed > 0  # some steps took a cable across its kink
+
+
+def test_estimator_at_joint_limits_and_slack_cables_the_same_on_either_path():
+    """Commands beyond the joint limits: joints on their stops, cables going slack."""
+    p = RobotParams()
+    reference, compiled = Estimator(p, compiled=False), Estimator(p, compiled=True)
+    on_stops = 0
+    for x in np.linspace(0.0, 1.0, 150):
+        L = cable_lengths(p, kinematic_angles(p, np.deg2rad(200) * x, np.deg2rad(-40) * x))
+        a, b = reference.update(L, [0.0, 0.2 * x, 0.0]), compiled.update(L, [0.0, 0.2 * x, 0.0])
+        assert (a.status, a.iterations) == (b.status, b.iterations)
+        assert np.abs(a.joint_angles - b.joint_angles).max() < 1e-10
+        on_stops += int(np.isclose(np.abs(b.joint_angles), p.joint_limit).any())
+    assert on_stops > 10 and (b.tensions == 0.0).any()
