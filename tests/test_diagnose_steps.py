@@ -73,13 +73,11 @@ def test_noise_with_gaps_is_the_noise():
 
 
 def test_heldout_blocks_cover_every_part_of_the_protocol():
-    from solver.cables import cable_lengths
     from solver.kinematics import kinematic_angles
     sched = paper_protocol(sweep_time=3.0, step_time=0.4)
     t = np.arange(0, sched.times[-1], 0.1)
     bend, F = sched.at(t)
-    L = np.array([cable_lengths(P, kinematic_angles(P, bx, by)) for bx, by in bend])
-    codes = strata(P, L, F)
+    codes = strata(np.array([kinematic_angles(P, bx, by) for bx, by in bend]), F)
     held = heldout_blocks(codes)
     assert 0.15 < held.mean() < 0.35
     common = [c for c in np.unique(codes) if np.sum(codes == c) >= 20]

@@ -1,7 +1,8 @@
 """Held-out blocks that cover every part of a recording (stratified).
 
-Each sample gets a stratum from its inputs alone: the commanded bend growing, shrinking
-or held; the bending direction (quadrant of (Θ_x, Θ_y), or straight); loaded or not.
+Each sample gets a stratum from its inputs alone (through the nominal model's shape):
+the bend growing, shrinking or held; the bending direction (quadrant of (Θ_x, Θ_y), or
+straight); loaded or not.
 A *phase* is a run of samples with one stratum (one leg of a sweep in one direction,
 one load level at one pose).  Every phase is cut into `every` contiguous parts and one
 of them is held out, a different one from one phase of a stratum to the next; a phase
@@ -14,9 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..params import RobotParams
-from ..sqp import kinematic_guess
-
 #: a bend change per sample below this (rad) counts as held
 STILL_BEND = 1e-5
 #: a bend below this (rad) counts as straight
@@ -25,18 +23,13 @@ STRAIGHT = np.deg2rad(3.0)
 LOADED = 0.02
 
 
-def commanded_bend(p: RobotParams, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bend |(Θ_x, Θ_y)| (rad) and direction atan2(Θ_y, Θ_x) (rad) of the kinematic
-    configuration matching each command (N,4)."""
-    theta = np.array([kinematic_guess(p, x) for x in L])
+def strata(theta: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Stratum code per sample (N,) of the configurations θ (N,n) the inputs give (e.g. the
+    nominal model's) and the tip loads F (N,3): motion of the bend |(Θ_x, Θ_y)| (0 held,
+    1 growing, 2 shrinking) × direction (0 straight, 1-4 quadrant) × load (0 unloaded,
+    1 loaded)."""
     bx, by = theta[:, 0::2].sum(axis=1), theta[:, 1::2].sum(axis=1)
-    return np.hypot(bx, by), np.arctan2(by, bx)
-
-
-def strata(p: RobotParams, L: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Stratum code per sample (N,): motion (0 held, 1 growing, 2 shrinking) × direction
-    (0 straight, 1-4 quadrant) × load (0 unloaded, 1 loaded)."""
-    bend, direction = commanded_bend(p, L)
+    bend, direction = np.hypot(bx, by), np.arctan2(by, bx)
     d = np.diff(bend, prepend=bend[:1])
     motion = np.where(d > STILL_BEND, 1, np.where(d < -STILL_BEND, 2, 0))
     quadrant = np.where(bend < STRAIGHT, 0, 1 + ((np.rad2deg(direction) + 45.0) % 360 // 90).astype(int))

@@ -169,7 +169,7 @@ def diagnose(
     if not use_T:
         clean = clean.with_measured(clean.tip, clean.markers, None)
     noise = estimate_noise(clean, nominal, use_m, use_T)
-    held = heldout_blocks(strata(p, data.L, data.F))
+    held = heldout_blocks(strata(nominal.theta, data.F))
     idx = fit_subsample(N, max_fit_samples)
     train = ~held[idx]
     sel = select_effects(p, clean, idx, train, slide, noise, progress=progress,
