@@ -21,7 +21,7 @@ from ..effects import SLIDE_RULES, Effects
 from ..identify import Channels, physical_model, replay, slide_directions
 from ..params import RobotParams
 from ..recording import Recording
-from .fit import mapped
+from .fit import initial_registration, mapped
 from .heldout import heldout_blocks, strata
 from .inverse_statics import explain_residual
 from .locate import locate, unexplained_location
@@ -163,12 +163,16 @@ def diagnose(
     slide0 = slide_directions(data.L)
     nominal = replay(p, (), np.zeros(0), data, every, slide0, False, use_m, progress).channels
     slide = slide_directions(data.L, p, nominal.theta, nominal.tensions)
-    clean, outliers = remove_outliers(data, nominal)
+    # outliers and noise against the nominal model in a first guess of the tracker frame
+    # (equal weights), so that a large registration does not read as model motion
+    rough = Noise(1.0, 1.0 if use_m else None, None)
+    seen = mapped(nominal, initial_registration(data, every, np.ones(N, dtype=bool), nominal, rough))
+    clean, outliers = remove_outliers(data, seen)
     if not use_m:
         clean = clean.with_measured(clean.tip, None, clean.T)
     if not use_T:
         clean = clean.with_measured(clean.tip, clean.markers, None)
-    noise = estimate_noise(clean, nominal, use_m, use_T)
+    noise = estimate_noise(clean, seen, use_m, use_T)
     held = heldout_blocks(strata(nominal.theta, data.F))
     idx = fit_subsample(N, max_fit_samples)
     train = ~held[idx]
