@@ -77,6 +77,21 @@ def test_registration_alone_is_measurement_not_physics(tmp_path):
     assert np.nanmean(np.linalg.norm(base - diag.nominal.tip, axis=1)) <= 2 * rep["noise"]["tip_floor"]
 
 
+def test_a_tracker_far_from_the_base_with_gaps_and_outliers():
+    """A tracker 11 cm and 78° from the base, 2 % dropouts, 2 % outliers, no physics."""
+    far = Registration((0.05, -0.02, 0.1), (0.3, 1.2, -0.5))
+    faults = TrackerFaults(far, dropout=0.02, outliers=0.02)
+    data = recording({}, faults, seed=3)
+    rep, _ = run(data)
+    drop, out = outlier_and_dropout_rows(len(data), faults, 3)
+    assert rep["verdict"] == "none" and not rep["unexplained"]
+    assert rep["samples"]["missing_tip"] == drop.size
+    assert sorted(rep["samples"]["outlier_rows"]) == out.tolist()
+    dt, dang = registration_error(rep, far)
+    assert dt < 5e-5 and dang < np.deg2rad(0.1)
+    assert held_within_noise(rep)
+
+
 @pytest.mark.slow
 def test_registration_and_friction_tip_only_gives_both():
     data = recording({"cable_friction": 0.15}, TrackerFaults(REGISTRATION), tip_only=True, dt=0.1)
