@@ -4,6 +4,7 @@ estimate, its own RIHS01 hashes equal ours, and its publishers' commands estimat
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -12,10 +13,11 @@ import numpy as np
 import pytest
 
 from service import ros_types as rt
+from service.config import ZenohOptions
 from solver.cables import cable_lengths
 from solver.kinematics import kinematic_angles
 from solver.params import RobotParams
-from tests.conftest import ROOT
+from tests.conftest import ROOT, free_port
 
 pytest.importorskip("zenoh_ros2_sdk", reason="zenoh-ros2-sdk (dev extra) is not installed")
 
@@ -24,9 +26,23 @@ NS = "/bench/snake"
 DOMAIN = 5
 
 
-def test_an_independent_rmw_zenoh_client_decodes_every_topic(service_factory, client_factory, endpoint):
-    service_factory("--ros2", "--ros-domain", str(DOMAIN), "--ros-namespace", NS)
-    client = client_factory()
+@pytest.mark.parametrize("via_router", [False, True], ids=["peer", "router"])
+def test_an_independent_rmw_zenoh_client_decodes_every_topic(service_factory, client_factory, endpoint,
+                                                            via_router):
+    """Directly (the SDK connects to the service) and as docs/ros2.md sets it up: a Zenoh router
+    (rmw_zenohd's role), the service a peer of it that also listens, the SDK a peer of the router."""
+    ros = ("--ros2", "--ros-domain", str(DOMAIN), "--ros-namespace", NS, "--stale-timeout", "60")
+    with contextlib.ExitStack() as stack:
+        if via_router:
+            stack.enter_context(ZenohOptions("router", listen=(endpoint,)).open())
+            service_factory(*ros, "--connect", endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}",
+                            listen=False)
+        else:
+            service_factory(*ros)
+        check_sdk_client(client_factory(), endpoint)
+
+
+def check_sdk_client(client, endpoint: str) -> None:
     client.wait_ready()
     commands = [cable_lengths(P, kinematic_angles(P, b, 0.2)).tolist() for b in (0.3, 0.9, 1.3)]
     port = endpoint.rsplit(":", 1)[1]

@@ -248,3 +248,40 @@ def test_without_ros2_nothing_of_it_is_loaded():
             "print(c.ros2, 'rosbags' in sys.modules, 'service.ros2' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.stdout.split() == ["None", "False", "False"], out.stderr
+
+
+def test_only_the_active_estimator_is_in_the_ros_graph(service_factory, endpoint):
+    """Two estimators for one robot id through a router: the ROS graph shows one node, the
+    active one's; when it is killed the standby's node appears."""
+    from service.config import ZenohOptions
+    from service.schema import decode_map
+    from tests.conftest import Client
+
+    via = ("--mode", "client", "--connect", endpoint, "--ros2", "--stale-timeout", "60")
+    with ZenohOptions("router", listen=(endpoint,)).open():
+        services = [service_factory(*via, listen=False)]
+        client = Client(endpoint, "test", ZenohOptions("client", connect=(endpoint,)))
+        try:
+            client.wait_ready()
+            services.append(service_factory(*via, listen=False))
+
+            def statuses() -> dict[str, dict]:
+                replies = client.session.get(client.keys.status, timeout=2.0,
+                                             consolidation=zenoh.ConsolidationMode.NONE)
+                return {st["role"]: st for st in (decode_map(r.ok.payload.to_bytes()) for r in replies
+                                                   if r.ok is not None)}
+
+            def nodes() -> set[str]:
+                return {k.split("/")[2] for k in wait_tokens(client.session, 0, timeout=0.0)
+                        if k.split("/")[5] == ros2.NODE}
+
+            assert eventually(lambda: set(statuses()) == {"active", "standby"}, timeout=15.0)
+            active = statuses()["active"]
+            zid = active["ros2"]["node_token"].split("/")[2]
+            assert nodes() == {zid}
+            assert len(wait_tokens(client.session, 9)) == 9  # the standby adds none
+            next(s for s in services if s.proc.pid == active["pid"]).kill()
+            assert eventually(lambda: len(nodes()) == 1 and zid not in nodes(), timeout=15.0)
+            assert len(wait_tokens(client.session, 9)) == 9
+        finally:
+            client.close()
