@@ -20,7 +20,9 @@ client's callback).
 With --ros2 it measures twice in the same run, the service without and then with
 `hrm serve --ros2` (a subscriber on every ROS output topic, so the CDR messages are built,
 serialised and sent), and prints what the ROS topics cost the msgpack latency, per rate,
-and how many ROS messages per second each topic carried.
+and how many ROS messages per second each topic carried; then it sends the same commands as
+ROS 2 JointStates (rmw_zenoh key and attachment) and times their msgpack estimates: the
+latency of the ROS input path.
 """
 
 from __future__ import annotations
@@ -77,9 +79,11 @@ class Probe:
     """Receives estimates and pongs, stamping arrival with time.perf_counter (s)."""
 
     def __init__(self, session: zenoh.Session, keys: schema.Keys) -> None:
-        self.arrivals: dict[int, float] = {}
-        #: per command seq: (out, solve, back) legs of its latency (s), see the module doc
-        self.legs: dict[int, tuple[float, float, float]] = {}
+        #: per command (its seq, or its t when `by_input_t`): arrival of its estimate (s)
+        self.arrivals: dict[float, float] = {}
+        #: per command: (out, solve, back) legs of its latency (s), see the module doc
+        self.legs: dict[float, tuple[float, float, float]] = {}
+        self.by_input_t = False  # ROS commands: their forwarded seq is the service's own
         self.pong = threading.Event()
         self._subs = [session.declare_subscriber(keys.shape, self._on_shape),
                       session.declare_subscriber(keys.pong, lambda s: self.pong.set())]
@@ -87,7 +91,7 @@ class Probe:
     def _on_shape(self, sample: zenoh.Sample) -> None:
         now, wall = time.perf_counter(), time.time()
         shape = schema.decode_map(sample.payload.to_bytes())
-        seq = shape["input_seq"]["cable_lengths"]
+        seq = shape["input_t"] if self.by_input_t else shape["input_seq"]["cable_lengths"]
         self.arrivals[seq] = now
         solve = shape["solve_time"]
         self.legs[seq] = (shape["t"] - solve - shape["input_t"], solve, wall - shape["t"])
@@ -120,12 +124,12 @@ def percentiles(x: np.ndarray) -> dict[str, float]:
     return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(x.max())}
 
 
-def run_rate(session: zenoh.Session, pub: RobotPublisher, probe: Probe, L: np.ndarray,
-             rate: float, duration: float) -> dict[str, Any]:
+def run_rate(session: zenoh.Session, pub: RobotPublisher | RosCommandPublisher, probe: Probe,
+             L: np.ndarray, rate: float, duration: float) -> dict[str, Any]:
     """Publish L cyclically at `rate` Hz for `duration` s; latency and counts of that run."""
     keys = pub.keys
     before = query_status(session, keys)["counters"]
-    sends: dict[int, float] = {}
+    sends: dict[float, float] = {}
     pacer = Pacer(rate)
     n = max(1, round(rate * duration))
     t0 = time.perf_counter()
@@ -204,6 +208,36 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+class RosCommandPublisher:
+    """Cable commands as a ROS 2 node publishes them with rmw_zenoh: a JointState in CDR on
+    `/cable_lengths` (domain 0) with the seq / timestamp / GID attachment.  `lengths`
+    returns the command's t as the service reads it from the stamp (the estimate's input_t)."""
+
+    def __init__(self, session: zenoh.Session, keys: schema.Keys) -> None:
+        from service import ros2
+        from service import ros_types as rt
+
+        self._ros2, self._rt, self.keys = ros2, rt, keys
+        topic = rt.RosTopics().cable_lengths
+        node = ros2.Node(0, str(session.info.zid()), 0, "", "hrm_bench")
+        self._gid = ros2.gid(node.entity_token(1, ros2.PUBLISHER, topic, rt.JOINT_STATE, ros2.TOPIC_QOS))
+        self._pub = session.declare_publisher(
+            ros2.data_keyexpr(0, topic, rt.JOINT_STATE), express=True,
+            priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.DROP)
+        self._seq = 0
+
+    def lengths(self, L: np.ndarray) -> float:
+        rt = self._rt
+        msg = rt.cable_command_message(time.time(), L)
+        self._seq += 1
+        att = self._ros2.attachment(self._seq, time.time_ns(), self._gid)
+        self._pub.put(rt.serialize(msg), attachment=att)
+        return rt.stamp_seconds(msg.header.stamp)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
 class RosCounter:
     """Subscribes to every ROS output of `hrm serve --ros2` (domain 0, no namespace) and
     counts the messages per output."""
@@ -226,9 +260,10 @@ class RosCounter:
 
 
 def measure(args: argparse.Namespace, endpoint: str, service_args: list[str], ros: bool
-            ) -> tuple[dict[str, float], list[dict[str, Any]]]:
+            ) -> tuple[dict[str, float], list[dict[str, Any]], list[dict[str, Any]]]:
     """Start the service (unless --connect), ping-pong, then every rate; with `ros` the
-    service runs --ros2 and every row gets its ROS messages per second per output."""
+    service runs --ros2, every row gets its ROS messages per second per output, and the
+    rates are run again with the commands sent as ROS 2 JointStates (third list)."""
     proc = None if args.connect else start_service(endpoint, args.robot,
                                                    [*service_args, *(["--ros2"] if ros else [])])
     keys = schema.Keys(args.robot)
@@ -248,15 +283,21 @@ def measure(args: argparse.Namespace, endpoint: str, service_args: list[str], ro
                 if counter is not None:
                     rows[-1]["ros_per_s"] = {k: (counter.counts[k] - before[k]) / args.duration
                                              for k in counter.counts}
-            probe.close()
+            pub.undeclare()
+            ros_rows = []
             if counter is not None:
                 counter.close()
-            pub.undeclare()
+                time.sleep(1.5)  # past --seq-timeout: the forwarded commands' seq starts anew
+                probe.by_input_t = True
+                ros_pub = RosCommandPublisher(session, keys)
+                ros_rows = [run_rate(session, ros_pub, probe, L, r, args.duration) for r in args.rates]
+                ros_pub.undeclare()
+            probe.close()
     finally:
         if proc is not None:
             proc.terminate()
             proc.wait(10)
-    return ping, rows
+    return ping, rows, ros_rows
 
 
 def format_ros_cost(off: list[dict[str, Any]], on: list[dict[str, Any]]) -> str:
@@ -284,7 +325,7 @@ def run(args: argparse.Namespace) -> int:
     if args.rerun is not None:
         service_args += ["--rerun", os.path.abspath(args.rerun) if args.rerun.endswith(".rrd")
                          else args.rerun]
-    ping, rows = measure(args, endpoint, service_args, ros=False)
+    ping, rows, _ = measure(args, endpoint, service_args, ros=False)
     spin = "" if args.spin is None else f", --spin {args.spin:g} s"
     spin += "" if args.rerun is None else f", Rerun to {args.rerun}"
     print(f"hrm bench latency: service in its own process at {endpoint}, "
@@ -292,12 +333,14 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(ping, rows))
     results: dict[str, Any] = {"ping": ping, "rates": rows}
     if args.ros2:
-        ping_on, rows_on = measure(args, endpoint, service_args, ros=True)
+        ping_on, rows_on, rows_ros = measure(args, endpoint, service_args, ros=True)
         print("\nthe same with --ros2 (every ROS output subscribed):")
         print(format_table(ping_on, rows_on))
+        print("\nthe commands as ROS 2 JointStates on /cable_lengths (the msgpack estimate timed):")
+        print(format_table(ping_on, rows_ros))
         print()
         print(format_ros_cost(rows, rows_on))
-        results["ros2"] = {"ping": ping_on, "rates": rows_on}
+        results["ros2"] = {"ping": ping_on, "rates": rows_on, "ros_commands": rows_ros}
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)

@@ -285,3 +285,30 @@ def test_only_the_active_estimator_is_in_the_ros_graph(service_factory, endpoint
             assert len(wait_tokens(client.session, 9)) == 9
         finally:
             client.close()
+
+
+def test_bench_latency_with_ros2(tmp_path):
+    """`hrm bench latency --ros2`: the same rate without and with --ros2 (ROS topics received at
+    their rate caps) and again with the commands sent as ROS 2 JointStates, all estimated."""
+    import json
+    import subprocess
+    import sys
+
+    from tests.conftest import free_port
+
+    out = tmp_path / "bench.json"
+    run = subprocess.run(
+        [sys.executable, "-m", "clients.cli", "bench", "latency", "--ros2", "--rates", "200",
+         "--duration", "1", "--pings", "50", "--port", str(free_port()), "--json", str(out)],
+        capture_output=True, text=True, timeout=180)
+    assert run.returncode == 0, run.stderr
+    assert "what --ros2 costs" in run.stdout
+    res = json.loads(out.read_text())
+    for rows in (res["rates"], res["ros2"]["rates"], res["ros2"]["ros_commands"]):
+        (row,) = rows
+        assert row["sent"] == 200 and row["estimated"] >= 100
+        assert row["estimated"] + row["dropped"] + row["lost"] == row["sent"]
+    per_s = res["ros2"]["rates"][0]["ros_per_s"]
+    assert set(per_s) == set(rt.RosTopics().outputs())
+    # capped at --ros-rate 100 Hz and --ros-viz-rate 30 Hz (the window is a little longer than 1 s)
+    assert 5 <= per_s["joint_states"] <= 110 and 2 <= per_s["diagnostics"] <= 35
