@@ -241,3 +241,33 @@ def test_joint_states_and_tf_agree_with_the_urdf(shape):
         o = [tr.translation.x, tr.translation.y, tr.translation.z]
         np.testing.assert_allclose(o, T[:3, 3], atol=1e-12)
         np.testing.assert_allclose(quaternion_matrix(q), T[:3, :3], atol=1e-12)
+
+
+def test_fuzzed_ros_inputs_raise_only_schema_errors():
+    """Random, corrupted, truncated and huge-length CDR: every outcome is a valid input or a
+    SchemaError (what the service turns into an error message), nothing else."""
+    rng = np.random.default_rng(10)
+    seeds = {rt.JOINT_STATE: rt.serialize(rt.cable_command_message(1.0, [0.1, 0.2, 0.3, 0.4], [1, 2, 3, 4])),
+             rt.WRENCH_STAMPED: rt.serialize(rt.tip_force_message(1.0, [0.1, 0.2, 0.3], "tip"))}
+    convert = {rt.JOINT_STATE: rt.cable_command_from_joint_state, rt.WRENCH_STAMPED: rt.tip_force_from_wrench}
+    outcomes = {"ok": 0, "rejected": 0}
+    for i in range(4000):
+        msgtype = rt.JOINT_STATE if i % 2 else rt.WRENCH_STAMPED
+        b = bytearray(seeds[msgtype])
+        kind = i % 4
+        if kind == 0:
+            b = bytearray(rng.integers(0, 256, rng.integers(0, 80), dtype=np.uint8).tobytes())
+        elif kind == 1:
+            for _ in range(rng.integers(1, 6)):
+                b[rng.integers(0, len(b))] = rng.integers(0, 256)
+        elif kind == 2:
+            b = b[: rng.integers(0, len(b))]
+        else:  # a sequence or string length of ~4 G
+            pos = rng.integers(4, len(b) - 4)
+            b[pos:pos + 4] = (0xFFFFFFF0).to_bytes(4, "little")
+        try:
+            convert[msgtype](rt.deserialize(bytes(b), msgtype), 1, 0.0)
+            outcomes["ok"] += 1
+        except SchemaError:
+            outcomes["rejected"] += 1
+    assert outcomes["rejected"] > 2000 and sum(outcomes.values()) == 4000
