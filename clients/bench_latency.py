@@ -280,8 +280,9 @@ def measure(args: argparse.Namespace, endpoint: str, service_args: list[str], ro
             for r in args.rates:
                 before = dict(counter.counts) if counter else {}
                 rows.append(run_rate(session, pub, probe, L, r, args.duration))
-                if counter is not None:
-                    rows[-1]["ros_per_s"] = {k: (counter.counts[k] - before[k]) / args.duration
+                if counter is not None:  # over the time the commands took to send
+                    took = rows[-1]["sent"] / rows[-1]["send_rate"]
+                    rows[-1]["ros_per_s"] = {k: (counter.counts[k] - before[k]) / took
                                              for k in counter.counts}
             pub.undeclare()
             ros_rows = []
