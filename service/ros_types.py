@@ -27,6 +27,7 @@ Times are `builtin_interfaces/Time` stamps of the message time t (s since the UN
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -82,7 +83,12 @@ NO_TEXTURE = _t["sensor_msgs/msg/CompressedImage"](
 def ros_joint_names(n: int) -> list[str]:
     """URDF/JointState joint names of an n-joint robot: rolling joint i (1..n) is the two
     half-angle revolutes `joint_{i}_a` and `joint_{i}_b`, each turning θ_i/2."""
-    return [f"joint_{i}_{half}" for i in range(1, n + 1) for half in ("a", "b")]
+    return list(_joint_names(n))
+
+
+@lru_cache(maxsize=8)
+def _joint_names(n: int) -> tuple[str, ...]:
+    return tuple(f"joint_{i}_{half}" for i in range(1, n + 1) for half in ("a", "b"))
 
 
 def ros_frame_names(n: int) -> tuple[str, list[str], str]:
@@ -245,9 +251,10 @@ class ShapeFields:
                    shape["model"])
 
 
-def _pose(p: np.ndarray, q: np.ndarray) -> Any:
-    return Pose(position=Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+def _pose(p: list[float], q: list[float]) -> Any:
+    """geometry_msgs/Pose of a position [x, y, z] and a quaternion [x, y, z, w] (floats)."""
+    return Pose(position=Point(x=p[0], y=p[1], z=p[2]),
+                orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
 
 
 def _points(P: np.ndarray) -> list[Any]:
@@ -262,7 +269,7 @@ def _color(rgb: np.ndarray) -> Any:
 def _line_strip(t: float, ident: int, ns: str, points: np.ndarray, width: float, rgb: np.ndarray) -> Any:
     return Marker(
         header=_header(t), ns=ns, id=ident, type=Marker.LINE_STRIP, action=Marker.ADD,
-        pose=_pose(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])),
+        pose=_pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]),
         scale=Vector3(x=width, y=0.0, z=0.0), color=_color(rgb),
         lifetime=Duration(sec=0, nanosec=0), frame_locked=False, points=_points(points),
         colors=[], texture_resource="", texture=NO_TEXTURE, uv_coordinates=[], text="",
@@ -294,7 +301,8 @@ def estimate_messages(params: RobotParams, shape: ShapeFields,
     if "joint_states" in want:
         out["joint_states"] = joint_state(t, shape.joint_angles)
     if "tip_pose" in want:
-        out["tip_pose"] = _t[POSE_STAMPED](header=_header(t), pose=_pose(shape.tip, shape.tip_quaternion))
+        pose = _pose(shape.tip.tolist(), shape.tip_quaternion.tolist())
+        out["tip_pose"] = _t[POSE_STAMPED](header=_header(t), pose=pose)
     if "diagnostics" in want:
         out["diagnostics"] = diagnostics(shape)
     if not want & {"backbone", "shape_markers", "tf"}:
@@ -303,8 +311,8 @@ def estimate_messages(params: RobotParams, shape: ShapeFields,
     q_up = rotation_quaternions(fk.R_up)  # (n+1, 4): {0_up} = base .. {n_up}
     base, segments, tip = ros_frame_names(params.n_joints)
     if "backbone" in want:
-        points = np.vstack([fk.o_up[:1], fk.markers, fk.tip[None]])
-        quats = np.vstack([q_up[:1], q_up[1:], q_up[-1:]])
+        points = np.vstack([fk.o_up[:1], fk.markers, fk.tip[None]]).tolist()
+        quats = np.vstack([q_up[:1], q_up[1:], q_up[-1:]]).tolist()
         out["backbone"] = _t[PATH](header=_header(t), poses=[
             _t[POSE_STAMPED](header=_header(t), pose=_pose(p, q))
             for p, q in zip(points, quats, strict=True)])
@@ -318,14 +326,14 @@ def estimate_messages(params: RobotParams, shape: ShapeFields,
         out["shape_markers"] = _t[MARKER_ARRAY](markers=markers)
     if "tf" in want:
         D = fk.o_up[1:] + params.d * fk.R_up[1:, :, 2]  # D_i = U_i·Tz(d)
-        frames = [(URDF_ROOT, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))]
-        frames += [(name, D[i], q_up[i + 1]) for i, name in enumerate(segments)]
-        frames.append((tip, fk.tip, q_up[-1]))
+        origins = np.vstack([np.zeros(3), D, fk.tip]).tolist()
+        quats = np.vstack([[0.0, 0.0, 0.0, 1.0], q_up[1:], q_up[-1:]]).tolist()
+        header = _header(t, base)  # one header object serves every transform (same stamp, frame)
         out["tf"] = _t[TF_MESSAGE](transforms=[
-            TransformStamped(header=_header(t, base), child_frame_id=name, transform=Transform(
-                translation=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                rotation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))))
-            for name, p, q in frames])
+            TransformStamped(header=header, child_frame_id=name, transform=Transform(
+                translation=Vector3(x=x, y=y, z=z), rotation=Quaternion(x=qx, y=qy, z=qz, w=qw)))
+            for name, (x, y, z), (qx, qy, qz, qw) in zip([URDF_ROOT, *segments, tip], origins, quats,
+                                                         strict=True)])
     return out
 
 
