@@ -12,6 +12,7 @@ import sys
 import numpy as np
 import pytest
 
+from clients import bench_tick
 from solver import Effects, Estimator, RobotParams, cable_lengths, kernels, kinematic_angles
 from solver.effects import hole_count
 from solver.sqp import LIMIT_SLACK, joints_on_stops, moment_residual
@@ -275,3 +276,16 @@ def test_estimator_at_joint_limits_and_slack_cables_the_same_on_either_path():
         assert np.abs(a.joint_angles - b.joint_angles).max() < 1e-10
         on_stops += int(np.isclose(np.abs(b.joint_angles), p.joint_limit).any())
     assert on_stops > 10 and (b.tensions == 0.0).any()
+
+
+def test_bench_tick_prints_the_breakdown_and_the_ratio(capsys):
+    """A short `hrm bench tick`: every part row, the rest, the whole tick and the ratio."""
+    from clients.cli import main
+
+    assert main(["bench", "tick", "--ticks", "40", "--slsqp-every", "0"]) == 0
+    out = capsys.readouterr().out
+    for name, what, *_ in bench_tick.PARTS:
+        assert what in out, name
+    assert "rest: input checks" in out and "whole tick, median (Estimator.update)" in out
+    ratio = float(out.split("whole tick, median (Estimator.update)")[1].split()[2].rstrip("x"))
+    assert np.isfinite(ratio) and ratio > 0  # a speed, not a timed test: no threshold
