@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 from mcap.writer import Writer
-from rosbags.highlevel import AnyReader
+from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
 from tqdm import tqdm
 
@@ -221,6 +221,8 @@ def _decode(role: str, msg: Any, seq: int, log_time: float) -> tuple[float, np.n
         f = ros.tip_force_from_wrench(msg, seq, log_time)
         return f.t, f.force, f.frame
     t = ros.message_time(msg.header, log_time)
+    if role == "markers_measured" and not msg.poses:
+        raise SchemaError("a markers PoseArray without poses")
     return t, (measured_point(msg) if role == "tip_measured" else measured_markers(msg).ravel()), ""
 
 
@@ -259,12 +261,15 @@ def read_streams(path: str | Path, topics: BagTopics) -> dict[str, Stream]:
             seq = len(raw.setdefault(role, [])) + len(rejected.setdefault(role, []))
             try:
                 raw[role].append(_decode(role, reader.deserialize(data, conn.msgtype), seq, log_ns * 1e-9))
-            except (SchemaError, ValueError) as exc:
+            except (SchemaError, ValueError, AnyReaderError) as exc:
                 rejected[role].append(str(exc))
     finally:
         reader.close()
     streams = {}
     for role, items in raw.items():
+        if not items:
+            raise ValueError(f"{path}: no valid {role} message on {wanted[role]}: "
+                             f"{len(rejected[role])} rejected, the first: {rejected[role][0]}")
         items.sort(key=lambda x: x[0])
         widths = {len(v) for _, v, _ in items}
         if len(widths) > 1:

@@ -137,6 +137,11 @@ def test_topics_options_and_errors(tmp_path: Path) -> None:
         read_bag(tmp_path / "ros_bag", BagTopics.of("other"))
     with pytest.raises(ValueError, match="is sensor_msgs/msg/JointState, expected"):
         read_bag(tmp_path / "ros_bag", BagTopics.of("hrm0", [f"tip_measured={TOPICS.cable_lengths}"]))
+    bad = ros.cable_command_message(T0, np.zeros(4))
+    bad.name = ["x"] * 4
+    bag.write_messages(tmp_path / "bad.mcap", [(T0, TOPICS.cable_lengths, bad)])
+    with pytest.raises(ValueError, match="no valid cable_lengths message on /hrm0/cable_lengths: 1 rejected"):
+        read_bag(tmp_path / "bad.mcap", TOPICS)
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap file")
     with pytest.raises(ValueError, match="not a readable rosbag2/MCAP"):
