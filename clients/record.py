@@ -145,10 +145,18 @@ class Recorder:
             if markers.ndim == 2 and markers.shape[1] == 3:
                 out.append((obs["received"], topics.markers_measured,
                             bag.markers_measured_message(obs["t"], markers)))
+        skipped = 0
         for shape in tqdm(shapes, desc="estimates -> ROS messages", unit="estimate", file=sys.stderr,
                           disable=len(shapes) < 1000, mininterval=0.5):
-            for name, msg in ros.estimate_messages(params, ros.ShapeFields.from_shape(shape)).items():
-                out.append((shape["received"], outputs[name][0], msg))
+            try:
+                msgs = ros.estimate_messages(params, ros.ShapeFields.from_shape(shape))
+            except ValueError:  # an estimate of another robot than `params` (joint count)
+                skipped += 1
+                continue
+            out += [(shape["received"], outputs[name][0], msg) for name, msg in msgs.items()]
+        if skipped:
+            print(f"hrm record: warning: {skipped} estimates do not fit the {params.n_joints}-joint robot; "
+                  "their ROS messages are left out (the inputs are all there)", file=sys.stderr)
         return out
 
     def _write_csv(self, path: str | Path) -> int:
@@ -256,7 +264,13 @@ def run(args: argparse.Namespace) -> int:
         time.sleep(0.1)  # the last estimates
         rec.close()
         params = bag_params(session, args, rec.n_joints()) if any(map(bag.is_bag, args.files)) else None
-    for path in args.files:
-        n = rec.write(path, params, args.ros_namespace)
+    failed = 0
+    for path in args.files:  # each file on its own: one that cannot be written loses no other
+        try:
+            n = rec.write(path, params, args.ros_namespace)
+        except (ValueError, OSError) as exc:
+            print(f"hrm record: error: {path}: {exc}", file=sys.stderr)
+            failed += 1
+            continue
         print(f"hrm record: wrote {n} {'messages' if bag.is_bag(path) else 'rows'} to {path}")
-    return 0
+    return 2 if failed else 0

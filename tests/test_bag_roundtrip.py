@@ -163,3 +163,31 @@ def test_replaying_a_bag_sends_its_inputs_again(service_factory, client_factory,
         np.testing.assert_array_equal(getattr(r, name)[measured], getattr(src, name)[k][measured])
     assert np.isfinite(r.extra["est_tip_x"]).sum() >= n // 2  # and the service estimated them
     assert main(["replay", str(first), "--rate", "10", "--connect", endpoint]) == 2  # --rate: CSV only
+
+
+def test_estimates_of_another_robot_lose_no_input(endpoint, tmp_path: Path, capsys) -> None:
+    """A bag drawn with the wrong robot (--robot-file of 20 joints, estimates of 10) keeps every
+    input and measurement and says which estimates it left out."""
+    from clients.record import Recorder
+    from solver import Estimator, cable_lengths, kinematic_angles
+
+    p = RobotParams()
+    keys = schema.Keys("test")
+    with ZenohOptions(mode="peer", listen=(endpoint,)).open() as session:
+        rec = Recorder(session, "test")  # a session's own puts reach its own subscribers
+        for k in range(3):
+            L = cable_lengths(p, kinematic_angles(p, 0.1 * k, 0.0))
+            session.put(keys.cable_lengths, schema.encode_cable_lengths(time.time(), k, L))
+            session.put(keys.markers, schema.encode_markers(time.time(), k, np.zeros(3)))
+            est = Estimator(p).update(L, np.zeros(3))
+            session.put(keys.shape, schema.encode_shape(time.time(), k, est, (k, -1), time.time(), "nominal"))
+        deadline = time.monotonic() + 5
+        while len(rec.commands) < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)
+        rec.close()
+    assert rec.write(tmp_path / "a.mcap", RobotParams(n_joints=20)) == 6  # 3 commands, 3 tips
+    assert "3 estimates do not fit the 20-joint robot" in capsys.readouterr().err
+    streams = read_streams(tmp_path / "a.mcap", BagTopics.of())
+    assert len(streams["cable_lengths"]) == 3 and len(streams["tip_measured"]) == 3
+    assert rec.write(tmp_path / "b.mcap", p) == 6 + 3 * len(ros.RosTopics().outputs())
