@@ -3,7 +3,11 @@
 On a 1 kHz sweep-and-load trajectory it measures, in one process: the median and p99
 time per `Estimator.update` and its tip error against the converged equilibrium; the
 same for SLSQP on Σ|M| warm-started from its previous solution (the paper's fmincon
-stand-in); their ratio; and how one update scales with the number of joints.
+stand-in); their ratio; and how one update scales with the number of joints, for a slow
+and a fast sweep: median, p99 and p99/median, the step QPs per tick and the work per QP
+(active-set rounds of the structured step, each one O(n) factorisation; ADMM iterations
+of the dense reference with --step dense), and the tip error in metres and relative to
+the robot's length.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from tqdm import tqdm
 
 from solver import Estimator, RobotParams, solve_equilibrium
 from solver.baselines import slsqp_equilibrium
+from solver.sqp import STEPS
 
 from .trajectories import command_at, sweep_and_load
 
@@ -27,26 +32,46 @@ def _progress(iterable: Iterable[int], desc: str, total: int) -> Iterable[int]:
     return tqdm(iterable, desc=desc, total=total, file=sys.stderr, leave=False)
 
 
-def _trajectory(p: RobotParams, ticks: int, rate: float) -> tuple[list[np.ndarray], np.ndarray]:
+def _trajectory(
+    p: RobotParams, ticks: int, rate: float, period: float | None = None
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Commands and forces of `ticks` ticks at `rate` of the sweep-and-load trajectory, whose
+    0 → 90° → 0 sweep takes `period` s (default: the whole run)."""
     t = np.arange(ticks) / rate
-    bx, by, F = sweep_and_load(t, period=ticks / rate)
+    bx, by, F = sweep_and_load(t, period=ticks / rate if period is None else period)
     return [command_at(p, a, b) for a, b in zip(bx, by, strict=True)], F
 
 
-def bench_estimator(p: RobotParams, ticks: int, rate: float, reference_every: int) -> dict[str, float]:
-    """Median/p99 update time (s) and max tip error (m) against converged equilibria."""
-    Ls, F = _trajectory(p, ticks, rate)
-    est = Estimator(p)
-    times, errors = np.empty(ticks), []
+#: the sweeps of the scaling table: name and period (s) of one 0 → 90° → 0 sweep; the fast
+#: one turns the pan joints at up to ~4.6 rad/s
+SWEEPS = (("2 s sweep", 2.0), ("0.2 s sweep", 0.2))
+
+
+def bench_estimator(
+    p: RobotParams, ticks: int, rate: float, reference_every: int, period: float | None = None,
+    step: str | None = None,
+) -> dict[str, float]:
+    """Median/p99 update time (s), QPs per tick, work per QP, and max tip error (m, and
+    relative to the robot's length) against converged equilibria."""
+    Ls, F = _trajectory(p, ticks, rate, period)
+    est = Estimator(p, step=step)
+    times, solves, work, errors = np.empty(ticks), np.empty(ticks), np.empty(ticks), []
     for k in _progress(range(ticks), f"estimator n={p.n_joints}", ticks):
         t0 = time.perf_counter()
         e = est.update(Ls[k], F[k])
         times[k] = time.perf_counter() - t0
+        solves[k], work[k] = e.qp_solves, e.qp_iterations
         if k % reference_every == 0:
-            ref = solve_equilibrium(p, Ls[k], F[k], theta0=e.joint_angles)
+            ref = solve_equilibrium(p, Ls[k], F[k], theta0=e.joint_angles, step=step)
             errors.append(np.linalg.norm(ref.tip - e.tip))
-    return {"median": float(np.median(times)), "p99": float(np.percentile(times, 99)),
-            "tip_error": float(max(errors)) if errors else float("nan")}
+    per_qp = work[solves > 0] / solves[solves > 0]
+    tip_error = float(max(errors)) if errors else float("nan")
+    median, p99 = float(np.median(times)), float(np.percentile(times, 99))
+    return {"median": median, "p99": p99, "p99/median": p99 / median,
+            "qps_per_tick": float(solves.mean()), "max_qps_per_tick": float(solves.max()),
+            "work_per_qp": float(per_qp.mean()) if per_qp.size else 0.0,
+            "max_work_per_qp": float(per_qp.max()) if per_qp.size else 0.0,
+            "tip_error": tip_error, "relative_tip_error": tip_error / p.straight_tip_z}
 
 
 def bench_slsqp(p: RobotParams, ticks: int, rate: float, every: int, ftol: float) -> dict[str, float]:
@@ -74,10 +99,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     ap.add_argument("--slsqp-every", type=int, default=20, help="run SLSQP on every k-th tick (default 20)")
     ap.add_argument("--slsqp-ftol", type=float, default=1e-10,
                     help="SLSQP ftol; 1e-10 gives about the estimator's tip accuracy (default)")
-    ap.add_argument("--joints", type=int, nargs="+", default=[10, 20, 50, 100, 200],
+    ap.add_argument("--joints", type=int, nargs="+", default=[10, 20, 50, 100, 200, 500, 1000],
                     help="joint counts for the scaling table")
     ap.add_argument("--scaling-ticks", type=int, default=2000,
-                    help="ticks per joint count, the same trajectory in as many ticks (default 2000)")
+                    help="ticks per joint count and sweep (default 2000)")
+    ap.add_argument("--step", choices=sorted(STEPS), default=None,
+                    help="the step QP solver (default: structured, O(n); dense: the OSQP reference)")
     ap.set_defaults(func=run)
 
 
@@ -85,16 +112,21 @@ def run(args: argparse.Namespace) -> int:
     """Print the solver benchmark tables."""
     rate = 1000.0
     p = RobotParams()
-    est = bench_estimator(p, args.ticks, rate, reference_every=10)
+    est = bench_estimator(p, args.ticks, rate, reference_every=10, step=args.step)
     base = bench_slsqp(p, args.ticks, rate, args.slsqp_every, args.slsqp_ftol)
     print(f"\nReal-time update vs SLSQP, n = 10, {args.ticks} ticks at 1 kHz (sweep 0-90-0 deg + 0-100 g)")
     print(f"{'method':<22}{'median (us)':>12}{'p99 (us)':>12}{'max tip error (m)':>20}")
     for name, r in (("Estimator.update", est), (f"SLSQP ftol={args.slsqp_ftol:g}", base)):
         print(f"{name:<22}{r['median'] * 1e6:>12.1f}{r['p99'] * 1e6:>12.1f}{r['tip_error']:>20.2e}")
     print(f"speed-up (median SLSQP / median update): {base['median'] / est['median']:.0f}x")
-    print(f"\nScaling of one update with n_joints ({args.scaling_ticks} ticks at 1 kHz)")
-    print(f"{'n_joints':>9}{'median (us)':>13}{'p99 (us)':>12}{'max tip error (m)':>20}")
-    for n in args.joints:
-        r = bench_estimator(RobotParams(n_joints=n), args.scaling_ticks, rate, reference_every=50)
-        print(f"{n:>9}{r['median'] * 1e6:>13.1f}{r['p99'] * 1e6:>12.1f}{r['tip_error']:>20.2e}")
+    for sweep, period in SWEEPS:
+        print(f"\nScaling of one update with n_joints, {sweep} ({args.scaling_ticks} ticks at 1 kHz)")
+        print(f"{'n_joints':>9}{'median (us)':>13}{'p99 (us)':>12}{'p99/median':>12}{'QPs/tick':>10}"
+              f"{'rounds/QP':>11}{'max':>6}{'tip error (m)':>15}{'/ length':>10}")
+        for n in args.joints:
+            r = bench_estimator(RobotParams(n_joints=n), args.scaling_ticks, rate, reference_every=37,
+                                period=period, step=args.step)
+            print(f"{n:>9}{r['median'] * 1e6:>13.1f}{r['p99'] * 1e6:>12.1f}{r['p99/median']:>12.2f}"
+                  f"{r['qps_per_tick']:>10.2f}{r['work_per_qp']:>11.2f}{r['max_work_per_qp']:>6.0f}"
+                  f"{r['tip_error']:>15.2e}{r['relative_tip_error']:>10.1e}", flush=True)
     return 0
