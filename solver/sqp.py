@@ -45,7 +45,7 @@ from .statics import (
     tension_switch,
     with_stiffness_terms,
 )
-from .structured import Hessian, Stiffness, box_qp, warm_up
+from .structured import Factor, Hessian, NotDefinite, Stiffness, box_qp, warm_up
 
 #: max |M| (N·m) below which `solve_equilibrium` stops.
 EQUILIBRIUM_TOLERANCE = 1e-9
@@ -142,17 +142,29 @@ def _continuing(v: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return -v if (v @ theta < 0 or (v @ theta == 0 and v[np.argmax(np.abs(v))] < 0)) else v
 
 
-def convexified_hessian(H: Hessian, held: np.ndarray) -> tuple[Hessian, bool]:
-    """The QP Hessian from H = -sym(K): joints `held` by their stops are decoupled (their step
-    is zero, so only the free block shapes the step), then the smallest multiple of I that
-    makes it ≥ floor·I (floor = 1e-6 of the mean diagonal) is added, found by the LDLᵀ
-    inertia; also whether that shift was needed (H not safely positive definite)."""
+def decoupled_hessian(H: Hessian, held: np.ndarray) -> tuple[Hessian, float]:
+    """H = -sym(K) with the joints `held` by their stops decoupled (their step is zero, so
+    only the free block shapes the step), and the floor, 1e-6 of the mean diagonal, that
+    its smallest eigenvalue must reach."""
     floor = 1e-6 * max(float(H.d.sum()) / H.n, 1e-9)
     if held.any():
         H = H.decoupled(held, max(float(H.d[~held].sum()) / max(1, int((~held).sum())), floor))
+    return H, floor
+
+
+def shifted_to_floor(H: Hessian, floor: float) -> Hessian:
+    """H plus the multiple of I that lifts its smallest eigenvalue (bracketed by the LDLᵀ
+    inertia, `Hessian.lowest_eigenvalue_below`) to at least `floor`."""
+    return H.shifted(floor - H.lowest_eigenvalue_below())
+
+
+def convexified_hessian(H: Hessian, held: np.ndarray) -> tuple[Hessian, bool]:
+    """The QP Hessian from H = -sym(K): `decoupled_hessian`, then `shifted_to_floor` unless
+    it is safely positive definite already; also whether that shift was needed."""
+    H, floor = decoupled_hessian(H, held)
     if H.is_positive_definite(floor):
         return H, False
-    return H.shifted(floor - H.lowest_eigenvalue_below()), True
+    return shifted_to_floor(H, floor), True
 
 
 def unstable_direction(K: Stiffness, theta: np.ndarray, limit: float) -> np.ndarray | None:
@@ -175,6 +187,7 @@ class StructuredStep:
 
     def __init__(self, n: int) -> None:
         self.n = n
+        self._factor: Factor | None = None  # the last QP's last factorisation
         warm_up()
 
     @staticmethod
@@ -183,25 +196,37 @@ class StructuredStep:
         return convexified_hessian(K.hessian(), held)
 
     def solve(
-        self, H: Hessian, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
-    ) -> tuple[np.ndarray, float, int] | None:
-        """(δ, δᵀHδ, rounds) for the QP of H, M on [lo, hi] with the joints `held` by their
-        stops fixed; None on a numerical failure."""
-        side = np.zeros(held.shape[0], dtype=np.int8)
+        self, K: Stiffness, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
+    ) -> tuple[np.ndarray, Hessian, float, bool, int] | None:
+        """(δ, the convexified H, δᵀHδ, whether H needed a shift, rounds) for the QP of K, M
+        on [lo, hi] with the joints `held` by their stops fixed; None on a numerical
+        failure.  The QP's first factorisation also tests H against its floor; only when
+        that fails is the shift found (`shifted_to_floor`) and the QP solved again."""
+        H, floor = decoupled_hessian(K.hessian(), held)
+        side0 = np.zeros(held.shape[0], dtype=np.int8)
         if held.any():
-            side[held] = np.where(hi[held] <= 0.0, 1, -1)
+            side0[held] = np.where(hi[held] <= 0.0, 1, -1)
+        shifted = False
         try:
-            step, rounds, _ = box_qp(H, M, lo, hi, side, self.MAX_ROUNDS)
+            try:
+                step, rounds, _, factor = box_qp(H, M, lo, hi, side0.copy(), self.MAX_ROUNDS, floor)
+            except NotDefinite:
+                H, shifted = shifted_to_floor(H, floor), True
+                step, rounds, _, factor = box_qp(H, M, lo, hi, side0, self.MAX_ROUNDS)
+                rounds += 1
         except np.linalg.LinAlgError:
             return None
         if not np.isfinite(step).all():
             return None
-        return step, float(step @ H.matvec(step)), rounds
+        self._factor = factor
+        return step, H, float(step @ H.matvec(step)), shifted, rounds
 
-    @staticmethod
-    def newton_step(H: Hessian, M: np.ndarray, held: np.ndarray) -> np.ndarray:
+    def newton_step(self, H: Hessian, M: np.ndarray, held: np.ndarray) -> np.ndarray:
         """H⁻¹M on the joints off their stops (zero on the `held` ones): the next step's
-        prediction, O(n)."""
+        prediction, O(n); with the last QP's H, by its last factorisation (on the joints
+        free there)."""
+        if self._factor is not None and self._factor.H is H:
+            return self._factor.solve(M)
         return H.solve(M, ~held)
 
     unstable_direction = staticmethod(unstable_direction)
@@ -261,9 +286,10 @@ class DenseStep:
         return out
 
     def solve(
-        self, H: np.ndarray, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
-    ) -> tuple[np.ndarray, float, int] | None:
+        self, K: Stiffness, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float, bool, int] | None:
         """As `StructuredStep.solve`, the iterations being OSQP's ADMM iterations."""
+        H, shifted = self.hessian(K, held)
         scale = max(float(H.trace()) / H.shape[0], 1e-12)
         native = self._native
         native.update_data_mat(P_x=H.take(self._entries) / scale, P_i=None, A_x=None, A_i=None)
@@ -275,7 +301,7 @@ class DenseStep:
         if not np.isfinite(x).all():
             return None
         x = np.minimum(np.maximum(x, lo), hi)
-        return x, float(x @ H @ x), int(native.info.iter)
+        return x, H, float(x @ H @ x), shifted, int(native.info.iter)
 
     @staticmethod
     def unstable_direction(K: Stiffness, theta: np.ndarray, limit: float) -> np.ndarray | None:
@@ -642,12 +668,10 @@ class Estimator:
         lo, hi, T_lin, taut = self._step_frame(geo, terms, L, theta, radius)
         M, K = terms.moments, terms.jacobian
         for _ in range(ACTIVE_SET_ROUNDS):
-            held = self._held(M, theta)
-            H, shifted = self._qp.hessian(K, held)
-            found = self._qp.solve(H, M, lo, hi, held)
+            found = self._qp.solve(K, M, lo, hi, self._held(M, theta))
             if found is None:
                 return None
-            step, curvature, iterations = found
+            step, H, curvature, shifted, iterations = found
             self._qp_solves += 1
             self._qp_iterations += iterations
             crossing, ends_taut = self._cables_crossing(T_lin, step, geo, taut)

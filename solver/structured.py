@@ -235,14 +235,36 @@ def warm_up() -> None:
     H = Hessian(np.full(4, 3.0), rng.normal(size=(4, 2)), rng.normal(size=(4, 2)))
     H.lowest_eigenpair()
     Hp = H.shifted(1.0 - H.lowest_eigenvalue_below())
-    box_qp(Hp, np.ones(4), np.full(4, -0.1), np.full(4, 0.1), np.zeros(4, dtype=np.int8), 8)
+    box_qp(Hp, np.ones(4), np.full(4, -0.1), np.full(4, 0.1), np.zeros(4, dtype=np.int8), 8)[3].solve(
+        np.ones(4))
     Hp.matvec(np.ones(4))
     Hp.solve(np.ones(4))
 
 
+class NotDefinite(np.linalg.LinAlgError):
+    """`box_qp` met an LDLᵀ pivot <= its floor: H is not safely positive definite."""
+
+
+@dataclass(frozen=True)
+class Factor:
+    """An LDLᵀ factorisation of H[free, free] (`_factor`'s D and W) that solves in O(n r)."""
+
+    H: Hessian
+    free: np.ndarray
+    D: np.ndarray
+    W: np.ndarray
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """H[free, free]⁻¹ b[free], zero off `free`."""
+        x = np.empty(self.H.n)
+        _solve(self.D, self.W, self.H.Y, self.free, np.ascontiguousarray(b, dtype=float), x)
+        return x
+
+
 def box_qp(
-    H: Hessian, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, side: np.ndarray, max_rounds: int
-) -> tuple[np.ndarray, int, bool]:
+    H: Hessian, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, side: np.ndarray, max_rounds: int,
+    floor: float = 0.0,
+) -> tuple[np.ndarray, int, bool, Factor]:
     """argmin ½δᵀHδ - Mᵀδ on lo <= δ <= hi (lo <= 0 <= hi) for a positive definite H, by a
     primal active-set method from δ = 0 with the joints in `side` (-1 at lo, +1 at hi,
     0 free) held on their bounds: each round is a Newton step on the free joints (one
@@ -251,13 +273,18 @@ def box_qp(
     multiplier has the wrong sign.  Every iterate is feasible and lowers the objective, so
     after `max_rounds` the last one is still a descent step.
 
-    Returns (δ, rounds, whether the KKT conditions hold); `side` is updated in place.
+    The first factorisation doubles as the test of H: a pivot <= `floor` raises NotDefinite
+    (all pivots > floor > 0 make H positive definite; λ_min(H) >= floor makes every pivot
+    >= floor).  Returns (δ, rounds, whether the KKT conditions hold, the last round's
+    factorisation); `side` is updated in place.
     """
-    x = np.empty(H.n)
-    rounds, ok = _box_qp(H.d, H.X, H.Y, M, lo, hi, side, int(max_rounds), x)
-    if rounds < 0:
-        raise np.linalg.LinAlgError("box_qp: H is not positive definite on the free joints")
-    return x, rounds, bool(ok)
+    n, r = H.X.shape
+    x, D, W, free = np.empty(n), np.empty(n), np.empty((n, r)), np.empty(n, dtype=bool)
+    rounds, status = _box_qp(H.d, H.X, H.Y, M, lo, hi, side, int(max_rounds), float(floor),
+                             x, D, W, free)
+    if status < 0:
+        raise NotDefinite("box_qp: H is not safely positive definite on the free joints")
+    return x, rounds, status == 1, Factor(H, free, D, W)
 
 
 # -- compiled kernels: one scan each, O(n r) or O(n r²) -------------------------------------
@@ -285,9 +312,10 @@ def _matvec(d, X, Y, x, y):  # pragma: no cover - compiled
 
 
 @_compiled
-def _factor(d, X, Y, free, shift, D, W):  # pragma: no cover - compiled
+def _factor(d, X, Y, free, shift, D, W, floor=0.0):  # pragma: no cover - compiled
     """LDLᵀ of (H + shift·I)[free, free]: pivots D, L_ba = Y_b·W_a; the joints off `free`
-    get D = 1, W = 0.  Returns the number of non-positive pivots (the negative inertia)."""
+    get D = 1, W = 0.  Returns the number of pivots <= `floor` (with floor 0 the negative
+    inertia, counting zeros)."""
     n, r = X.shape
     S = np.zeros((r, r))  # Σ_{c<a} D_c W_c W_cᵀ
     Sy = np.empty(r)
@@ -308,7 +336,7 @@ def _factor(d, X, Y, free, shift, D, W):  # pragma: no cover - compiled
             u[i] = X[a, i] - s
             q += Y[a, i] * s
         Da = d[a] + shift - q
-        if Da <= 0.0:
+        if Da <= floor:
             negative += 1
             if Da == 0.0:
                 Da = -1e-300
@@ -411,13 +439,12 @@ def _inverse_iteration(d, X, Y, free, shift, iterations):  # pragma: no cover - 
 
 
 @_compiled
-def _box_qp(d, X, Y, M, lo, hi, side, max_rounds, x):  # pragma: no cover - compiled
-    """The active-set loop of `box_qp`; returns (rounds, 1 if optimal else 0), rounds < 0
-    when a free block was not positive definite."""
-    n, r = X.shape
-    D, W = np.empty(n), np.empty((n, r))
+def _box_qp(d, X, Y, M, lo, hi, side, max_rounds, floor, x, D, W, free):  # pragma: no cover
+    """The active-set loop of `box_qp` (compiled), the last factorisation left in D, W, free;
+    returns (rounds, status): 1 optimal, 0 out of rounds, -1 a pivot <= floor in the first
+    factorisation (or <= 0 in a later one)."""
+    n = X.shape[0]
     g, p, reach = np.empty(n), np.empty(n), np.empty(n)
-    free = np.empty(n, dtype=np.bool_)
     scale = 0.0
     for i in range(n):
         x[i] = lo[i] if side[i] < 0 else (hi[i] if side[i] > 0 else 0.0)
@@ -426,13 +453,19 @@ def _box_qp(d, X, Y, M, lo, hi, side, max_rounds, x):  # pragma: no cover - comp
     rounds = 0
     while rounds < max_rounds:
         rounds += 1
+        held = 0
         for i in range(n):
             free[i] = side[i] == 0
-        _matvec(d, X, Y, x, g)
-        for i in range(n):
-            g[i] = M[i] - g[i]  # -(gradient)
-        if _factor(d, X, Y, free, 0.0, D, W) > 0:
-            return -rounds, 0
+            held += side[i] != 0
+        if held:
+            _matvec(d, X, Y, x, g)
+            for i in range(n):
+                g[i] = M[i] - g[i]  # -(gradient)
+        else:  # x = 0 while no joint is held
+            for i in range(n):
+                g[i] = M[i]
+        if _factor(d, X, Y, free, 0.0, D, W, floor if rounds == 1 else 0.0) > 0:
+            return rounds, -1
         _solve(D, W, Y, free, g, p)
         alpha = 1.0
         for i in range(n):
@@ -452,6 +485,8 @@ def _box_qp(d, X, Y, M, lo, hi, side, max_rounds, x):  # pragma: no cover - comp
                     side[i] = 1 if p[i] > 0.0 else -1
                     x[i] = hi[i] if p[i] > 0.0 else lo[i]
             continue
+        if not held:
+            return rounds, 1  # the free Newton step: optimal
         _matvec(d, X, Y, x, g)
         worst, violation = -1, tol
         for i in range(n):

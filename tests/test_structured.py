@@ -16,7 +16,7 @@ from solver.statics import (
     joint_moments,
     tension_switch,
 )
-from solver.structured import Hessian, Stiffness, box_qp
+from solver.structured import Hessian, NotDefinite, Stiffness, box_qp
 
 NS = [10, 50, 200]
 
@@ -198,21 +198,31 @@ def test_box_qp_meets_the_kkt_conditions(n):
     Hd = H.dense()
     M = rng.normal(size=n)
     free_solution = np.linalg.solve(Hd, M)
-    x, rounds, ok = box_qp(H, M, np.full(n, -1e3), np.full(n, 1e3), np.zeros(n, np.int8), 5)
+    x, rounds, ok, factor = box_qp(H, M, np.full(n, -1e3), np.full(n, 1e3), np.zeros(n, np.int8), 5)
     assert ok and rounds == 1 and np.abs(x - free_solution).max() < 1e-10 * np.abs(free_solution).max()
+    assert np.abs(factor.solve(M) - free_solution).max() < 1e-10 * np.abs(free_solution).max()
     radius = 0.5 * np.median(np.abs(free_solution))
     lo, hi = np.full(n, -radius), np.full(n, radius)
     lo[0], hi[1] = 0.0, 0.0  # two joints on their stops
     side = np.zeros(n, np.int8)
     side[1] = 1
-    x, rounds, ok = box_qp(H, M, lo, hi, side, 10 * n)
+    x, rounds, ok, factor = box_qp(H, M, lo, hi, side, 10 * n)
     assert ok and np.all(x >= lo) and np.all(x <= hi)
+    assert rounds > 1 and not factor.free[1]  # the held joint stays on its stop
     g = Hd @ x - M
     tol = 1e-10 * np.abs(M).max()
     inside = (x > lo) & (x < hi)
     assert np.abs(g[inside]).max() < tol
     assert np.all(g[x == lo] >= -tol) and np.all(g[x == hi] <= tol)
     assert (~inside).sum() > n // 4  # the box does bind
+    # a pivot below the floor (pivots of a definite H are <= its diagonal) or below zero is
+    # refused by the first factorisation
+    lam = np.linalg.eigvalsh(Hd)[0]
+    near = H.shifted(-lam + 1e-3)
+    with pytest.raises(NotDefinite):
+        box_qp(near, M, lo, hi, np.zeros(n, np.int8), 5, floor=1.01 * float(near.d.min()))
+    with pytest.raises(NotDefinite):
+        box_qp(H.shifted(-lam - 1e-3), M, lo, hi, np.zeros(n, np.int8), 5)
 
 
 def test_generators_add_and_share():
