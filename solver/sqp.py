@@ -412,6 +412,8 @@ class Estimator:
         self._theta = theta0
         self._geometry = None
         self._last_L = None
+        self._inputs: np.ndarray | None = None  # (L, F/k) of the last tick
+        self._motion: tuple[np.ndarray, np.ndarray] | None = None  # its change of θ and of the inputs
         self._radius = self.trust_radius
         per_hole = self.effects.cable_friction_slide == "holes"
         self._slide = np.zeros((hole_count(self.params.n_joints), 4) if per_hole else 4)
@@ -545,14 +547,19 @@ class Estimator:
             self._slide = self._check_slide(slide)
         elif self.effects.cable_friction > 0:
             self._update_slide(L)
-        theta = kinematic_guess(p, L) if self._theta is None else self._theta
+        inputs = np.concatenate([L, F / p.k])  # a force F acts like a cable length change F/k
+        # a copy: on the compiled path θ is a view on a workspace slot that this tick refills
+        last = None if self._theta is None else self._theta.copy()
+        theta = kinematic_guess(p, L) if last is None else self._predicted(last, inputs)
         self._qp_solves = self._qp_iterations = 0
         try:
             theta, terms, res, it, degraded = self._iterate(theta, L, F, frame, budget, tol)
         except ValueError:
             self._slide, self._last_L = prev_slide, prev_L
             raise
-        self._theta = theta
+        if last is not None and self._inputs is not None and not degraded:
+            self._motion = (theta - last, inputs - self._inputs)
+        self._theta, self._inputs = theta, inputs
         if self.effects.cable_friction > 0 and self.effects.cable_friction_slide == "holes":
             self._track_holes(self._geometry, terms.tensions)
         converged = res <= self.ok_tolerance and not self.unstable
@@ -563,6 +570,23 @@ class Estimator:
             terms.tensions.copy(), terms.moments.copy(), res, it, status, time.perf_counter() - t0,
             self._qp_solves, self._qp_iterations,
         )
+
+    def _predicted(self, theta: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """The tick's start: the last estimate, moved on by the last tick's change of θ when
+        the inputs (L, F/k) change along the same line as then (a secant predictor of the
+        equilibrium path: it starts a fast sweep O(Δt²) from its equilibrium, not O(Δt))."""
+        if self._motion is None or self._inputs is None:
+            return theta
+        d_theta, d_last = self._motion
+        d_now = inputs - self._inputs
+        norm = float(d_last @ d_last)
+        if norm <= 0.0:
+            return theta
+        scale = float(d_now @ d_last) / norm
+        if not 0.0 < scale <= 2.0 or np.linalg.norm(d_now - scale * d_last) > 0.1 * np.linalg.norm(d_now):
+            return theta
+        lim = self.params.joint_limit
+        return np.clip(theta + scale * d_theta, -lim, lim)
 
     def _iterate(
         self, theta: np.ndarray, L: np.ndarray, F: np.ndarray, frame: str, budget: int, tol: float

@@ -162,7 +162,8 @@ def test_estimator_gives_the_same_estimates_on_either_path(p, effects, frame):
         a, b = reference.update(L, f, frame), compiled.update(L, f, frame)
         assert (a.status, a.iterations) == (b.status, b.iterations)
         worst = max(worst, float(np.abs(a.joint_angles - b.joint_angles).max()))
-        assert_round_off(b.moments, a.moments, "moments")
+        # residual moments of converged ticks are ~1e-12 N·m: round-off is absolute there
+        assert np.abs(b.moments - a.moments).max() < 1e-13
         assert np.array_equal(a.tensions > 0, b.tensions > 0)
     assert worst < 1e-10
     # an estimate owns its arrays: the workspace reused by the next tick leaves it unchanged
