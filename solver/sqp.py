@@ -19,6 +19,7 @@ previous estimate); `solve_equilibrium` iterates to max |M| < 1e-9 N·m.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -675,7 +676,7 @@ class Estimator:
         if H is None:
             H = self._qp.hessian(self._stiffened(geo, terms, F, frame).jacobian, held)[0]
         correction = geo.tip_jacobian.T @ self._qp.newton_step(H, terms.moments, held)
-        return bool(np.linalg.norm(correction) <= self.tip_tolerance)
+        return math.sqrt(float(correction @ correction)) <= self.tip_tolerance  # = np.linalg.norm, faster
 
     def _step(
         self, geo: Geometry, terms: StaticsTerms, L: np.ndarray, theta: np.ndarray, radius: float
