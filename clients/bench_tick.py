@@ -6,14 +6,16 @@ numpy statics and the dense step on OSQP, the implementation the tests compare w
 the new one (`Estimator()`: the numba kernels of `solver.kernels` and the structured
 step), and prints their median and p99 per `Estimator.update` and the ratio.
 
-It then splits a tick into its parts: a second estimator of each kind replays, kind by
-kind, every tick's stages at the warm start the timed tick had (the estimator's own
-dispatch methods, so it times what the tick runs): the configuration terms (frames, contact frames, spans,
-tip Jacobian, gravity), the moments and tensions for the inputs, the moment residual, the
-stiffness K, the QP step (Hessian, convexification, the QP).  A tick of i SQP iterations
-runs the moments and residual i + 1 times and the rest i times (i is each tick's own, from
-its Estimate); what the parts leave of the median tick is the rest: input checks, the
-tip and energy tests, flow, building the Estimate.  Last, SLSQP on Σ|M| (the paper's
+It then splits a tick into its parts, kind by kind: before every tick of a second run, a
+shadow estimator of the same kind replays the tick's stages at the last estimate (the
+estimator's own dispatch methods, so it times what the tick runs): the configuration
+terms (frames, contact frames, spans, tip Jacobian, gravity), the moments and tensions
+for the inputs, the moment residual, the stiffness K, the QP step (Hessian,
+convexification, the QP).  A tick of i SQP iterations runs the configuration terms,
+moments and residual i + 1 times (the first at the tick's predicted start) and the rest i
+times (i is each tick's own, from its Estimate); what the parts leave of that run's median
+tick is the rest: input checks, the predictor, the tip and energy tests, flow, building
+the Estimate.  Last, SLSQP on Σ|M| (the paper's
 method) on every --slsqp-every-th tick, for the speed-up at equal accuracy (tip errors
 against the equilibrium converged to 1e-9 N·m).
 """
@@ -33,7 +35,7 @@ from .bench_solver import _progress, _trajectory, bench_slsqp
 
 #: the parts of a tick: key, what it is, calls per SQP iteration, calls per tick besides
 PARTS = (
-    ("configuration", "configuration terms (frames, spans, tip Jacobian, gravity)", 1, 0),
+    ("configuration", "configuration terms (frames, spans, tip Jacobian, gravity)", 1, 1),
     ("moments", "moments M and tensions T for the inputs", 1, 1),
     ("residual", "moment residual max |M|", 1, 1),
     ("stiffness", "stiffness K = dM/dtheta", 1, 0),
@@ -144,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
         for k in r:
             sums[k] += cost[k]
         print(_row(what, calls, cost["reference"], cost["new"], ref, new))
-    print(_row("rest: input checks, tip and energy tests, flow, Estimate", "",
+    print(_row("rest: input checks, predictor, tip and energy tests, flow", "",
                ref["breakdown"] - sums["reference"], new["breakdown"] - sums["new"], ref, new))
     print(_row("whole tick, median", "", ref["breakdown"], new["breakdown"], ref, new))
     print(f"\n{'both kinds in turn, tick by tick':<60}{'':>11}{'reference':>10}{'':>7}{'new':>9}"

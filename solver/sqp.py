@@ -584,7 +584,8 @@ class Estimator:
         if norm <= 0.0:
             return theta
         scale = float(d_now @ d_last) / norm
-        if not 0.0 < scale <= 2.0 or np.linalg.norm(d_now - scale * d_last) > 0.1 * np.linalg.norm(d_now):
+        off = d_now - scale * d_last  # |off| > 0.1 |d_now|, squared (np.linalg.norm's values)
+        if not 0.0 < scale <= 2.0 or float(off @ off) > 0.01 * float(d_now @ d_now):
             return theta
         lim = self.params.joint_limit
         return np.clip(theta + scale * d_theta, -lim, lim)
