@@ -23,6 +23,7 @@ import io
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -159,14 +160,21 @@ def wait_for_line(proc: subprocess.Popen, pattern: str, timeout: float) -> str:
     raise RuntimeError(f"{proc.args[:3]} did not print {pattern!r}:\n{''.join(seen)}")
 
 
-def stop(proc: subprocess.Popen, timeout: float = 20.0) -> None:
-    """SIGTERM, then SIGKILL if it hangs."""
-    if proc.poll() is None:
-        proc.terminate()
+def stop(proc: subprocess.Popen, timeout: float = 20.0, group: bool = False) -> None:
+    """SIGTERM, then SIGKILL if it hangs; to its whole process group if `group` (a process
+    started with `start_new_session`, such as the `rerun` wrapper and the viewer it runs)."""
+    def send(sig: int) -> None:
+        try:
+            os.killpg(proc.pid, sig) if group else proc.send_signal(sig)
+        except ProcessLookupError:
+            pass
+
+    if group or proc.poll() is None:
+        send(signal.SIGTERM)
         try:
             proc.wait(timeout)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            send(signal.SIGKILL)
             proc.wait(timeout)
 
 
@@ -218,7 +226,8 @@ def shoot_rrd(out: Path, rrd: Path, **shot: Any) -> Shot:
     rerun = shutil.which("rerun", path=os.path.dirname(sys.executable)) or "rerun"
     with tempfile.TemporaryFile("w+") as log:
         viewer = subprocess.Popen([rerun, "--serve-web", "--port", str(grpc_port), "--web-viewer-port",
-                                   str(web_port), str(rrd)], stdout=log, stderr=subprocess.STDOUT)
+                                   str(web_port), str(rrd)], stdout=log, stderr=subprocess.STDOUT,
+                                  start_new_session=True)
         try:
             return shoot(viewer_url(grpc_port, web_port), out, **shot)
         except Exception:
@@ -226,7 +235,7 @@ def shoot_rrd(out: Path, rrd: Path, **shot: Any) -> Shot:
             print(log.read(), file=sys.stderr)
             raise
         finally:
-            stop(viewer)
+            stop(viewer, group=True)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

@@ -319,9 +319,9 @@ class RerunDrawer:
         rr, rec, p = self._rr, self.rec, self.params
         m = p.n_joints + 1
         rec.log("robot", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        rec.log("robot/segments", rr.Cylinders3D.from_fields(
+        rec.log("robot/segments", rr.Cylinders3D.from_fields(  # a wireframe: the cables show through
             lengths=np.full(m, p.segment_height), radii=np.full(m, 1.25 * p.hole_radius),
-            colors=[180, 180, 190]), static=True)
+            colors=[170, 170, 180], fill_mode="MajorWireframe", line_radii=3e-5), static=True)
         rec.log("robot/backbone", rr.LineStrips3D.from_fields(radii=2e-4, colors=[235, 235, 235]),
                 static=True)
         rec.log("robot/cables", rr.LineStrips3D.from_fields(colors=CABLE_COLOURS), static=True)
