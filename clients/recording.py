@@ -5,7 +5,8 @@ frame), `tip_x, tip_y, tip_z` (m, measured), optional `T_0..T_3` (N) and
 `m{i}_x, m{i}_y, m{i}_z` for i = 1..n (m).  Measured cells may be empty or `nan` (gaps);
 a row with a missing input or a time not after the previous row's is skipped, counted.
 Any other column is kept, as floats, in `Recording.extra` (e.g. the `est_*` columns of
-`hrm record`).
+`hrm record`).  The writer lives in `service.recording` (the service writes health
+captures too) and is re-exported here.
 """
 
 from __future__ import annotations
@@ -16,19 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from service.recording import REQUIRED, TENSIONS, marker_columns, write_recording
 from solver.recording import Recording
 
-REQUIRED = ("t", "L_0", "L_1", "L_2", "L_3", "F_x", "F_y", "F_z", "tip_x", "tip_y", "tip_z")
-TENSIONS = ("T_0", "T_1", "T_2", "T_3")
-XYZ = ("x", "y", "z")
+__all__ = ["REQUIRED", "TENSIONS", "marker_columns", "read_recording", "write_recording"]
+
 _MARKER = re.compile(r"^m(\d+)_([xyz])$")
-
-
-def marker_columns(n: int) -> list[str]:
-    """m1_x, m1_y, m1_z, ..., mn_z."""
-    return [f"m{i}_{a}" for i in range(1, n + 1) for a in XYZ]
-
-
 INPUTS = REQUIRED[:8]
 
 
@@ -109,40 +103,3 @@ def read_recording(path: str | Path) -> Recording:
     extra = {c: col[c] for c in header if c not in known}
     return Recording(t, block(REQUIRED[1:5]), block(REQUIRED[5:8]), block(REQUIRED[8:11]),
                      T, markers, extra, file_rows[keep], tuple(int(r) for r in file_rows[~keep]))
-
-
-def write_recording(
-    path: str | Path,
-    t: np.ndarray,
-    L: np.ndarray,
-    F: np.ndarray,
-    tip: np.ndarray,
-    T: np.ndarray | None = None,
-    markers: np.ndarray | None = None,
-    extra: dict[str, np.ndarray] | None = None,
-) -> Path:
-    """Write a SPEC §6 CSV (full float precision); returns the path."""
-    t = np.asarray(t, dtype=float)
-    n = len(t)
-    names = list(REQUIRED)
-    blocks = [t[:, None], np.asarray(L, float).reshape(n, 4), np.asarray(F, float).reshape(n, 3),
-              np.asarray(tip, float).reshape(n, 3)]
-    if T is not None:
-        names += TENSIONS
-        blocks.append(np.asarray(T, float).reshape(n, 4))
-    if markers is not None:
-        m = np.asarray(markers, float)
-        names += marker_columns(m.shape[1])
-        blocks.append(m.reshape(n, -1))
-    for name, values in (extra or {}).items():
-        names.append(name)
-        blocks.append(np.asarray(values, float).reshape(n, 1))
-    data = np.hstack(blocks)
-    if n > 1 and np.any(np.diff(t) <= 0):
-        raise ValueError("t must be increasing")
-    path = Path(path)
-    with open(path, "w", newline="") as fh:  # a missing value (nan) is an empty cell
-        fh.write(",".join(names) + "\n")
-        for row in data:
-            fh.write(",".join("" if np.isnan(v) else f"{v:.17g}" for v in row) + "\n")
-    return path

@@ -13,8 +13,14 @@ Data flow per cable-length message:
     Estimator.update(L, newest tip force)
                     ├─ needs > rated tension at equilibrium ──► errors, warm start restored
                     ├─► estimate/shape  (express, REAL_TIME, DROP)
-                    └─► Rerun logger process, via a shared-memory ring (never blocks;
-                        see `service.viz_process`)
+                    ├─► Rerun logger process, via a shared-memory ring (never blocks;
+                    │   see `service.viz_process`)
+                    └─► a reference to the estimate, for the health monitor's own thread
+                        (`service.monitor`): sensor/markers paired with it, the residual
+                        judged (`service.health`), estimator/health, captures
+
+A new model (`reload`: SIGHUP, or the `estimator/reload` queryable) is swapped in
+between ticks, from the last estimate's angles (the warm start kept).
 
 Between commands the thread polls the command ring busily (yielding the core on each empty
 poll) for `spin` s after an estimate, so the core stays hot while commands stream; then it
@@ -31,12 +37,15 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
 
 from solver.effects import NOMINAL, Effects
+from solver.measurement import NO_MEASUREMENT, Measurement
+from solver.model_file import load_measurement, load_model
 from solver.params import RobotParams
 from solver.sqp import Estimate, Estimator, solve_equilibrium
 
@@ -44,10 +53,11 @@ from . import schema
 from .config import ZenohOptions, model_name
 from .conflation import LatestWins
 from .election import Election
+from .monitor import LiveHealth
+from .schema import CableCommand, Keys, SchemaError, TipForce
 
 if TYPE_CHECKING:
     from .ros2 import Ros2Options  # imported (with rosbags) only when --ros2 is given
-from .schema import CableCommand, Keys, SchemaError, TipForce
 
 
 @dataclass(frozen=True)
@@ -65,6 +75,11 @@ class ServiceConfig:
     spin: float = 0.002
     stale_timeout: float = 0.5
     ros2: Ros2Options | None = None  # ROS 2 topics on the same session (`service.ros2`)
+    measurement: Measurement = NO_MEASUREMENT
+    model_path: str | None = None
+    capture_dir: str = "hrm_captures"
+    capture_seconds: float = 30.0
+    capture_on_drift: bool = True
 
     def describe(self) -> dict[str, Any]:
         """Plain-value summary for the status queryable."""
@@ -73,6 +88,8 @@ class ServiceConfig:
             "robot": self.robot, "max_iterations": self.max_iterations,
             "rerun": self.rerun, "viz_rate": self.viz_rate, "seq_timeout": self.seq_timeout,
             "spin": self.spin, "stale_timeout": self.stale_timeout,
+            "model_path": self.model_path, "capture_dir": self.capture_dir,
+            "capture_seconds": self.capture_seconds, "capture_on_drift": self.capture_on_drift,
             "zenoh": {"mode": z.mode, "listen": list(z.listen), "connect": list(z.connect),
                       "config_file": z.config_file, "multicast": z.multicast,
                       "lease": z.effective_lease},
@@ -118,8 +135,16 @@ class Service:
         self.config = config
         self.keys = Keys(config.robot)
         self.params = config.params
+        self.effects = config.effects
         self.model = model_name(config.effects)
+        self.model_path = config.model_path
         self.estimator = Estimator(config.params, config.effects, max_iterations=config.max_iterations)
+        self._model_lock = threading.Lock()  # held by a tick; a reload swaps between ticks
+        self.reloads = 0
+        self.health = LiveHealth(
+            config.params.n_joints, config.measurement, config.effects.time_delay,
+            self._publish_health, self._health_error, Path(config.capture_dir),
+            config.capture_seconds, config.capture_on_drift)
         self._lock = threading.Lock()  # guards the force, the seq guard and the counters
         self._force_lock = threading.Lock()  # one drainer of the force ring at a time, in order
         self._force: TipForce | None = None
@@ -166,6 +191,7 @@ class Service:
         self._pong_pub = s.declare_publisher(
             k.pong, express=True, priority=zenoh.Priority.REAL_TIME,
             congestion_control=zenoh.CongestionControl.DROP)
+        self._health_pub = s.declare_publisher(k.health)
         self._command_ring = s.declare_subscriber(k.cable_lengths, zenoh.handlers.RingChannel(INPUT_RING))
         self._force_ring = s.declare_subscriber(k.tip_force, zenoh.handlers.RingChannel(INPUT_RING))
         self._commands = LatestWins(
@@ -178,8 +204,12 @@ class Service:
         self._thread.start()
         self._watchdog = threading.Thread(target=self._watch, name="watchdog", daemon=True)
         self._watchdog.start()
+        self.health.start()
         self._declared = [
-            self._shape_pub, self._error_pub, self._pong_pub,
+            self._shape_pub, self._error_pub, self._pong_pub, self._health_pub,
+            s.declare_queryable(k.health, self._on_health),
+            s.declare_queryable(k.capture, self._on_capture),
+            s.declare_queryable(k.reload, self._on_reload),
             s.declare_subscriber(k.ping, self._on_ping),
             self._command_ring, self._force_ring,
             s.declare_subscriber(k.markers, self._on_markers),
@@ -223,6 +253,7 @@ class Service:
         if self._watchdog is not None:
             self._watchdog.join(timeout=5.0)
             self._watchdog = None
+        self.health.close()
         if self._election is not None:
             self._election.close()  # a standby elsewhere takes over now
         if self._alive is not None:
@@ -316,7 +347,10 @@ class Service:
         n = self.params.n_joints
         obs = self._admit("markers", self.keys.markers, sample,
                           lambda b: schema.decode_markers(b, n))
-        if obs is not None and self.viz is not None:
+        if obs is None:
+            return
+        self.health.measured(obs)
+        if self.viz is not None:
             self.viz.submit_measurement(obs)
 
     # -- estimation (its own thread) ----------------------------------------------------------
@@ -347,7 +381,8 @@ class Service:
                     return
             item = self._take_command(sample)
             if item is not None:
-                self._estimate(*item)
+                with self._model_lock:
+                    self._estimate(*item)
                 self._validate_conflated(VALIDATE_PER_TICK)  # a flood never lets it wait
                 hot_until = time.perf_counter() + self.config.spin
 
@@ -417,6 +452,7 @@ class Service:
         self.latency.add(latency)
         self.service_time.add(done - arrived)
         self.solve_time.add(est.solve_time)
+        self.health.estimated(input_t, est, cmd.lengths, F, frame, cmd.tensions)
         if self.viz is not None:
             self.viz.submit(cmd, est, latency)
 
@@ -433,7 +469,7 @@ class Service:
         if float(np.max(est.tensions)) <= rated:
             return
         ref = solve_equilibrium(self.params, cmd.lengths, F, theta0=saved, frame=frame,
-                                effects=self.config.effects)
+                                effects=self.effects)
         worst = float(np.max(ref.tensions))
         if worst > rated:
             j = int(np.argmax(ref.tensions))
@@ -461,7 +497,9 @@ class Service:
                 "ping", "pong")},
             "config": self.config.describe(),
             "params": self.params.to_dict(),
-            "model": self.model, "effects": self.config.effects.to_dict(),
+            "model": self.model, "effects": self.effects.to_dict(),
+            "model_path": self.model_path, "reloads": self.reloads,
+            "health": self.health.status(),
             "role": "active" if self.active else "standby",
             "instance": None if self._election is None else self._election.instance,
             "candidates": [] if self._election is None else self._election.candidates(),
@@ -482,3 +520,65 @@ class Service:
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(self.keys.status, schema.encode_map(self.status()))
+
+    # -- model health, capture, reload ------------------------------------------------------
+    def _publish_health(self, report: dict[str, Any]) -> None:
+        if self.active and self._session is not None:
+            self._health_pub.put(schema.encode_map(report))
+
+    def _health_error(self, text: str) -> None:
+        if self.active and self._session is not None:
+            self._error_pub.put(schema.encode_error(time.time(), text, self.keys.health, None))
+
+    def _on_health(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.health, schema.encode_map(self.health.status()))
+
+    @staticmethod
+    def _request(query: zenoh.Query) -> dict[str, Any]:
+        """A query's msgpack map payload ({} without one); SchemaError if it is not a map."""
+        payload = query.payload
+        return {} if payload is None else schema.decode_map(payload.to_bytes())
+
+    def _on_capture(self, query: zenoh.Query) -> None:
+        """{"seconds": S (default the configured), "path": optional} -> what was written."""
+        try:
+            req = self._request(query)
+            seconds = float(req.get("seconds", self.config.capture_seconds))
+            reply = {"ok": True, **self.health.capture(seconds, req.get("path"))}
+        except (ValueError, TypeError, OSError) as exc:
+            reply = {"ok": False, "error": str(exc)}
+        query.reply(self.keys.capture, schema.encode_map(reply))
+
+    def _on_reload(self, query: zenoh.Query) -> None:
+        """{"model": optional path (default: the current model file)} -> the model now run."""
+        try:
+            req = self._request(query)
+            reply = {"ok": True, **self.reload(req.get("model"))}
+        except (ValueError, TypeError, OSError) as exc:
+            reply = {"ok": False, "error": str(exc)}
+        query.reply(self.keys.reload, schema.encode_map(reply))
+
+    def reload(self, path: str | None = None) -> dict[str, Any]:
+        """Load model file `path` (default: the current one, re-read) and swap it in between
+        ticks, warm-started from the current angles; the health monitor settles again.
+        ValueError (the model kept) if the file is bad or has another number of joints."""
+        path = path or self.model_path
+        if not path:
+            raise ValueError("no model file to reload: the service runs the default model "
+                             "(start it with --model FILE, or name one)")
+        params, effects = load_model(path)
+        measurement = load_measurement(path)
+        if params.n_joints != self.params.n_joints:
+            raise ValueError(f"{path}: {params.n_joints} joints, the running model has "
+                             f"{self.params.n_joints}; restart the service for another robot")
+        est = Estimator(params, effects, max_iterations=self.config.max_iterations)
+        with self._model_lock:
+            theta = self.estimator.joint_angles
+            if theta is not None:
+                est.reset(theta0=theta)
+            self.estimator, self.params, self.effects = est, params, effects
+            self.model, self.model_path = model_name(effects), str(path)
+            self.reloads += 1
+        self.health.new_model(measurement, effects.time_delay)
+        print(f"hrm serve: reloaded {path}: model {self.model}", flush=True)
+        return {"model": self.model, "model_path": str(path), "reloads": self.reloads}

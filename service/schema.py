@@ -49,7 +49,8 @@ class Keys:
 
     @property
     def markers(self) -> str:
-        """Measured tip and markers (extension, visualised only, never estimated from)."""
+        """Measured tip and markers (tracker frame): visualised and judged against the
+        estimate (live health), never estimated from."""
         return f"hrm/{self.robot}/sensor/markers"
 
     @property
@@ -67,6 +68,21 @@ class Keys:
     @property
     def alive(self) -> str:
         return f"hrm/{self.robot}/estimator/alive"
+
+    @property
+    def health(self) -> str:
+        """Live model health (SPEC §5): published, and a queryable."""
+        return f"hrm/{self.robot}/estimator/health"
+
+    @property
+    def capture(self) -> str:
+        """Queryable (extension): write the last seconds of inputs and measurements (§6)."""
+        return f"hrm/{self.robot}/estimator/capture"
+
+    @property
+    def reload(self) -> str:
+        """Queryable (extension): load a model file, swapped in between ticks."""
+        return f"hrm/{self.robot}/estimator/reload"
 
     @property
     def ping(self) -> str:
@@ -166,10 +182,18 @@ def _vector(obj: dict[str, Any], name: str, size: int, unit: str, seq: int) -> n
 
 
 def _matrix(obj: dict[str, Any], name: str, rows: int, seq: int) -> np.ndarray:
+    """(rows, 3) points (m); a point of nan is a missing one (a marker out of view)."""
     v = obj[name]
     if not isinstance(v, list | tuple) or len(v) != rows:
         raise SchemaError(f"{name} must be an array of {rows} [x, y, z] points (m)", seq)
-    return np.stack([_vector({name: row}, name, 3, "m", seq) for row in v])
+    pts = []
+    for row in v:
+        if isinstance(row, list | tuple) and len(row) == 3 and all(
+                _is_number(x) and math.isnan(x) for x in row):
+            pts.append(np.full(3, np.nan))
+        else:
+            pts.append(_vector({name: row}, name, 3, "m", seq))
+    return np.stack(pts)
 
 
 # -- decoders ---------------------------------------------------------------------------

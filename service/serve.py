@@ -1,4 +1,8 @@
-"""`hrm serve` / `python -m service`: options, signal handling and the service's lifetime."""
+"""`hrm serve` / `python -m service`: options, signal handling and the service's lifetime.
+
+SIGINT/SIGTERM stop the service; SIGHUP re-reads the `--model` file (or the last one
+reloaded) and swaps it in between ticks (`Service.reload`).
+"""
 
 from __future__ import annotations
 
@@ -6,11 +10,13 @@ import argparse
 import os
 import signal
 import sys
+import threading
 from types import FrameType
 from typing import Any
 
 from solver.effects import NOMINAL
-from solver.model_file import load_model
+from solver.measurement import NO_MEASUREMENT
+from solver.model_file import load_measurement, load_model
 from solver.params import RobotParams
 
 from . import schema
@@ -30,8 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of `hrm serve`."""
     parser.add_argument("--model", "--robot-toml", dest="model", metavar="FILE", default=None,
                         help="the model to run: a robot TOML (SPEC §1 keys) or a fitted model "
-                             "from `hrm diagnose --model-out` (plus an [effects] table); "
-                             "default: the paper's prototype")
+                             "from `hrm diagnose --model-out` (plus an [effects] table, and "
+                             "[measurement] tables: the tracker's registration and noise, for "
+                             "the live health); re-read on SIGHUP or an estimator/reload "
+                             "query; default: the paper's prototype")
     parser.add_argument("--robot", default=schema.DEFAULT_ROBOT,
                         help="robot id in the key expressions hrm/{robot}/... (default: %(default)s)")
     parser.add_argument("--iterations", type=int, default=2, metavar="N",
@@ -71,6 +79,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ros.add_argument("--ros-viz-rate", type=float, default=30.0, metavar="HZ",
                      help="most messages per second on backbone, shape_markers and diagnostics "
                           "(default: %(default)s)")
+    parser.add_argument("--capture-dir", default="hrm_captures", metavar="DIR",
+                        help="where health captures (SPEC §6 recordings of the last seconds of "
+                             "inputs and measurements) are written (default: %(default)s)")
+    parser.add_argument("--capture-seconds", type=float, default=30.0, metavar="S",
+                        help="seconds a capture holds, on drift and by default on request "
+                             "(at most the 30,000 newest measurements) (default: %(default)s)")
+    parser.add_argument("--no-capture-on-drift", dest="capture_on_drift", action="store_false",
+                        help="do not write a capture when a drift is raised (by default one "
+                             "is written once 3/4 of its window lies after the drift's start)")
     add_zenoh_arguments(parser, "service")
 
 
@@ -88,14 +105,20 @@ def ros2_options(args: argparse.Namespace) -> Any:
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     """ServiceConfig from parsed `hrm serve` options."""
     params, effects = load_model(args.model) if args.model else (RobotParams(), NOMINAL)
+    measurement = load_measurement(args.model) if args.model else NO_MEASUREMENT
     if args.iterations < 1:
         raise ValueError("--iterations must be >= 1")
+    if not args.capture_seconds > 0:
+        raise ValueError("--capture-seconds must be positive")
     return ServiceConfig(
         robot=args.robot, params=params, effects=effects, max_iterations=args.iterations,
         zenoh=zenoh_options(args, "service"),
         rerun=None if args.rerun == "off" else args.rerun,
         viz_rate=args.viz_rate, seq_timeout=args.seq_timeout, spin=args.spin,
         stale_timeout=args.stale_timeout, ros2=ros2_options(args),
+        measurement=measurement, model_path=args.model,
+        capture_dir=args.capture_dir, capture_seconds=args.capture_seconds,
+        capture_on_drift=args.capture_on_drift,
     )
 
 
@@ -103,11 +126,14 @@ def run(args: argparse.Namespace) -> int:
     """Run the service until SIGINT or SIGTERM, then shut down cleanly."""
     service = Service(config_from_args(args))
 
+    hup = threading.Event()
+
     def on_signal(signum: int, frame: FrameType | None) -> None:
         service.stop()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGHUP, lambda signum, frame: hup.set())
     service.start()
     z = service.config.zenoh
     print(f"hrm serve: robot {args.robot!r}, model {service.model}, "
@@ -115,8 +141,13 @@ def run(args: argparse.Namespace) -> int:
           f"ros2 {'off' if service.ros is None else service.ros.topics.namespace or '/'}; "
           "ready (Ctrl-C to stop)", flush=True)
     try:
-        while not service.wait(0.5):
-            pass
+        while not service.wait(0.1):
+            if hup.is_set():  # reloaded here, not in the handler: the swap takes a lock
+                hup.clear()
+                try:
+                    service.reload()
+                except (ValueError, OSError) as exc:
+                    print(f"hrm serve: reload failed, model kept: {exc}", flush=True)
     finally:
         service.close()
         c = service.status()["counters"]

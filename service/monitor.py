@@ -1,0 +1,194 @@
+"""The live health monitor's thread: measurements paired with estimates, fed to the
+detector (`service.health`), the health published, captures written.
+
+Off the estimator's hot path: the estimator thread only appends a reference to each
+estimate to a bounded deque (`estimated`), the markers callback only appends the decoded
+measurement to another (`measured`); this thread wakes every `PERIOD` s, takes the
+measurements whose estimates exist (or that waited `PAIR_WAIT` s: nothing newer was
+commanded), pairs, updates the detector and the capture ring, and publishes through the
+callbacks it was given.  Every buffer is fixed in size.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from solver.measurement import Measurement
+from solver.sqp import Estimate
+
+from .capture import CaptureRing
+from .health import Estimated, HealthMonitor, bracket, interpolate, residuals
+from .schema import MarkerObservation
+
+#: estimates kept for pairing (0.5 s at 1 kHz)
+HISTORY = 512
+#: measurements waiting to be paired
+INBOX = 4096
+#: the thread's period (s)
+PERIOD = 0.01
+#: a measurement newer than every estimate waits this long (s) for the estimate of its
+#: inputs, then pairs with the newest one (nothing newer was commanded)
+PAIR_WAIT = 0.05
+#: the health is published at least this often (Hz), and at once on a change of state
+HEALTH_RATE = 5.0
+#: share of an automatic capture's window before the drift began
+PRE_DRIFT = 0.25
+
+
+class LiveHealth:
+    """Pairs measurements with estimates in a thread of its own; see the module doc.
+
+    `publish(report)` sends the health message, `error(text)` one message on `errors`.
+    """
+
+    def __init__(self, n_joints: int, measurement: Measurement, time_delay: float,
+                 publish: Callable[[dict[str, Any]], None], error: Callable[[str], None],
+                 capture_dir: Path, capture_seconds: float, capture_on_drift: bool) -> None:
+        self.n = n_joints
+        self._publish, self._error = publish, error
+        self.capture_dir, self.capture_seconds = Path(capture_dir), capture_seconds
+        self.capture_on_drift = capture_on_drift
+        self._history: deque[tuple] = deque(maxlen=HISTORY)
+        self._inbox: deque[tuple[float, MarkerObservation]] = deque(maxlen=INBOX)
+        self.inbox_dropped = 0
+        self.ring = CaptureRing(n_joints)
+        self._lock = threading.Lock()  # guards the detector and the model's measurement
+        self._set_model(measurement, time_delay)
+        self.detector = HealthMonitor(n_joints, measurement.noise)
+        self.captures: list[dict[str, Any]] = []
+        self._auto_capture_at: float | None = None  # the measurement time to capture at
+        self._last_publish = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="health", daemon=True)
+
+    def _set_model(self, measurement: Measurement, time_delay: float) -> None:
+        self.registration = measurement.registration
+        self.time_delay = time_delay
+
+    def start(self) -> LiveHealth:
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+
+    # -- fed by other threads (cheap) ---------------------------------------------------------
+    def estimated(self, input_t: float, est: Estimate, L: np.ndarray, F: np.ndarray,
+                  frame: str, T: np.ndarray | None) -> None:
+        """The estimator thread's one call per tick: a reference appended, nothing computed."""
+        self._history.append((input_t, est, L, F, frame, T))
+
+    def measured(self, obs: MarkerObservation) -> None:
+        """A validated measurement (markers callback)."""
+        if len(self._inbox) == INBOX:
+            self.inbox_dropped += 1
+        self._inbox.append((time.monotonic(), obs))
+
+    def new_model(self, measurement: Measurement, time_delay: float) -> None:
+        """A reloaded model: its registration and noise, and the detector settles again."""
+        with self._lock:
+            self._set_model(measurement, time_delay)
+            noise = measurement.noise
+            d = self.detector
+            for c, known in enumerate([noise.tip] + [noise.markers] * self.n):
+                if known is not None:
+                    d.sigma[c], d.known[c] = known, True
+            event = d.restart(d.last_t or time.time())
+        self._send(event)
+
+    # -- the thread -------------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.wait(PERIOD):
+            self.process()
+
+    def process(self) -> None:
+        """Pair and judge every measurement that can be paired now; publish; capture."""
+        snap = tuple(self._history)  # one C-level copy: the estimator may append meanwhile
+        times = [h[0] for h in snap]
+        now = time.monotonic()
+        events = []
+        with self._lock:
+            while self._inbox:
+                arrived, obs = self._inbox[0]
+                t = obs.t - self.time_delay
+                if (not times or t > times[-1]) and now - arrived < PAIR_WAIT:
+                    break  # its estimate may still come
+                self._inbox.popleft()
+                idx = bracket(times, t)
+                if idx is None:
+                    continue  # before every estimate kept: too old to judge
+                a, b = idx
+                est = interpolate(self._entry(snap[a]), self._entry(snap[b]), t,
+                                  self._entry(snap[a - 1]) if a == b and a > 0 else None)
+                r = residuals(obs.tip, obs.markers, est, self.registration)
+                self.ring.add(obs.t, est.L, est.F, obs.tip, obs.markers, est.T)
+                event = self.detector.update(obs.t, r, est)
+                if event is not None:
+                    events.append(event)
+            timeout = self.detector.check_timeout(time.time())
+            if timeout is not None:
+                events.append(timeout)
+            report = self.detector.report()
+        for event in events:
+            self._send(event)
+            if event["state"] == "drift":
+                self._on_drift(event)
+        if not events and now - self._last_publish >= 1.0 / HEALTH_RATE:
+            self._send(report)
+        if self._auto_capture_at is not None and self.detector.last_t is not None \
+                and self.detector.last_t >= self._auto_capture_at:
+            self._auto_capture_at = None
+            self.capture(self.capture_seconds, reason="drift")
+
+    @staticmethod
+    def _entry(h: tuple) -> Estimated:
+        input_t, est, L, F, frame, T = h
+        F_base = est.tip_rotation @ F if frame == "tip" else F
+        return Estimated(input_t, est.tip, est.markers, est.joint_angles, est.tensions, L,
+                         F_base, T)
+
+    def _send(self, report: dict[str, Any]) -> None:
+        self._last_publish = time.monotonic()
+        self._publish(report)
+
+    def _on_drift(self, event: dict[str, Any]) -> None:
+        loc = event["location"]
+        self._error(f"model drift on {event['channel']} since t = {event['since']:.3f}: "
+                    f"residual {event['residual']:.1f} × noise; {loc.get('text', '')}")
+        if self.capture_on_drift:
+            self._auto_capture_at = event["since"] + (1.0 - PRE_DRIFT) * self.capture_seconds
+
+    # -- capture ------------------------------------------------------------------------------
+    def capture(self, seconds: float, path: str | Path | None = None,
+                reason: str = "request") -> dict[str, Any]:
+        """Write the last `seconds` of paired measurements as a SPEC §6 CSV; what was written
+        (path, rows, t0, t1, reason).  ValueError when there is nothing to write."""
+        if not seconds > 0:
+            raise ValueError(f"capture seconds must be positive, got {seconds!r}")
+        if path is None:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            path = self.capture_dir / f"capture-{stamp}-{reason}-{len(self.captures)}.csv"
+        out, rows = self.ring.write(path, seconds)
+        w = self.ring.window(seconds)
+        info = {"path": str(Path(out).resolve()), "rows": rows, "t0": float(w[0, 0]),
+                "t1": float(w[-1, 0]), "seconds": seconds, "reason": reason}
+        self.captures.append(info)
+        del self.captures[:-20]
+        return info
+
+    def status(self) -> dict[str, Any]:
+        """The health report plus the monitor's own counters."""
+        with self._lock:
+            rep = self.detector.report()
+        rep["captures"] = list(self.captures)
+        rep["inbox_dropped"] = self.inbox_dropped
+        return rep
