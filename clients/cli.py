@@ -17,10 +17,11 @@ from service import serve
 #: top-level sub-commands, in --help order
 COMMANDS = ("clients.demo", "clients.sim", "clients.replay", "clients.record",
             "clients.diagnose", "clients.generate", "clients.paper", "clients.router",
-            "clients.certs", "clients.status", "clients.urdf", "clients.screenshot")
+            "clients.certs", "clients.status", "clients.health", "clients.urdf",
+            "clients.screenshot")
 #: `hrm bench ...` sub-commands
 BENCHES = ("clients.bench_latency", "clients.bench_solver", "clients.bench_tick", "clients.bench_load",
-           "clients.bench_diagnose")
+           "clients.bench_diagnose", "clients.bench_health")
 
 
 def _register(subparsers: argparse._SubParsersAction, modules: tuple[str, ...]) -> None:

@@ -3,7 +3,8 @@
 Queries `hrm/{robot}/estimator/status` (`*` for the whole fleet, the default) with no
 reply consolidation, so an active and a standby estimator of one robot both answer,
 and prints one line per estimator: robot, role, model, input state, counters and the
-end-to-end latency percentiles.  `--json` prints the full replies instead.
+end-to-end latency percentiles, then its live model health (`hrm health`).
+`--json` prints the full replies instead.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Any
 
 import zenoh
 
+from clients.health import health_line
 from clients.sim import open_session
 from service import schema
 from service.config import add_zenoh_arguments
@@ -36,9 +38,12 @@ def summary_line(st: dict[str, Any]) -> str:
     c, lat = st["counters"], st.get("latency", {})
     p = "  ".join(f"{k} {lat[k] * 1e6:.0f}" for k in ("p50", "p99") if k in lat)
     state = st.get("input", {}).get("state", "?")
-    return (f"{st['config']['robot']:<10}{st.get('role', 'active'):<9}{st['model']:<30}{state:<8}"
+    line = (f"{st['config']['robot']:<10}{st.get('role', 'active'):<9}{st['model']:<30}{state:<8}"
             f"received {c['received']}, estimated {c['estimated']}, dropped {c['dropped']}, "
             f"rejected {c['rejected']}; latency µs {p or '-'}")
+    if "health" in st:
+        line += "\n    health: " + health_line(st["health"])
+    return line
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

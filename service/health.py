@@ -449,6 +449,9 @@ class HealthMonitor:
             "channel": None if self.channel is None else self.names[self.channel],
             "since": self.since, "residual": self.residual(),
             "location": dict(self.location),
+            "channels": {name: (None if self.state in ("no_measurement", "settling")
+                                else float(math.sqrt(m / DOF)))
+                         for name, m in zip(self.names, self.mean_z, strict=True)},
             "threshold": self.h, "cusum": float(self.cusum.s.max()),
             "noise": {name: (None if not np.isfinite(s) else float(s))
                       for name, s in zip(self.names, self.sigma, strict=True)},

@@ -4,8 +4,9 @@ detector (`service.health`), the health published, captures written.
 Off the estimator's hot path: the estimator thread only appends a reference to each
 estimate to a bounded deque (`estimated`), the markers callback only appends the decoded
 measurement to another (`measured`); this thread wakes every `PERIOD` s, takes the
-measurements whose estimates exist (or that waited `PAIR_WAIT` s: nothing newer was
-commanded), pairs, updates the detector and the capture ring, and publishes through the
+measurements whose estimates exist (an estimate of inputs at least as new), or for which
+none will come (the estimator found no input waiting after the measurement arrived, or
+it waited `PAIR_WAIT` s), pairs, updates the detector and the capture ring, and publishes through the
 callbacks it was given.  Every buffer is fixed in size.
 """
 
@@ -33,9 +34,9 @@ HISTORY = 512
 INBOX = 4096
 #: the thread's period (s)
 PERIOD = 0.01
-#: a measurement newer than every estimate waits this long (s) for the estimate of its
-#: inputs, then pairs with the newest one (nothing newer was commanded)
-PAIR_WAIT = 0.05
+#: a measurement newer than every estimate waits at most this long (s) for the estimate
+#: of its inputs, then pairs with the newest one
+PAIR_WAIT = 0.5
 #: the health is published at least this often (Hz), and at once on a change of state
 HEALTH_RATE = 5.0
 #: share of an automatic capture's window before the drift began
@@ -56,8 +57,11 @@ class LiveHealth:
         self.capture_dir, self.capture_seconds = Path(capture_dir), capture_seconds
         self.capture_on_drift = capture_on_drift
         self._history: deque[tuple] = deque(maxlen=HISTORY)
+        #: monotonic time the estimator last found no command waiting (set by its thread)
+        self.idle_at = 0.0
         self._inbox: deque[tuple[float, MarkerObservation]] = deque(maxlen=INBOX)
         self.inbox_dropped = 0
+        self.unconverged = 0  # measurements paired with a not converged estimate, not judged
         self.ring = CaptureRing(n_joints)
         self._lock = threading.Lock()  # guards the detector and the model's measurement
         self._set_model(measurement, time_delay)
@@ -112,6 +116,9 @@ class LiveHealth:
 
     def process(self) -> None:
         """Pair and judge every measurement that can be paired now; publish; capture."""
+        # idle first, then the history: an estimate appended before the estimator went idle
+        # is then in the snapshot (the other order could pair with a stale estimate)
+        idle_at = self.idle_at
         snap = tuple(self._history)  # one C-level copy: the estimator may append meanwhile
         times = [h[0] for h in snap]
         now = time.monotonic()
@@ -120,8 +127,9 @@ class LiveHealth:
             while self._inbox:
                 arrived, obs = self._inbox[0]
                 t = obs.t - self.time_delay
-                if (not times or t > times[-1]) and now - arrived < PAIR_WAIT:
-                    break  # its estimate may still come
+                if (not times or t > times[-1]) and idle_at <= arrived \
+                        and now - arrived < PAIR_WAIT:
+                    break  # the estimate of its inputs may still come
                 self._inbox.popleft()
                 idx = bracket(times, t)
                 if idx is None:
@@ -129,8 +137,11 @@ class LiveHealth:
                 a, b = idx
                 est = interpolate(self._entry(snap[a]), self._entry(snap[b]), t,
                                   self._entry(snap[a - 1]) if a == b and a > 0 else None)
-                r = residuals(obs.tip, obs.markers, est, self.registration)
                 self.ring.add(obs.t, est.L, est.F, obs.tip, obs.markers, est.T)
+                if snap[a][1].status != "ok" or snap[b][1].status != "ok":
+                    self.unconverged += 1  # the solver's lag, not the model's: not judged
+                    continue
+                r = residuals(obs.tip, obs.markers, est, self.registration)
                 event = self.detector.update(obs.t, r, est)
                 if event is not None:
                     events.append(event)
@@ -191,4 +202,5 @@ class LiveHealth:
             rep = self.detector.report()
         rep["captures"] = list(self.captures)
         rep["inbox_dropped"] = self.inbox_dropped
+        rep["unconverged"] = self.unconverged
         return rep

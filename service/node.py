@@ -370,6 +370,7 @@ class Service:
         while not self._stop.is_set():
             sample = ring.try_recv()
             if sample is None:
+                self.health.idle_at = time.monotonic()  # every input so far is estimated
                 if self._validate_conflated(1):  # waiting: one conflated input, then look again
                     continue
                 if time.perf_counter() < hot_until:

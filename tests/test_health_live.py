@@ -1,0 +1,165 @@
+"""The closed loop against the live service over real Zenoh: a simulated robot whose
+physics changes mid-run (cable friction switching on; the cables' pretension creeping
+down); drift raised (health and once on errors), a capture, a diagnosis of it, the
+fitted model reloaded without a restart, the residual back down.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.health import query
+from clients.recording import read_recording
+from clients.sim import Pacer, RobotPublisher, trajectory
+from clients.sim_truth import measured_run
+from service import schema
+from solver import identify
+from solver.effects import NOMINAL
+from solver.measurement import Measurement, NoiseLevels
+from solver.model_file import model_toml
+from solver.params import RobotParams
+from solver.sqp import Estimator
+
+NOISE = 5e-5  # m, the simulated tracker's, and the model files'
+RATE = 50.0  # Hz: commands and measurements
+
+
+def cycle(p: RobotParams) -> tuple[np.ndarray, np.ndarray]:
+    """A pan then a tilt sweep, 0 -> 90° -> 0, 2 s each."""
+    parts = [trajectory(name, RATE, 2.0) for name in ("pan", "tilt")]
+    return np.vstack([t.commands(p) for t in parts]), np.vstack([t.F for t in parts])
+
+
+def publish(pub: RobotPublisher, L: np.ndarray, F: np.ndarray, tip: np.ndarray,
+            markers: np.ndarray) -> None:
+    pacer = Pacer(RATE)
+    for k in range(len(L)):
+        pub.force(F[k])
+        pub.lengths(L[k])
+        pub.markers(tip[k], markers[k])
+        pacer.wait()
+
+
+def fitted_accuracy(rec, params: RobotParams, effects, window: int = 25,
+                    margin: float = 1.2) -> NoiseLevels:
+    """The noise levels a fitted model file should state: what the fitted model, ticking
+    as the service runs it, leaves of the capture, as the worst RMS per coordinate over
+    windows of `window` samples (never below the tracker's noise), times `margin`.  The
+    effect library models friction more simply than the simulated robot has it (a capstan
+    law against per-hole stick-slip), so that is a few times the tracker noise, and the
+    misfit is not white: it comes back in the same phase of every sweep.  With the worst
+    window as the level, the health watches for a change from the fitted model's accuracy."""
+    est = Estimator(params, effects)
+    for _ in range(2):  # the second pass from the first's state, as the live robot runs on
+        ticks = [est.update(rec.L[k], rec.F[k]) for k in range(len(rec))]
+
+    def worst(r: np.ndarray) -> float:  # r (N, ..., 3): worst windowed RMS per coordinate
+        ms = np.nanmean(r.reshape(len(r), -1) ** 2, axis=1)
+        means = np.convolve(ms, np.ones(window) / window, mode="valid")
+        return max(NOISE, float(np.sqrt(means.max())))
+    tip = worst(rec.tip - np.array([e.tip for e in ticks]))
+    markers = worst(rec.markers - np.array([e.markers for e in ticks]))
+    return NoiseLevels(tip=margin * tip, markers=margin * markers)
+
+
+class Health:
+    """The published health messages, in a queue."""
+
+    def __init__(self, session, keys: schema.Keys) -> None:
+        self.q: queue.Queue = queue.Queue()
+        self._sub = session.declare_subscriber(
+            keys.health, lambda s: self.q.put(schema.decode_map(s.payload.to_bytes())))
+
+    def drain(self) -> list[dict]:
+        out = []
+        while not self.q.empty():
+            out.append(self.q.get())
+        return out
+
+
+@pytest.mark.parametrize("effect, value", [("cable_friction", 0.15), ("pretension", 3.5)])
+def test_a_change_is_caught_captured_diagnosed_and_reloaded(
+    service_factory, client_factory, tmp_path: Path, effect: str, value: float
+) -> None:
+    t_start = time.monotonic()
+    p = RobotParams()
+    known = Measurement(noise=NoiseLevels(tip=NOISE, markers=NOISE))
+    nominal = tmp_path / "nominal.toml"
+    nominal.write_text(model_toml(p, NOMINAL, "nominal", known))
+    svc = service_factory("--model", str(nominal), "--capture-dir", str(tmp_path / "captures"),
+                          "--capture-seconds", "4", "--no-capture-on-drift")
+    c = client_factory()
+    L, F = cycle(p)
+    clean, theta = measured_run(p, L, F, {}, noise=NOISE, seed=1)
+    changed, _ = measured_run(p, L, F, {effect: value}, noise=NOISE, seed=2, theta0=theta)
+    c.wait_ready()
+    health = Health(c.session, c.keys)
+    pub = RobotPublisher(c.session, c.keys.robot)
+    time.sleep(0.3)
+
+    publish(pub, L, F, clean.tip, clean.markers)  # 4 s as the model says
+    before = query(c.session, c.keys.health, None, 2.0)
+    assert before["state"] == "ok", before
+    assert before["residual"] < 1.5
+    t_switch = time.time()
+    publish(pub, L, F, changed.tip, changed.markers)  # the change
+    seen = health.drain()
+    drift = next((h for h in seen if h["state"] == "drift"), None)
+    assert drift is not None, [h["state"] for h in seen]
+    # since: the CUSUM's change point, the last sample its sum was 0, which may precede
+    # the change by the in-control excursion it was on (a few tenths of a second here)
+    assert drift["channel"] is not None and t_switch - 1.0 <= drift["since"] <= time.time()
+    assert drift["location"]["text"]
+    errors = []
+    while not c.errors.empty():
+        errors.append(c.errors.get())
+    drift_errors = [e for e in errors if "drift" in e["error"]]
+    assert len(drift_errors) == 1 and drift_errors[0]["key"] == c.keys.health
+    during = query(c.session, c.keys.health, None, 2.0)
+    assert during["state"] == "drift" and during["residual"] > 3.0
+
+    cap = query(c.session, c.keys.capture, {"seconds": 4.0}, 10.0)
+    assert cap["ok"], cap
+    rec = read_recording(cap["path"])
+    assert len(rec) >= 0.8 * 4 * RATE and rec.markers is not None
+    assert rec.t[0] >= t_switch - 0.1  # the changed part only
+
+    diag = identify.diagnose(p, rec, max_fit_samples=60)
+    fitted = tmp_path / "fitted.toml"
+    accuracy = fitted_accuracy(rec, diag.robot, diag.effects)
+    fitted.write_text(model_toml(diag.robot, diag.effects, "fitted",
+                                 Measurement(noise=accuracy)))
+    if effect == "cable_friction":
+        assert diag.effects.cable_friction > 0, diag.effects
+    else:
+        assert diag.robot.pretension == pytest.approx(value, rel=0.1), diag.robot
+    rel = query(c.session, c.keys.reload, {"model": str(fitted)}, 10.0)
+    assert rel["ok"] and rel["reloads"] == 1, rel
+    health.drain()
+    publish(pub, L, F, changed.tip, changed.markers)
+    after = query(c.session, c.keys.health, None, 2.0)
+    states = [h["state"] for h in health.drain()]
+    ch = drift["channel"]
+    metres = [h["channels"][ch] * h["noise"][ch] for h in (before, during, after)]
+    print(f"\n{effect} = {value}: {ch} residual {metres[0] * 1e6:.0f} µm before, "
+          f"{metres[1] * 1e6:.0f} µm after the change ({drift['location']['text']}), "
+          f"{metres[2] * 1e6:.0f} µm after reloading {diag.effects}, {diag.robot.pretension=:.3f} "
+          f"(noise stated {accuracy}); loop in {time.monotonic() - t_start:.0f} s")
+    changes = [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
+    print(f"health after the reload: {changes}; {after}")
+    assert "settling" in states and "drift" not in states
+    assert after["state"] == "ok" and after["residual"] < 1.5
+    if effect == "pretension":  # a change the estimator models exactly: at the noise floor
+        assert metres[2] < 1.5 * NOISE < 0.5 * metres[1]
+    # cable_friction: the fitted friction, ticking live with the default "holes" slide rule,
+    # leaves about what the nominal model did (docs/health.md, "The closed loop"): the
+    # health settles on the accuracy the file states, and the loop itself is what is tested
+    st = c.status()
+    assert st["model_path"] == str(fitted) and st["health"]["state"] == "ok"
+    assert svc.proc.poll() is None
+    pub.undeclare()
