@@ -109,10 +109,11 @@ class RobotPublisher:
         self.seq[name] = s + 1
         return s
 
-    def lengths(self, L: np.ndarray, T: np.ndarray | None = None) -> int:
-        """Publish a cable command (4,) m (and load-cell tensions (4,) N); returns its seq."""
+    def lengths(self, L: np.ndarray, T: np.ndarray | None = None, t: float | None = None) -> int:
+        """Publish a cable command (4,) m (and load-cell tensions (4,) N) stamped `t` (s,
+        default now); returns its seq."""
         seq = self._next("cable_lengths")
-        self._cable.put(schema.encode_cable_lengths(time.time(), seq, L, T))
+        self._cable.put(schema.encode_cable_lengths(time.time() if t is None else t, seq, L, T))
         return seq
 
     def force(self, F: np.ndarray, frame: str = "base", only_changes: bool = True) -> None:
@@ -122,9 +123,13 @@ class RobotPublisher:
         self._last_force = np.array(F, dtype=float)
         self._force.put(schema.encode_tip_force(time.time(), self._next("tip_force"), F, frame))
 
-    def markers(self, tip: np.ndarray | None, markers: np.ndarray | None) -> None:
-        """Publish a measured tip (3,) m and/or markers (n, 3) m (visualisation only)."""
-        self._markers.put(schema.encode_markers(time.time(), self._next("markers"), tip, markers))
+    def markers(self, tip: np.ndarray | None, markers: np.ndarray | None,
+                t: float | None = None) -> None:
+        """Publish a measured tip (3,) m and/or markers (n, 3) m, stamped `t` (s, default
+        now): the time the tracker saw them, which the live health pairs with the
+        estimate for that time's inputs."""
+        self._markers.put(schema.encode_markers(time.time() if t is None else t,
+                                                self._next("markers"), tip, markers))
 
     def undeclare(self) -> None:
         for pub in (self._cable, self._force, self._markers):

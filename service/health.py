@@ -7,7 +7,7 @@ the two estimates whose `input_t` bracket t_m - τ (τ the model's time delay), 
 interpolated (`bracket`, `interpolate`).  Per channel c (the tip, each marker i = 1..n) the residual
 r_c = measured - estimated (3,) m is normalised by the channel's noise σ_c (m per
 coordinate, from the model file's `[measurement.noise]`, else learned during settling
-as the robust σ of white noise on a slowly varying signal, `solver.identify.robust_sigma`).
+as the robust σ of white noise on a slowly varying signal, `solver.diagnosis.noise.robust_sigma`).
 
 Detector.  With the model right, z_c = |r_c|²/σ_c² is χ² with 3 degrees of freedom (mean
 3).  A one-sided CUSUM per channel,
@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from solver.identify import robust_sigma
+from solver.diagnosis.noise import robust_sigma
 from solver.measurement import NoiseLevels, Registration
 
 #: degrees of freedom of one channel's residual (x, y, z)
@@ -54,6 +54,9 @@ DESIGN_SHIFT = 2.0
 K_REF = DOF + DESIGN_SHIFT**2 / 2
 #: most that one sample may add to a CUSUM (a tracker glitch is one sample)
 Z_CLIP = 40.0
+#: the reported residual (RMS / σ per coordinate) at which z's mean is K: above it the
+#: CUSUM gathers evidence of a drift (drawn as the residual's threshold in Rerun)
+RESIDUAL_THRESHOLD = math.sqrt(K_REF / DOF)
 #: in-control average run length per channel (samples to a false alarm on noise alone)
 ARL0_TARGET = 1e8
 #: the CUSUM threshold: `cusum_threshold(ARL0_TARGET)` (48.2, ARL₀ 1.0e8), rounded up;

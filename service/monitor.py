@@ -46,14 +46,18 @@ PRE_DRIFT = 0.25
 class LiveHealth:
     """Pairs measurements with estimates in a thread of its own; see the module doc.
 
-    `publish(report)` sends the health message, `error(text)` one message on `errors`.
+    `publish(report)` sends the health message, `error(text)` one message on `errors`,
+    `show(seq, t, report)` (optional) draws it at the newest judged estimate's seq and
+    measurement time t.
     """
 
     def __init__(self, n_joints: int, measurement: Measurement, time_delay: float,
                  publish: Callable[[dict[str, Any]], None], error: Callable[[str], None],
-                 capture_dir: Path, capture_seconds: float, capture_on_drift: bool) -> None:
+                 capture_dir: Path, capture_seconds: float, capture_on_drift: bool,
+                 show: Callable[[int, float, dict[str, Any]], None] | None = None) -> None:
         self.n = n_joints
-        self._publish, self._error = publish, error
+        self._publish, self._error, self._show = publish, error, show
+        self._shown: tuple[int, float] | None = None  # (estimate seq, t) last judged
         self.capture_dir, self.capture_seconds = Path(capture_dir), capture_seconds
         self.capture_on_drift = capture_on_drift
         self._history: deque[tuple] = deque(maxlen=HISTORY)
@@ -87,9 +91,10 @@ class LiveHealth:
 
     # -- fed by other threads (cheap) ---------------------------------------------------------
     def estimated(self, input_t: float, est: Estimate, L: np.ndarray, F: np.ndarray,
-                  frame: str, T: np.ndarray | None) -> None:
-        """The estimator thread's one call per tick: a reference appended, nothing computed."""
-        self._history.append((input_t, est, L, F, frame, T))
+                  frame: str, T: np.ndarray | None, seq: int) -> None:
+        """The estimator thread's one call per tick: a reference appended, nothing computed
+        (`seq`: the estimate's seq on estimate/shape)."""
+        self._history.append((input_t, est, L, F, frame, T, seq))
 
     def measured(self, obs: MarkerObservation) -> None:
         """A validated measurement (markers callback)."""
@@ -143,6 +148,7 @@ class LiveHealth:
                     continue
                 r = residuals(obs.tip, obs.markers, est, self.registration)
                 event = self.detector.update(obs.t, r, est)
+                self._shown = (snap[b][6], obs.t)
                 if event is not None:
                     events.append(event)
             timeout = self.detector.check_timeout(time.time())
@@ -162,7 +168,7 @@ class LiveHealth:
 
     @staticmethod
     def _entry(h: tuple) -> Estimated:
-        input_t, est, L, F, frame, T = h
+        input_t, est, L, F, frame, T, _ = h
         F_base = est.tip_rotation @ F if frame == "tip" else F
         return Estimated(input_t, est.tip, est.markers, est.joint_angles, est.tensions, L,
                          F_base, T)
@@ -170,6 +176,8 @@ class LiveHealth:
     def _send(self, report: dict[str, Any]) -> None:
         self._last_publish = time.monotonic()
         self._publish(report)
+        if self._show is not None and self._shown is not None:
+            self._show(*self._shown, report)
 
     def _on_drift(self, event: dict[str, Any]) -> None:
         loc = event["location"]

@@ -53,6 +53,7 @@ from . import schema
 from .config import ZenohOptions, model_name
 from .conflation import LatestWins
 from .election import Election
+from .health import RESIDUAL_THRESHOLD
 from .monitor import LiveHealth
 from .schema import CableCommand, Keys, SchemaError, TipForce
 
@@ -144,7 +145,7 @@ class Service:
         self.health = LiveHealth(
             config.params.n_joints, config.measurement, config.effects.time_delay,
             self._publish_health, self._health_error, Path(config.capture_dir),
-            config.capture_seconds, config.capture_on_drift)
+            config.capture_seconds, config.capture_on_drift, self._show_health)
         self._lock = threading.Lock()  # guards the force, the seq guard and the counters
         self._force_lock = threading.Lock()  # one drainer of the force ring at a time, in order
         self._force: TipForce | None = None
@@ -453,7 +454,7 @@ class Service:
         self.latency.add(latency)
         self.service_time.add(done - arrived)
         self.solve_time.add(est.solve_time)
-        self.health.estimated(input_t, est, cmd.lengths, F, frame, cmd.tensions)
+        self.health.estimated(input_t, est, cmd.lengths, F, frame, cmd.tensions, self._estimated - 1)
         if self.viz is not None:
             self.viz.submit(cmd, est, latency)
 
@@ -526,6 +527,14 @@ class Service:
     def _publish_health(self, report: dict[str, Any]) -> None:
         if self.active and self._session is not None:
             self._health_pub.put(schema.encode_map(report))
+
+    def _show_health(self, seq: int, t: float, report: dict[str, Any]) -> None:
+        """Rerun: the residual / noise, the level above which the CUSUM gathers evidence
+        (√(K/3), same unit) and the state."""
+        if self.viz is not None:
+            residual = report["residual"]
+            self.viz.submit_health(seq, t, float("nan") if residual is None else residual,
+                                   RESIDUAL_THRESHOLD, report["state"])
 
     def _health_error(self, text: str) -> None:
         if self.active and self._session is not None:

@@ -18,12 +18,16 @@ from clients.recording import read_recording
 from clients.sim import Pacer, RobotPublisher, trajectory
 from clients.sim_truth import measured_run
 from service import schema
-from solver import identify
+from service.health import RESIDUAL_THRESHOLD
+from service.viz import HEALTH_RESIDUAL, HEALTH_STATE, HEALTH_THRESHOLD
+from solver.diagnosis.pipeline import diagnose
+from solver.diagnosis.registration import as_registration
 from solver.effects import NOMINAL
 from solver.measurement import Measurement, NoiseLevels
 from solver.model_file import model_toml
 from solver.params import RobotParams
 from solver.sqp import Estimator
+from tests.rrd import column, read_entities
 
 NOISE = 5e-5  # m, the simulated tracker's, and the model files'
 RATE = 50.0  # Hz: commands and measurements
@@ -40,8 +44,9 @@ def publish(pub: RobotPublisher, L: np.ndarray, F: np.ndarray, tip: np.ndarray,
     pacer = Pacer(RATE)
     for k in range(len(L)):
         pub.force(F[k])
-        pub.lengths(L[k])
-        pub.markers(tip[k], markers[k])
+        t = time.time()  # the tracker saw the state of this command: one time for both
+        pub.lengths(L[k], t=t)
+        pub.markers(tip[k], markers[k], t=t)
         pacer.wait()
 
 
@@ -102,9 +107,10 @@ def test_a_change_is_caught_captured_diagnosed_and_reloaded(
     pub = RobotPublisher(c.session, c.keys.robot)
     time.sleep(0.3)
 
+    t_publish = time.time()
     publish(pub, L, F, clean.tip, clean.markers)  # 4 s as the model says
     before = query(c.session, c.keys.health, None, 2.0)
-    assert before["state"] == "ok", before
+    assert before["state"] == "ok", (before["since"] - t_publish, before, c.status()["counters"])
     assert before["residual"] < 1.5
     t_switch = time.time()
     publish(pub, L, F, changed.tip, changed.markers)  # the change
@@ -129,11 +135,13 @@ def test_a_change_is_caught_captured_diagnosed_and_reloaded(
     assert len(rec) >= 0.8 * 4 * RATE and rec.markers is not None
     assert rec.t[0] >= t_switch - 0.1  # the changed part only
 
-    diag = identify.diagnose(p, rec, max_fit_samples=60)
+    diag = diagnose(p, rec, max_fit_samples=60)
     fitted = tmp_path / "fitted.toml"
     accuracy = fitted_accuracy(rec, diag.robot, diag.effects)
+    # as `hrm diagnose --model-out` writes it (robot, effects, the tracker registration),
+    # with the fitted model's accuracy as the noise level (see fitted_accuracy)
     fitted.write_text(model_toml(diag.robot, diag.effects, "fitted",
-                                 Measurement(noise=accuracy)))
+                                 Measurement(as_registration(diag.registration), accuracy)))
     if effect == "cable_friction":
         assert diag.effects.cable_friction > 0, diag.effects
     else:
@@ -163,3 +171,37 @@ def test_a_change_is_caught_captured_diagnosed_and_reloaded(
     assert st["model_path"] == str(fitted) and st["health"]["state"] == "ok"
     assert svc.proc.poll() is None
     pub.undeclare()
+
+
+def test_rerun_shows_residual_threshold_and_state(
+    service_factory, client_factory, tmp_path: Path
+) -> None:
+    """With --rerun FILE.rrd the health reaches the file: residual and its threshold as
+    series at estimate seqs, the state as text where it changes (ok, then drift)."""
+    p = RobotParams()
+    nominal = tmp_path / "nominal.toml"
+    nominal.write_text(model_toml(p, NOMINAL, "nominal",
+                                  Measurement(noise=NoiseLevels(tip=NOISE, markers=NOISE))))
+    rrd = tmp_path / "live.rrd"
+    svc = service_factory("--model", str(nominal), "--rerun", str(rrd), "--no-capture-on-drift")
+    c = client_factory()
+    L, F = cycle(p)
+    clean, theta = measured_run(p, L, F, {}, noise=NOISE, seed=1)
+    crept, _ = measured_run(p, L, F, {"pretension": 3.5}, noise=NOISE, seed=2, theta0=theta)
+    c.wait_ready()
+    pub = RobotPublisher(c.session, c.keys.robot)
+    time.sleep(0.3)
+    publish(pub, L, F, clean.tip, clean.markers)
+    publish(pub, L, F, crept.tip, crept.markers)
+    assert query(c.session, c.keys.health, None, 2.0)["state"] == "drift"
+    pub.undeclare()
+    assert svc.stop() == 0
+    ent = read_entities(rrd)
+    states = [s[0] for s in column(ent[f"/{HEALTH_STATE}"], "TextLog:text")]
+    assert states[-2:] == ["ok", "drift"], states
+    residual = [v[0] for v in column(ent[f"/{HEALTH_RESIDUAL}"], "Scalars:scalars")]
+    threshold = [v[0] for v in column(ent[f"/{HEALTH_THRESHOLD}"], "Scalars:scalars")]
+    assert len(residual) >= 10 and threshold[-1] == pytest.approx(RESIDUAL_THRESHOLD)
+    assert residual[-1] > RESIDUAL_THRESHOLD > min(r for r in residual if r == r)
+    seqs = column(ent[f"/{HEALTH_RESIDUAL}"], "seq")
+    assert seqs == sorted(seqs) and max(seqs) < 2 * len(L)  # estimate seqs
