@@ -153,18 +153,41 @@ class Pacer:
 
 
 def publish_trajectory(pub: RobotPublisher, p: RobotParams, traj: Trajectory, rate: float,
-                       repeat: int = 1) -> int:
-    """Publish force then command for each sample at `rate` Hz; returns the commands sent."""
+                       repeat: int = 1, measured: dict[int, tuple[np.ndarray, np.ndarray]] | None = None
+                       ) -> int:
+    """Publish force then command for each sample at `rate` Hz, and the tracker's tip and
+    markers after the commands of `measured` (index over all passes -> (tip, markers)),
+    stamped with their command's time; returns the commands sent."""
     L = traj.commands(p)
     pacer = Pacer(rate)
     sent = 0
     for _ in range(repeat):
         for k in range(len(traj.t)):
             pub.force(traj.F[k])
-            pub.lengths(L[k])
+            t = time.time()
+            pub.lengths(L[k], t=t)
+            if measured is not None and sent in measured:
+                pub.markers(*measured[sent], t=t)
             sent += 1
             pacer.wait()
     return sent
+
+
+def tracker_readings(p: RobotParams, traj: Trajectory, args: argparse.Namespace
+                     ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """`--measure`: the true robot's tip and markers at --measure-rate over all passes,
+    with the --effect physics from --effect-at s on (`clients.sim_truth`)."""
+    from clients.sim_truth import measured_run, parse_effects
+    L, F = traj.commands(p), traj.F
+    n = len(traj.t) * args.repeat
+    every = max(1, round(args.rate / args.measure_rate))
+    idx = np.arange(0, n, every)
+    on_from = int(np.searchsorted(idx, args.effect_at * args.rate))
+    print(f"hrm sim: simulating the tracker: {len(idx)} readings "
+          f"({', '.join(args.effect) or 'nominal'} from {args.effect_at:g} s)", flush=True)
+    m, _ = measured_run(p, L[idx % len(L)], F[idx % len(L)], parse_effects(args.effect),
+                        on_from=on_from, noise=args.tracker_noise)
+    return {int(i): (m.tip[j], m.markers[j]) for j, i in enumerate(idx)}
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -180,6 +203,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--repeat", type=int, default=1, metavar="N", help="passes (default: 1)")
     p.add_argument("--robot", default=schema.DEFAULT_ROBOT, help="robot id (default: %(default)s)")
     p.add_argument("--robot-toml", metavar="FILE", default=None, help="robot parameters TOML")
+    p.add_argument("--measure", action="store_true",
+                   help="also publish what a tracker sees on sensor/markers (the true robot of "
+                        "solver.generate, with --effect physics), for the live health")
+    p.add_argument("--measure-rate", type=float, default=100.0, metavar="HZ",
+                   help="tracker readings per second (default: %(default)s)")
+    p.add_argument("--tracker-noise", type=float, default=5e-5, metavar="M",
+                   help="tracker noise per coordinate (default: %(default)s m)")
+    p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
+                   help="hidden physics of the tracked robot, as hrm generate's (repeatable), "
+                        "e.g. cable_friction=0.15")
+    p.add_argument("--effect-at", type=float, default=0.0, metavar="S",
+                   help="the --effect physics switches on this many seconds in (default: 0)")
     add_zenoh_arguments(p, "client")
     p.set_defaults(func=run)
 
@@ -193,11 +228,12 @@ def open_session(args: argparse.Namespace) -> zenoh.Session:
 def run(args: argparse.Namespace) -> int:
     params = load_model(args.robot_toml)[0] if args.robot_toml else RobotParams()
     traj = trajectory(args.trajectory, args.rate, args.duration)
+    measured = tracker_readings(params, traj, args) if args.measure else None
     with open_session(args) as session:
         pub = RobotPublisher(session, args.robot)
         time.sleep(0.3)  # let the subscription declarations arrive
         t0 = time.perf_counter()
-        sent = publish_trajectory(pub, params, traj, args.rate, args.repeat)
+        sent = publish_trajectory(pub, params, traj, args.rate, args.repeat, measured)
         elapsed = time.perf_counter() - t0
         pub.undeclare()
     print(f"hrm sim: {args.trajectory}: {sent} commands in {elapsed:.2f} s "

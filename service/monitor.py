@@ -65,7 +65,7 @@ class LiveHealth:
         self.idle_at = 0.0
         self._inbox: deque[tuple[float, MarkerObservation]] = deque(maxlen=INBOX)
         self.inbox_dropped = 0
-        self.unconverged = 0  # measurements paired with a not converged estimate, not judged
+        self.unconverged = 0  # measurements paired with a not converged estimate
         self.ring = CaptureRing(n_joints)
         self._lock = threading.Lock()  # guards the detector and the model's measurement
         self._set_model(measurement, time_delay)
@@ -144,8 +144,7 @@ class LiveHealth:
                                   self._entry(snap[a - 1]) if a == b and a > 0 else None)
                 self.ring.add(obs.t, est.L, est.F, obs.tip, obs.markers, est.T)
                 if snap[a][1].status != "ok" or snap[b][1].status != "ok":
-                    self.unconverged += 1  # the solver's lag, not the model's: not judged
-                    continue
+                    self.unconverged += 1  # judged all the same: the model as it is served
                 r = residuals(obs.tip, obs.markers, est, self.registration)
                 event = self.detector.update(obs.t, r, est)
                 self._shown = (snap[b][6], obs.t)
