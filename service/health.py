@@ -393,6 +393,7 @@ class HealthMonitor:
             if len(self._settling) < self.settle:
                 return event
             self._learn()
+            self._onset[:], self._onset_t[:] = self.samples, t  # the detector starts here
             event = self._set("ok", t, None)
         z = np.einsum("ij,ij->i", r, r) / self.sigma**2
         self.context.add(z, est)

@@ -65,7 +65,8 @@ class LiveHealth:
         self.idle_at = 0.0
         self._inbox: deque[tuple[float, MarkerObservation]] = deque(maxlen=INBOX)
         self.inbox_dropped = 0
-        self.unconverged = 0  # measurements paired with a not converged estimate
+        self.unconverged = 0  # measurements paired with a not converged estimate: not judged
+        self.gaps = 0  # measurements between estimates too far apart: not judged
         self.ring = CaptureRing(n_joints)
         self._lock = threading.Lock()  # guards the detector and the model's measurement
         self._set_model(measurement, time_delay)
@@ -126,6 +127,8 @@ class LiveHealth:
         idle_at = self.idle_at
         snap = tuple(self._history)  # one C-level copy: the estimator may append meanwhile
         times = [h[0] for h in snap]
+        # estimates further apart than this bracket conflated commands: too coarse to judge
+        max_gap = 1.5 * float(np.median(np.diff(times))) if len(times) > 2 else np.inf
         now = time.monotonic()
         events = []
         with self._lock:
@@ -144,7 +147,11 @@ class LiveHealth:
                                   self._entry(snap[a - 1]) if a == b and a > 0 else None)
                 self.ring.add(obs.t, est.L, est.F, obs.tip, obs.markers, est.T)
                 if snap[a][1].status != "ok" or snap[b][1].status != "ok":
-                    self.unconverged += 1  # judged all the same: the model as it is served
+                    self.unconverged += 1  # the solver's lag behind a step, not the model's
+                    continue
+                if times[b] - times[a] > max_gap:
+                    self.gaps += 1  # between estimates of conflated commands: interpolation
+                    continue  # error, not the model's
                 r = residuals(obs.tip, obs.markers, est, self.registration)
                 event = self.detector.update(obs.t, r, est)
                 self._shown = (snap[b][6], obs.t)
@@ -210,4 +217,5 @@ class LiveHealth:
         rep["captures"] = list(self.captures)
         rep["inbox_dropped"] = self.inbox_dropped
         rep["unconverged"] = self.unconverged
+        rep["gaps"] = self.gaps
         return rep

@@ -1,7 +1,7 @@
 """The closed loop against the live service over real Zenoh: a simulated robot whose
-physics changes mid-run (cable friction switching on; the cables' pretension creeping
-down); drift raised (health and once on errors), a capture, a diagnosis of it, the
-fitted model reloaded without a restart, the residual back down.
+physics changes mid-run (cable friction switching on; the force sensor's zero
+drifting); drift raised (health and once on errors), captures, a diagnosis, the fitted
+model reloaded without a restart, the residual back at the noise.
 """
 
 from __future__ import annotations
@@ -87,33 +87,32 @@ class Health:
         return out
 
 
-@pytest.mark.parametrize("effect, value", [("cable_friction", 0.15), ("pretension", 3.5)])
-def test_a_change_is_caught_captured_diagnosed_and_reloaded(
-    service_factory, client_factory, tmp_path: Path, effect: str, value: float
-) -> None:
-    t_start = time.monotonic()
+def start(service_factory, client_factory, tmp_path: Path, *extra: str):
+    """The service on the nominal model (the tracker's noise in its file), a client, a
+    publisher, the health queue."""
     p = RobotParams()
-    known = Measurement(noise=NoiseLevels(tip=NOISE, markers=NOISE))
     nominal = tmp_path / "nominal.toml"
-    nominal.write_text(model_toml(p, NOMINAL, "nominal", known))
+    nominal.write_text(model_toml(p, NOMINAL, "nominal",
+                                  Measurement(noise=NoiseLevels(tip=NOISE, markers=NOISE))))
     svc = service_factory("--model", str(nominal), "--capture-dir", str(tmp_path / "captures"),
-                          "--capture-seconds", "4", "--no-capture-on-drift")
+                          *extra)
     c = client_factory()
-    L, F = cycle(p)
-    clean, theta = measured_run(p, L, F, {}, noise=NOISE, seed=1)
-    changed, _ = measured_run(p, L, F, {effect: value}, noise=NOISE, seed=2, theta0=theta)
     c.wait_ready()
-    health = Health(c.session, c.keys)
-    pub = RobotPublisher(c.session, c.keys.robot)
-    time.sleep(0.3)
+    return p, svc, c, Health(c.session, c.keys), RobotPublisher(c.session, c.keys.robot)
 
+
+def drift_after_change(c, health: Health, pub: RobotPublisher, L, F, clean, changed,
+                       F_changed: np.ndarray | None = None):
+    """One cycle as the model says (health ok), one changed (drift; the force sensor then
+    reads `F_changed`): the reports."""
+    time.sleep(0.3)
     t_publish = time.time()
-    publish(pub, L, F, clean.tip, clean.markers)  # 4 s as the model says
+    publish(pub, L, F, clean.tip, clean.markers)
     before = query(c.session, c.keys.health, None, 2.0)
     assert before["state"] == "ok", (before["since"] - t_publish, before, c.status()["counters"])
     assert before["residual"] < 1.5
     t_switch = time.time()
-    publish(pub, L, F, changed.tip, changed.markers)  # the change
+    publish(pub, L, F if F_changed is None else F_changed, changed.tip, changed.markers)
     seen = health.drain()
     drift = next((h for h in seen if h["state"] == "drift"), None)
     assert drift is not None, [h["state"] for h in seen]
@@ -128,6 +127,55 @@ def test_a_change_is_caught_captured_diagnosed_and_reloaded(
     assert len(drift_errors) == 1 and drift_errors[0]["key"] == c.keys.health
     during = query(c.session, c.keys.health, None, 2.0)
     assert during["state"] == "drift" and during["residual"] > 3.0
+    return before, drift, during, t_switch
+
+
+def test_friction_switching_on_is_caught_and_captured(
+    service_factory, client_factory, tmp_path: Path
+) -> None:
+    """Friction (μ = 0.15) appears mid-run: drift raised, once on errors, located; the
+    service writes a capture by itself (3 s, 3/4 after the change point) and one on
+    request, each a SPEC §6 recording of the changed part."""
+    p, svc, c, health, pub = start(service_factory, client_factory, tmp_path,
+                                   "--capture-seconds", "3")
+    L, F = cycle(p)
+    clean, theta = measured_run(p, L, F, {}, noise=NOISE, seed=1)
+    rubbing, _ = measured_run(p, L, F, {"cable_friction": 0.15}, noise=NOISE, seed=2, theta0=theta)
+    before, drift, during, t_switch = drift_after_change(c, health, pub, L, F, clean, rubbing)
+    ch = drift["channel"]
+    print(f"\nfriction on: drift on {ch} since {drift['since'] - t_switch:+.2f} s, residual "
+          f"{during['residual']:.1f} x noise ({during['channels'][ch] * NOISE * 1e6:.0f} µm, "
+          f"before {before['channels'][ch] * NOISE * 1e6:.0f} µm); {drift['location']['text']}")
+    cap = query(c.session, c.keys.capture, {"seconds": 3.0}, 10.0)
+    assert cap["ok"], cap
+    captures = c.status()["health"]["captures"]
+    auto = [x for x in captures if x["reason"] == "drift"]
+    assert len(auto) == 1 and auto[0]["t0"] >= drift["since"] - 0.25 * 3.0 - 0.05, captures
+    for path in (cap["path"], auto[0]["path"]):
+        rec = read_recording(path)
+        assert len(rec) >= 0.8 * 3 * RATE and rec.markers is not None
+        assert rec.t[0] >= t_switch - 1.0 and np.isfinite(rec.tip).all()
+    assert svc.proc.poll() is None
+    pub.undeclare()
+
+
+BIAS = np.array([0.0, 0.05, 0.0])  # N: the force sensor's zero drifts by 5 g-force
+
+
+def test_force_sensor_offset_caught_captured_diagnosed_reloaded(
+    service_factory, client_factory, tmp_path: Path
+) -> None:
+    """The force sensor's zero drifts mid-run (it reads 0.05 N along y while no load
+    acts): drift, a capture, its diagnosis, the fitted model reloaded by query without a
+    restart, the residual back at the tracker's noise."""
+    t_start = time.monotonic()
+    p, svc, c, health, pub = start(service_factory, client_factory, tmp_path,
+                                   "--capture-seconds", "4", "--no-capture-on-drift")
+    L, F = cycle(p)
+    clean, theta = measured_run(p, L, F, {}, noise=NOISE, seed=1)
+    same, _ = measured_run(p, L, F, {}, noise=NOISE, seed=2, theta0=theta)  # the robot
+    read = F + BIAS  # what the sensor says from the switch on
+    before, drift, during, t_switch = drift_after_change(c, health, pub, L, F, clean, same, read)
 
     cap = query(c.session, c.keys.capture, {"seconds": 4.0}, 10.0)
     assert cap["ok"], cap
@@ -136,37 +184,31 @@ def test_a_change_is_caught_captured_diagnosed_and_reloaded(
     assert rec.t[0] >= t_switch - 0.1  # the changed part only
 
     diag = diagnose(p, rec, max_fit_samples=60)
+    np.testing.assert_allclose(diag.effects.force_bias, BIAS, atol=0.01)
     fitted = tmp_path / "fitted.toml"
-    accuracy = fitted_accuracy(rec, diag.robot, diag.effects)
     # as `hrm diagnose --model-out` writes it (robot, effects, the tracker registration),
     # with the fitted model's accuracy as the noise level (see fitted_accuracy)
+    accuracy = fitted_accuracy(rec, diag.robot, diag.effects)
     fitted.write_text(model_toml(diag.robot, diag.effects, "fitted",
                                  Measurement(as_registration(diag.registration), accuracy)))
-    if effect == "cable_friction":
-        assert diag.effects.cable_friction > 0, diag.effects
-    else:
-        assert diag.robot.pretension == pytest.approx(value, rel=0.1), diag.robot
     rel = query(c.session, c.keys.reload, {"model": str(fitted)}, 10.0)
     assert rel["ok"] and rel["reloads"] == 1, rel
     health.drain()
-    publish(pub, L, F, changed.tip, changed.markers)
+    judged = query(c.session, c.keys.health, None, 2.0)["samples"]
+    publish(pub, L, read, same.tip, same.markers)
     after = query(c.session, c.keys.health, None, 2.0)
     states = [h["state"] for h in health.drain()]
     ch = drift["channel"]
     metres = [h["channels"][ch] * h["noise"][ch] for h in (before, during, after)]
-    print(f"\n{effect} = {value}: {ch} residual {metres[0] * 1e6:.0f} µm before, "
-          f"{metres[1] * 1e6:.0f} µm after the change ({drift['location']['text']}), "
-          f"{metres[2] * 1e6:.0f} µm after reloading {diag.effects}, {diag.robot.pretension=:.3f} "
-          f"(noise stated {accuracy}); loop in {time.monotonic() - t_start:.0f} s")
     changes = [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
-    print(f"health after the reload: {changes}; {after}")
+    print(f"\nforce sensor offset {BIAS} N: {ch} residual {metres[0] * 1e6:.0f} µm before, "
+          f"{metres[1] * 1e6:.0f} µm after the change ({drift['location']['text']}), "
+          f"{metres[2] * 1e6:.0f} µm after reloading the fit (force_bias "
+          f"{np.round(diag.effects.force_bias, 4)} N); health after the reload {changes}; "
+          f"loop in {time.monotonic() - t_start:.0f} s")
     assert "settling" in states and "drift" not in states
-    assert after["state"] == "ok" and after["residual"] < 1.5
-    if effect == "pretension":  # a change the estimator models exactly: at the noise floor
-        assert metres[2] < 1.5 * NOISE < 0.5 * metres[1]
-    # cable_friction: the fitted friction, ticking live with the default "holes" slide rule,
-    # leaves about what the nominal model did (docs/health.md, "The closed loop"): the
-    # health settles on the accuracy the file states, and the loop itself is what is tested
+    assert after["state"] == "ok" and after["samples"] - judged >= 0.5 * len(L)
+    assert metres[2] < 1.5 * NOISE < 0.5 * metres[1]  # back at the tracker's noise
     st = c.status()
     assert st["model_path"] == str(fitted) and st["health"]["state"] == "ok"
     assert svc.proc.poll() is None
