@@ -130,6 +130,7 @@ def drift_after_change(c, health: Health, pub: RobotPublisher, L, F, clean, chan
     return before, drift, during, t_switch
 
 
+@pytest.mark.slow
 def test_friction_switching_on_is_caught_and_captured(
     service_factory, client_factory, tmp_path: Path
 ) -> None:
@@ -162,6 +163,7 @@ def test_friction_switching_on_is_caught_and_captured(
 BIAS = np.array([0.0, 0.05, 0.0])  # N: the force sensor's zero drifts by 5 g-force
 
 
+@pytest.mark.slow
 def test_force_sensor_offset_caught_captured_diagnosed_reloaded(
     service_factory, client_factory, tmp_path: Path
 ) -> None:
