@@ -210,3 +210,23 @@ def test_capture_ring_writes_a_spec_recording_and_stays_bounded(tmp_path) -> Non
 
 def test_k_ref_is_between_noise_and_the_design_shift() -> None:
     assert DOF < K_REF < DOF + 2.0**2
+
+
+def test_status_and_health_lines_say_state_channel_and_location() -> None:
+    from clients.health import health_line, parse_seconds
+    from clients.status import summary_line
+
+    rng = np.random.default_rng(4)
+    mon = HealthMonitor(N, NoiseLevels(tip=SIGMA, markers=SIGMA))
+    for k, r in enumerate(noise(rng, 500)):
+        if k >= 300:
+            r[0] += 1e-3
+        mon.update(1.8e9 + k * 1e-3, r, still(F=0.1 * (k >= 300)))
+    line = health_line(mon.report())
+    assert line.startswith("drift on tip since ") and "× noise" in line
+    assert "tip: residual" in line.splitlines()[1]
+    st = {"config": {"robot": "r"}, "model": "nominal", "input": {"state": "fresh"},
+          "counters": {"received": 1, "estimated": 1, "dropped": 0, "rejected": 0},
+          "latency": {}, "health": mon.report()}
+    assert "health: drift on tip" in summary_line(st)
+    assert [parse_seconds(x) for x in ("30s", "2m", "500ms", "4")] == [30.0, 120.0, 0.5, 4.0]

@@ -313,7 +313,11 @@ def test_the_rrd_carries_the_layout_and_the_tip_error(service_factory, client_fa
     shapes = drive(c, 40)  # a measured tip (the estimate's own) after commands 0, 10, 20, 30
     assert svc.stop() == 0
     layouts = read_layouts(rrd)
-    assert len(layouts) == 2  # at start, and when the first measured tip came
+    # at start, when the first measured tip came, and at the service's first health report
+    # (its monitor judges the same tips: service.monitor)
+    assert len(layouts) == 3
+    assert view_of(layouts[2], "model health (residual / noise)")
+    layouts = layouts[:2]
     for layout in layouts:
         assert layout["kind"] == "horizontal" and layout["shares"] == [2.0, 1.0]
         robot, plots = layout["children"]
