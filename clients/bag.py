@@ -46,6 +46,7 @@ from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
 from tqdm import tqdm
 
+from clients.bag_options import ALIGNMENTS, ROLES
 from service import ros_types as ros
 from service.schema import SchemaError
 from solver.recording import Recording
@@ -56,20 +57,10 @@ POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 TRACKER_FRAME = "tracker"
 #: a silence longer than this many median spacings of a stream holds its last value
 HOLD_AFTER = 10.0
-#: ways to align the inputs to the measurement times, the default first
-ALIGNMENTS = ("interpolate", "hold")
-#: the roles of the topics a bag is read by, in `--topics` order
-ROLES = ("cable_lengths", "tip_force", "tip_measured", "markers_measured")
 #: QoS rosbag2 records for each topic (reliable, keep last 10, volatile), so `ros2 bag play` offers it
 _QOS = ("- history: 1\n  depth: 10\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 0\n"
         "    nsec: 0\n  lifespan:\n    sec: 0\n    nsec: 0\n  liveliness: 1\n"
         "  liveliness_lease_duration:\n    sec: 0\n    nsec: 0\n  avoid_ros_namespace_conventions: false\n")
-
-
-def is_bag(path: str | Path) -> bool:
-    """True for an MCAP file or a rosbag2 directory (metadata.yaml); CSV otherwise."""
-    p = Path(path)
-    return p.suffix == ".mcap" or (p.is_dir() and (p / "metadata.yaml").exists())
 
 
 @dataclass(frozen=True)
@@ -94,22 +85,6 @@ class BagTopics:
                                  f"got {spec!r}")
             names[role] = topic if topic.startswith("/") else f"/{topic}"
         return cls(**names)
-
-
-def add_bag_arguments(p: argparse.ArgumentParser, align: bool = False) -> None:
-    """The options that name a bag's topics (`--ros-namespace`, `--topics`), and with
-    `align` how its inputs are aligned to the measurements (`--align`)."""
-    g = p.add_argument_group("rosbag2 (.mcap) recordings")
-    if align:
-        g.add_argument("--align", choices=ALIGNMENTS, default=ALIGNMENTS[0],
-                       help="inputs at each measurement time: interpolated linearly between the "
-                            "messages around it, or the newest one held (default: %(default)s; "
-                            "see docs/rosbag.md)")
-    g.add_argument("--ros-namespace", default="", metavar="NS",
-                   help="ROS namespace of the documented topics (default: none)")
-    g.add_argument("--topics", nargs="+", default=(), metavar="ROLE=TOPIC",
-                   help=f"topic of a role, replacing the documented name; roles: {', '.join(ROLES)} "
-                        "(e.g. tip_measured=/tracker/tip)")
 
 
 def bag_topics(args: argparse.Namespace) -> BagTopics:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.bag import add_bag_arguments, bag_topics, is_bag, read_bag
+from clients.bag_options import add_bag_arguments, is_bag
 from clients.recording import read_recording
 from solver.diagnosis.fit import Fit
 from solver.diagnosis.pipeline import Diagnosis, diagnose
@@ -241,8 +241,11 @@ def run(args: argparse.Namespace) -> int:
     """Entry point of `hrm diagnose`."""
     t0 = time.perf_counter()
     p = RobotParams.from_toml(args.robot) if args.robot else RobotParams()
-    data, alignment = (read_bag(args.recording, bag_topics(args), args.align) if is_bag(args.recording)
-                       else (read_recording(args.recording), None))
+    if is_bag(args.recording):
+        from clients.bag import bag_topics, read_bag  # rosbags only when there is a bag to read
+        data, alignment = read_bag(args.recording, bag_topics(args), args.align)
+    else:
+        data, alignment = read_recording(args.recording), None
     diag = run_diagnosis(p, data, not args.quiet)
     report = build_report(data, diag)
     if alignment is not None:

@@ -39,11 +39,10 @@ import numpy as np
 import zenoh
 from tqdm import tqdm
 
-from clients import bag
+from clients.bag_options import is_bag
 from clients.recording import write_recording
 from clients.sim import open_session
 from clients.status import query_fleet
-from service import ros_types as ros
 from service import schema
 from service.config import add_zenoh_arguments
 from solver.params import RobotParams
@@ -114,7 +113,8 @@ class Recorder:
         """Write what was collected so far: a bag of every message when `path` ends in .mcap
         (estimates drawn with robot `params`, topics under ROS `namespace`), else CSV rows;
         returns the number of messages or rows."""
-        if bag.is_bag(path):
+        if is_bag(path):
+            from clients import bag  # rosbags only when there is a bag to write
             return bag.write_messages(path, self.bag_messages(params or RobotParams(), namespace))
         return self._write_csv(path)
 
@@ -126,6 +126,8 @@ class Recorder:
             forces = list(self._force_msgs)
             measurements = list(self._measurements)
             shapes = list(self._shapes.values())
+        from clients import bag
+        from service import ros_types as ros
         topics = bag.BagTopics.of(namespace)
         outputs = ros.RosTopics(namespace).outputs()
         out: list[tuple[float, str, Any]] = []
@@ -263,7 +265,7 @@ def run(args: argparse.Namespace) -> int:
         stop.wait(args.duration)
         time.sleep(0.1)  # the last estimates
         rec.close()
-        params = bag_params(session, args, rec.n_joints()) if any(map(bag.is_bag, args.files)) else None
+        params = bag_params(session, args, rec.n_joints()) if any(map(is_bag, args.files)) else None
     failed = 0
     for path in args.files:  # each file on its own: one that cannot be written loses no other
         try:
@@ -272,5 +274,5 @@ def run(args: argparse.Namespace) -> int:
             print(f"hrm record: error: {path}: {exc}", file=sys.stderr)
             failed += 1
             continue
-        print(f"hrm record: wrote {n} {'messages' if bag.is_bag(path) else 'rows'} to {path}")
+        print(f"hrm record: wrote {n} {'messages' if is_bag(path) else 'rows'} to {path}")
     return 2 if failed else 0

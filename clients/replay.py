@@ -17,14 +17,18 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from clients import bag
+from clients.bag_options import add_bag_arguments, is_bag
 from clients.recording import Recording, read_recording
 from clients.sim import Pacer, RobotPublisher, open_session
 from service import schema
 from service.config import add_zenoh_arguments
+
+if TYPE_CHECKING:
+    from clients import bag
 
 
 def replay(pub: RobotPublisher, rec: Recording, speed: float = 1.0, rate: float | None = None,
@@ -104,14 +108,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-measured", action="store_true",
                    help="do not publish the measured tip and markers")
     p.add_argument("--robot", default=schema.DEFAULT_ROBOT, help="robot id (default: %(default)s)")
-    bag.add_bag_arguments(p)
+    add_bag_arguments(p)
     add_zenoh_arguments(p, "client")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     events = None
-    if bag.is_bag(args.file):
+    if is_bag(args.file):
+        from clients import bag  # rosbags only when there is a bag to read
         if args.rate is not None:
             raise ValueError("--rate applies to CSV recordings; a bag replays at its own timing (--speed)")
         streams = bag.read_streams(args.file, bag.bag_topics(args))

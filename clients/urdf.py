@@ -39,7 +39,6 @@ import sys
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-from service.ros_types import URDF_ROOT, ros_joint_names
 from solver.params import RobotParams
 
 #: body radius / hole radius when none is given (4.5 mm width for the 1.8 mm holes of the prototype)
@@ -96,6 +95,8 @@ def _joint(robot: ET.Element, name: str, kind: str, parent: str, child: str,
 
 def robot_urdf(p: RobotParams, name: str = "hrm", body_radius: float | None = None) -> str:
     """URDF text of robot `p` (see the module docstring for the frames), metres, kg, radians."""
+    from service.ros_types import URDF_ROOT, ros_joint_names  # the names the ROS topics use (rosbags: lazily)
+
     radius = BODY_RADIUS_FACTOR * p.hole_radius if body_radius is None else float(body_radius)
     if not radius > 0:
         raise ValueError(f"body radius must be positive, got {radius}")

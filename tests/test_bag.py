@@ -216,3 +216,12 @@ def test_a_bag_with_markers_only_and_no_force(tmp_path: Path) -> None:
     assert np.isnan(rec.tip).all() and not rec.F.any() and rec.T is None
     np.testing.assert_allclose(rec.L, lengths_at(t_m), atol=1e-9, rtol=0)
     assert "one sample per markers_measured message" in how.text and "the force is zero" in how.text
+
+
+def test_the_hrm_command_loads_rosbags_only_for_a_bag() -> None:
+    import subprocess
+    import sys
+    code = ("import sys, clients.cli; clients.cli.build_parser(); "
+            "print('rosbags' in sys.modules, 'clients.bag' in sys.modules, 'mcap' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False", "False"]
