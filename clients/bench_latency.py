@@ -124,9 +124,22 @@ def percentiles(x: np.ndarray) -> dict[str, float]:
     return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(x.max())}
 
 
+def measured_shapes(p: RobotParams, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tip (N,3) and markers (N,n,3) of the equilibria along commands L (a second pass of
+    the estimator over the cycle): what a tracker on the nominal robot would see."""
+    from solver.sqp import Estimator
+    est = Estimator(p)
+    for _ in range(2):
+        shapes = [est.update(Lk, np.zeros(3)) for Lk in L]
+    return np.array([e.tip for e in shapes]), np.array([e.markers for e in shapes])
+
+
 def run_rate(session: zenoh.Session, pub: RobotPublisher | RosCommandPublisher, probe: Probe,
-             L: np.ndarray, rate: float, duration: float) -> dict[str, Any]:
-    """Publish L cyclically at `rate` Hz for `duration` s; latency and counts of that run."""
+             L: np.ndarray, rate: float, duration: float,
+             measured: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+    """Publish L cyclically at `rate` Hz for `duration` s, each command with its measured
+    tip and markers when `measured` is given (`--measure`, a RobotPublisher); latency and
+    counts of that run."""
     keys = pub.keys
     before = query_status(session, keys)["counters"]
     sends: dict[float, float] = {}
@@ -135,12 +148,18 @@ def run_rate(session: zenoh.Session, pub: RobotPublisher | RosCommandPublisher, 
     t0 = time.perf_counter()
     for k in range(n):
         now = time.perf_counter()
-        seq = pub.lengths(L[k % len(L)])
+        if measured is None:
+            seq = pub.lengths(L[k % len(L)])
+        else:  # the tracker saw the state of this command: one time for both
+            t = time.time()
+            seq = pub.lengths(L[k % len(L)], t=t)
+            pub.markers(measured[0][k % len(L)], measured[1][k % len(L)], t=t)
         sends[seq] = now
         pacer.wait()
     elapsed = time.perf_counter() - t0
     time.sleep(0.3)  # the last estimates
-    after = query_status(session, keys)["counters"]
+    status = query_status(session, keys)
+    after = status["counters"]
     got = [s for s in sends if s in probe.arrivals]
     lat = np.array([probe.arrivals[s] - sends[s] for s in got])
     legs = np.array([probe.legs[s] for s in got]).reshape(-1, 3)
@@ -148,7 +167,9 @@ def run_rate(session: zenoh.Session, pub: RobotPublisher | RosCommandPublisher, 
     return {"rate": rate, "sent": n, "send_rate": n / elapsed, "estimated": int(lat.size),
             "throughput": lat.size / elapsed, "dropped": int(dropped),
             "lost": int(n - lat.size - dropped), **percentiles(lat),
-            "legs": {name: percentiles(legs[:, k]) for k, name in enumerate(LEGS)}}
+            "legs": {name: percentiles(legs[:, k]) for k, name in enumerate(LEGS)},
+            **({"health": {k: status["health"].get(k) for k in ("state", "samples")}}
+               if measured is not None else {})}
 
 
 def format_table(ping: dict[str, float], rows: list[dict[str, Any]]) -> str:
@@ -203,6 +224,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="loopback port of the service this benchmark starts (default: 7451)")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
                    help="measure a service already running there instead of starting one")
+    p.add_argument("--measure", action="store_true",
+                   help="also publish a measured tip and markers (the nominal equilibrium) with "
+                        "every command, so that the live health monitor runs at the command "
+                        "rate: what it costs the estimator")
     p.add_argument("--robot", default="bench", help="robot id (default: %(default)s)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
     p.set_defaults(func=run)
@@ -274,12 +299,13 @@ def measure(args: argparse.Namespace, endpoint: str, service_args: list[str], ro
             counter = RosCounter(session) if ros else None
             pub = RobotPublisher(session, args.robot)
             L = trajectory("pan", 1000.0, 2.0).commands(RobotParams())
-            run_rate(session, pub, probe, L, 200.0, 0.5)  # warm-up
+            measured = measured_shapes(RobotParams(), L) if args.measure else None
+            run_rate(session, pub, probe, L, 200.0, 0.5, measured)  # warm-up
             ping = percentiles(ping_pong(session, keys, probe, args.pings))
             rows = []
             for r in args.rates:
                 before = dict(counter.counts) if counter else {}
-                rows.append(run_rate(session, pub, probe, L, r, args.duration))
+                rows.append(run_rate(session, pub, probe, L, r, args.duration, measured))
                 if counter is not None:  # over the time the commands took to send
                     took = rows[-1]["sent"] / rows[-1]["send_rate"]
                     rows[-1]["ros_per_s"] = {k: (counter.counts[k] - before[k]) / took
@@ -329,9 +355,14 @@ def run(args: argparse.Namespace) -> int:
     ping, rows, _ = measure(args, endpoint, service_args, ros=False)
     spin = "" if args.spin is None else f", --spin {args.spin:g} s"
     spin += "" if args.rerun is None else f", Rerun to {args.rerun}"
+    spin += "" if not args.measure else ", a measured tip + markers with every command"
     print(f"hrm bench latency: service in its own process at {endpoint}, "
           f"{args.iterations} SQP iterations per tick{spin}, {os.cpu_count()} cores")
     print(format_table(ping, rows))
+    if args.measure:
+        print("live health after each rate: " + ", ".join(
+            f"{r['rate']:.0f} Hz {r['health']['state']} ({r['health']['samples']} judged)"
+            for r in rows))
     results: dict[str, Any] = {"ping": ping, "rates": rows}
     if args.ros2:
         ping_on, rows_on, rows_ros = measure(args, endpoint, service_args, ros=True)

@@ -237,7 +237,7 @@ def residuals(tip: np.ndarray | None, markers: np.ndarray | None, est: Paired,
 def bend_of(joint_angles: np.ndarray) -> tuple[float, float]:
     """Total bend (rad) and its direction (rad, from pan towards tilt): pan joints are the
     odd ones (1-based), tilt the even ones."""
-    pan, tilt = float(np.sum(joint_angles[0::2])), float(np.sum(joint_angles[1::2]))
+    pan, tilt = float(joint_angles[0::2].sum()), float(joint_angles[1::2].sum())
     return math.hypot(pan, tilt), math.atan2(tilt, pan)
 
 
@@ -266,7 +266,7 @@ class Context:
         i = self.n % self.size
         self.z[i] = np.sqrt(z)
         self.bend[i], self.direction[i] = bend_of(est.joint_angles)
-        self.load[i] = float(np.linalg.norm(est.F))
+        self.load[i] = math.sqrt(float(est.F @ est.F))
         self.haul[i] = -np.sign(est.dL)
         self.tension_error[i] = np.nan if est.T is None else est.T - est.tensions
         self.n += 1

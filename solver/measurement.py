@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -71,9 +72,9 @@ class Registration:
         object.__setattr__(self, "translation", _vector3("registration translation", self.translation))
         object.__setattr__(self, "rotation", _vector3("registration rotation", self.rotation))
 
-    @property
+    @cached_property
     def matrix(self) -> np.ndarray:
-        """R (3,3)."""
+        """R (3,3), computed once (the live health maps every measurement with it)."""
         return rotation_matrix(np.asarray(self.rotation))
 
     @property
