@@ -20,37 +20,16 @@ from clients.recording import read_recording
 from solver.diagnosis.fit import Fit
 from solver.diagnosis.pipeline import Diagnosis, diagnose
 from solver.diagnosis.registration import as_registration
-from solver.identify import SPECS, gravity_from_weights, values_of
+from solver.identify import SPECS, report_parameters
 from solver.measurement import Measurement, NoiseLevels
 from solver.model_file import model_toml
 from solver.params import RobotParams
 from solver.recording import Recording
 
-#: what each effect does, for the evidence sentences
-MEANING = {
-    "cable_friction": "capstan friction at the holes (hauling and paying out differ)",
-    "gravity": "segment and tip masses under gravity",
-    "cable_stiffness": "an effective cable stiffness other than E·A/l",
-    "pretension": "a pretension other than the robot file's",
-    "hole_radius": "a hole radius other than the robot file's",
-    "joint_stiffness": "a restoring moment at every joint",
-    "force_bias": "a constant offset of the force sensor",
-    "time_delay": "measurements lagging the commands",
-}
-
 
 def effect_parameters(fit: Fit, name: str) -> dict[str, object]:
     """SPEC §7 parameters of effect `name` in `fit`, with `<name>_std` uncertainties."""
-    v = values_of(fit.names, fit.values, name)
-    s = values_of(fit.names, fit.std, name)
-    if name == "gravity":
-        out = gravity_from_weights(v)
-        out["weights_std"] = s.tolist()
-        return out
-    if name == "force_bias":
-        return {"force_bias": v.tolist(), "force_bias_std": s.tolist()}
-    label = SPECS[name].labels[0]
-    return {label: float(v[0]), f"{label}_std": float(s[0])}
+    return report_parameters(fit.names, fit.values, fit.std, name)
 
 
 def _tip_errors(measured: np.ndarray, predicted: np.ndarray) -> np.ndarray:
@@ -108,11 +87,12 @@ def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
         alternatives = [*alternatives, *(["registration"] if name in step.confounded else [])]
         rival = f" {', '.join(alternatives)} explain(s) the data equally well." if alternatives else ""
         findings.append({
-            "effect": name,
+            "effect": SPECS[name].effect,
             "parameters": effect_parameters(step, name) | (
-                {"slide": diag.effects.cable_friction_slide} if name == "cable_friction" else {}),
+                {"slide": diag.effects.cable_friction_slide}
+                if SPECS[name].effect == "cable_friction" else {}),
             "evidence": (
-                f"Adding {MEANING.get(name, name)} lowers the held-out residual from {prev.held_rms:.2f} "
+                f"Adding {SPECS[name].meaning} lowers the held-out residual from {prev.held_rms:.2f} "
                 f"to {step.held_rms:.2f} times the noise (fit samples) and the held-out mean tip "
                 f"error from {chain[k] * 1e3:.3f} to {chain[k + 1] * 1e3:.3f} mm (all samples; "
                 f"ΔBIC {step.bic - prev.bic:.0f}).{rival}"

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 
 from clients.recording import write_recording
-from solver.generate import paper_protocol, simulate, truth_from_effects
+from solver.generate import options_help, paper_protocol, simulate, truth_from_effects
 from solver.measurement import Registration
 from solver.params import RobotParams
 from solver.tracking import TrackerFaults, track
@@ -74,10 +74,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sp.add_argument("out", help="output CSV")
     sp.add_argument("--robot", help="nominal robot TOML (default: SPEC §1 defaults)")
     sp.add_argument("--effect", action="append", metavar="NAME=VALUE",
-                    help="hidden effect, repeatable: cable_friction=0.1, gravity=0,-9.81,0 "
-                         "(tip_mass=, segment_mass=), cable_stiffness=0.8, pretension=6.5, "
-                         "hole_radius=1.7e-3, joint_stiffness=0.02, force_bias=0,0.05,0, "
-                         "time_delay=0.1, slip_length=2e-5")
+                    help="hidden effect, repeatable; vectors comma-separated. " + options_help())
     sp.add_argument("--noise", type=float, default=1e-4, help="position noise std (m)")
     sp.add_argument("--tension-noise", type=float, default=0.02, help="tension noise std (N)")
     sp.add_argument("--seed", type=int, default=0)

@@ -113,5 +113,5 @@ def zenoh_options(args: argparse.Namespace, role: str) -> ZenohOptions:
 
 def model_name(effects: Effects) -> str:
     """Name of the physics model: "nominal", or the SPEC §7 names of the effects switched on."""
-    on = sorted(k for k in effects.to_dict() if k != "cable_friction_slide")
+    on = sorted(unit.name for unit in effects.units)
     return "nominal" if not on else "nominal+" + "+".join(on)

@@ -9,6 +9,7 @@ The public API other programs rely on (see README):
 from .cables import cable_jacobian, cable_lengths
 from .effects import NOMINAL, Effects
 from .kinematics import forward_kinematics, kinematic_angles
+from .model import Model, State
 from .params import RobotParams
 from .sqp import Estimate, Estimator, kinematic_guess, solve_equilibrium
 from .statics import cable_tensions, joint_moments, moments_and_stiffness, potential_energy
@@ -18,7 +19,9 @@ __all__ = [
     "Effects",
     "Estimate",
     "Estimator",
+    "Model",
     "RobotParams",
+    "State",
     "cable_jacobian",
     "cable_lengths",
     "cable_tensions",

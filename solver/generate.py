@@ -12,18 +12,29 @@ its own code rather than the fit's:
   (a Dahl model: s relaxes towards the sign of the cable's slide through that hole
   over a slip length δ).  The slide through a hole is computed from the change of
   the cable path distal to it and of the cable's strain, so holes near the tip
-  stick longer, and tip loads make cables slip although the command is still;
+  stick longer, and tip loads make cables slip although the command is still.  At a
+  hole the tension drops by the capstan factor e^(-μ·s·w) (w the hole's wrap) and by
+  s·f/(2n-1), a share of the constant (Coulomb) friction force f per cable;
 - gravity: each segment's mass is spread over several points between its contact
   points, the tip mass sits at the tip point; the load is computed point by point;
 - time delay: measurements at t show the state for the continuous command at t - τ;
+- cable offsets: cable j really gets L_j + o_j (actuator zeroing error);
+- a stiff joint: joint i alone has a restoring moment -κ_i·θ_i (a fouled joint);
+- a stiffening cable (outside the fitted library, for "unexplained"): cable j's tension
+  grows faster than linearly once stretched beyond its pretension state,
+  T_j = T_pre + k·u·(1 + max(u, 0)/u_0), u = l_j - L_j: a braided cable whose strands
+  settle, or a cable whose stiffness rises with load;
 - force bias, joint stiffness, cable stiffness, pretension and hole radius are
   values of the true robot that the nominal robot file does not know.
+
+`OPTIONS` lists what `hrm generate --effect NAME=VALUE` can hide, one row per option.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -31,16 +42,10 @@ from .cables import cable_lengths, span_terms
 from .effects import Effects
 from .identify import MOMENT_TOLERANCE
 from .kinematics import Frames, cross, kinematic_angles
+from .model import Model
 from .params import RobotParams
 from .sqp import LIMIT_SLACK
 from .statics import combine_terms, configuration_terms
-
-#: the effect names a recording can hide, with their parameter keys (SPEC §7).
-EFFECT_KEYS = {
-    "cable_friction": "mu", "cable_stiffness": "stiffness_factor", "pretension": "pretension",
-    "hole_radius": "hole_radius", "joint_stiffness": "joint_stiffness", "force_bias": "force_bias",
-    "time_delay": "time_delay", "gravity": "gravity",
-}
 
 
 # ---------------------------------------------------------------------------------------
@@ -94,14 +99,17 @@ def projected_newton(
 class Truth:
     """Hidden physics of the simulated robot; defaults are the nominal robot.
 
-    mu: capstan coefficient; slip_length δ (m) of the per-hole stick-slip state;
-    gravity (3,) m/s², segment_mass, tip_mass (kg), mass_points per segment;
-    stiffness_factor (-); pretension (N) and hole_radius (m), None = robot file's;
-    joint_stiffness κ (N·m/rad); force_bias (3,) N (recorded minus true);
-    time_delay τ (s).
+    mu: capstan coefficient; friction_force f (N): constant (Coulomb) friction per cable;
+    slip_length δ (m) of the per-hole stick-slip state; gravity (3,) m/s², segment_mass,
+    tip_mass (kg), mass_points per segment; stiffness_factor (-); pretension (N) and
+    hole_radius (m), None = robot file's; joint_stiffness κ (N·m/rad) for every joint;
+    stiff_joints {joint (from 1): κ} extra restoring moments of single joints;
+    force_bias (3,) N (recorded minus true); time_delay τ (s); cable_offset (4,) m (what
+    cable j really gets minus its command); stiffening {cable (from 0): u_0 (m)}.
     """
 
     mu: float = 0.0
+    friction_force: float = 0.0
     slip_length: float = 2e-5
     gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     segment_mass: float = 0.0
@@ -111,8 +119,16 @@ class Truth:
     pretension: float | None = None
     hole_radius: float | None = None
     joint_stiffness: float = 0.0
+    stiff_joints: dict[int, float] = field(default_factory=dict)
     force_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
     time_delay: float = 0.0
+    cable_offset: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    stiffening: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def has_friction(self) -> bool:
+        """True when the cables rub at the holes."""
+        return self.mu > 0 or self.friction_force > 0
 
     def robot(self, p: RobotParams) -> RobotParams:
         """The true robot's SPEC §1 values (masses are handled here, not in `p`)."""
@@ -122,6 +138,15 @@ class Truth:
             hole_radius=p.hole_radius if self.hole_radius is None else self.hole_radius,
             segment_mass=0.0, tip_mass=0.0, gravity=(0.0, 0.0, 0.0),
         )
+
+    def joint_stiffnesses(self, n: int) -> np.ndarray:
+        """κ_i of every joint (n,), N·m/rad."""
+        kappa = np.full(n, self.joint_stiffness)
+        for joint, value in self.stiff_joints.items():
+            if not 1 <= joint <= n:
+                raise ValueError(f"stiff joint {joint} is not one of joints 1..{n}")
+            kappa[joint - 1] += value
+        return kappa
 
 
 @dataclass(frozen=True)
@@ -204,7 +229,11 @@ class TrueRobot:
         n = self.p.n_joints
         self.holes = 2 * n - 1  # hole q: even q = upper face of segment q/2, odd = lower face
         self.state = np.zeros((self.holes, 4))
-        self._spring_effects = Effects(joint_stiffness=truth.joint_stiffness)
+        kappa = truth.joint_stiffnesses(n)
+        self._springs = Model(self.p, Effects(joint_stiffness=kappa.tolist() if kappa.any() else 0.0))
+        for j in truth.stiffening:
+            if not 0 <= j < 4:
+                raise ValueError(f"stiffening cable {j} is not one of cables 0..3")
         # distal[q, i]: span i lies beyond hole q (0-based span i follows holes q <= 2i)
         q, i = np.arange(self.holes)[:, None], np.arange(n)[None, :]
         self.distal = (2 * i >= q).astype(float)
@@ -214,10 +243,29 @@ class TrueRobot:
         self.mass_z = -self.p.rolling_radius + self.p.segment_height * frac
         self.EA = self.p.k * self.p.cable_length
 
-    def _hole_factors(self, theta: np.ndarray, s: np.ndarray) -> np.ndarray:
-        """exp(-μ Σ_{holes before span i} s_qj w_q) per span and cable (n,4)."""
+    def _hole_tensions(
+        self, theta: np.ndarray, s: np.ndarray, T: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Tension of every span (n,4) N from the actuator-side T (4,) and the hole states
+        s, and its capstan factor exp(-μ Σ_{holes before span i} s_qj w_q) (n,4); the
+        Coulomb shares take min(f, T_j)/(2n-1)·Σ_{holes before span i} s_qj."""
+        tr = self.truth
         wrap = np.repeat(np.abs(theta) / 2, 2)[: self.holes]  # hole q wraps |θ_{q//2}|/2
-        return np.exp(-self.truth.mu * self.distal.T @ (s * wrap[:, None]))
+        factor = np.exp(-tr.mu * self.distal.T @ (s * wrap[:, None]))
+        span = T * factor
+        if tr.friction_force:
+            span = span - np.minimum(tr.friction_force, T) / self.holes * (self.distal.T @ s)
+        return span, factor
+
+    def _stiffening(self, geo: object, L: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Extra tension ΔT (4,) N of the stiffening cables and its slope ∂ΔT/∂l (4,) N/m."""
+        dT, slope = np.zeros(4), np.zeros(4)
+        for j, u0 in self.truth.stiffening.items():
+            u = geo.lengths[j] - L[j]
+            if u > 0 and T[j] > 0:
+                dT[j] = self.p.k * u * u / u0
+                slope[j] = 2 * self.p.k * u / u0
+        return dT, slope
 
     def _gravity(self, fk: Frames) -> np.ndarray:
         """Joint moments of the point masses (n,), N·m."""
@@ -239,13 +287,20 @@ class TrueRobot:
         """(M, K≈∂M/∂θ, tensions, frames) of the true robot at θ with hole states s."""
         p = self.p
         geo = configuration_terms(p, theta)
-        terms = combine_terms(p, geo, L, F, "base", self._spring_effects)
+        terms = combine_terms(self._springs, geo, L, F)
         M, K = terms.moments.copy(), terms.stiffness.copy()
         T = terms.tensions
-        if self.truth.mu > 0:
-            extra = self._hole_factors(theta, s) - 1.0
-            M -= (T * extra * geo.dg).sum(axis=1)
-            K -= (extra * geo.dg * p.k * (T > 0)) @ geo.dg.T + np.diag((T * extra * geo.d2g).sum(axis=1))
+        G = geo.dg
+        if self.truth.stiffening:
+            dT, slope = self._stiffening(geo, L, T)
+            T = T + dT
+            M -= G @ dT
+            K -= (G * slope) @ G.T + np.diag(geo.d2g @ dT)
+        if self.truth.has_friction:
+            span, factor = self._hole_tensions(theta, s, T)
+            extra = span - T  # (n,4) span tension change
+            M -= (extra * G).sum(axis=1)
+            K -= ((factor - 1.0) * G * p.k * (T > 0)) @ G.T + np.diag((extra * geo.d2g).sum(axis=1))
         if self.truth.segment_mass or self.truth.tip_mass:
             M += self._gravity(geo.frames)
         return M, K, T, geo.frames
@@ -269,10 +324,11 @@ class TrueRobot:
         dL = L - self._last_L if self._last_L is not None else np.zeros(4)
         self._last_L = L.copy()
         s = self.state
-        for _ in range(3 if self.truth.mu > 0 else 1):
+        friction = self.truth.has_friction
+        for _ in range(3 if friction else 1):
             theta_new, _ = projected_newton(lambda th, s=s: self.moments(th, L, F, s)[:2], theta, lim)
             T, fk = self.moments(theta_new, L, F, s)[2:]
-            if self.truth.mu <= 0:
+            if not friction:
                 break
             x1 = self._proximal_paths(theta_new)
             haul = -dL[None, :] + (x1 - x0) - (self.free_length + x1) * (T - T0)[None, :] / self.EA
@@ -308,7 +364,7 @@ def simulate(
         return np.array([cable_lengths(p_nominal, kinematic_angles(p_nominal, b[0], b[1])) for b in bend])
 
     L_rec = command(bend_cmd)
-    L_true = command(bend_true)
+    L_true = command(bend_true) + np.asarray(truth.cable_offset)
     robot = TrueRobot(p_nominal, truth)
     N = t.shape[0]
     tip, T, markers = np.empty((N, 3)), np.empty((N, 4)), np.empty((N, n, 3))
@@ -324,28 +380,97 @@ def simulate(
     )
 
 
+# ---------------------------------------------------------------------------------------
+# the options of `hrm generate --effect NAME=VALUE`, one row each
+# ---------------------------------------------------------------------------------------
+def _number(name: str, value: Any) -> float:
+    if isinstance(value, list | tuple):
+        raise ValueError(f"{name} wants one number, got {value!r}")
+    return float(value)
+
+
+def _numbers(name: str, value: Any, size: int) -> tuple[float, ...]:
+    vals = tuple(float(v) for v in (value if isinstance(value, list | tuple) else [value]))
+    if len(vals) != size:
+        raise ValueError(f"{name} wants {size} comma-separated numbers, got {value!r}")
+    return vals
+
+
+def _index_and_value(name: str, value: Any) -> tuple[int, float]:
+    i, v = _numbers(name, value, 2)
+    if i != int(i):
+        raise ValueError(f"{name} wants an index and a value, got {value!r}")
+    return int(i), v
+
+
+@dataclass(frozen=True)
+class Option:
+    """One `--effect NAME=VALUE` option: what it simulates (`help`), the `Truth` fields it
+    sets from VALUE (`fields`: name, value -> {field: value}), and the defaults of other
+    fields it implies (kept when the user sets them too)."""
+
+    help: str
+    fields: Callable[[str, Any], dict[str, Any]]
+    defaults: dict[str, Any] = field(default_factory=dict)
+
+
+def _scalar(truth_field: str) -> Callable[[str, Any], dict[str, Any]]:
+    return lambda name, v: {truth_field: _number(name, v)}
+
+
+def _vector(truth_field: str, size: int) -> Callable[[str, Any], dict[str, Any]]:
+    return lambda name, v: {truth_field: _numbers(name, v, size)}
+
+
+def _keyed(truth_field: str) -> Callable[[str, Any], dict[str, Any]]:
+    return lambda name, v: {truth_field: dict([_index_and_value(name, v)])}
+
+
+#: every option of `hrm generate --effect`, by name
+OPTIONS: dict[str, Option] = {
+    "cable_friction": Option("capstan friction μ, stick-slip per hole (cable_friction=0.1)", _scalar("mu")),
+    "friction_force": Option("constant (Coulomb) friction force per cable, N, shared by its holes, "
+                             "stick-slip per hole (friction_force=0.5)", _scalar("friction_force")),
+    "slip_length": Option("stick-slip length of the friction at a hole, m (slip_length=2e-5)",
+                          _scalar("slip_length")),
+    "gravity": Option("gravity in the base frame, m/s² (gravity=0,-9.81,0; masses default 5 g tip, "
+                      "0.5 g per segment)", _vector("gravity", 3),
+                      {"tip_mass": 5e-3, "segment_mass": 5e-4}),
+    "tip_mass": Option("tip mass, kg (tip_mass=8e-3)", _scalar("tip_mass")),
+    "segment_mass": Option("mass per segment, kg (segment_mass=1e-3)", _scalar("segment_mass")),
+    "mass_points": Option("points a segment's mass is spread over (mass_points=5)",
+                          lambda name, v: {"mass_points": int(_number(name, v))}),
+    "cable_stiffness": Option("cable stiffness factor (cable_stiffness=0.8)", _scalar("stiffness_factor")),
+    "pretension": Option("pretension, N (pretension=6.5)", _scalar("pretension")),
+    "hole_radius": Option("hole radius, m (hole_radius=1.7e-3)", _scalar("hole_radius")),
+    "joint_stiffness": Option("restoring moment at every joint, N·m/rad (joint_stiffness=0.02)",
+                              _scalar("joint_stiffness")),
+    "stiff_joint": Option("one joint (from 1) stiffer by κ N·m/rad, a fouled joint (stiff_joint=4,0.05)",
+                          _keyed("stiff_joints")),
+    "force_bias": Option("force sensor bias, N (force_bias=0,0.05,0)", _vector("force_bias", 3)),
+    "time_delay": Option("measurements lag the commands, s (time_delay=0.1)", _scalar("time_delay")),
+    "cable_offset": Option("per-cable zeroing error: cable j gets L_j + o_j, m "
+                           "(cable_offset=2.5e-4,0,0,0)", _vector("cable_offset", 4)),
+    "stiffening_cable": Option("not in the fitted library: cable j (from 0) stiffens once stretched, "
+                               "T = T_pre + k·u·(1 + u/u0) for u > 0 (stiffening_cable=1,1e-4)",
+                               _keyed("stiffening")),
+}
+
+
+def options_help() -> str:
+    """One line per `--effect` option, for `hrm generate --help`."""
+    return "; ".join(f"{name}: {opt.help}" for name, opt in OPTIONS.items())
+
+
 def truth_from_effects(effects: dict[str, object]) -> Truth:
-    """A `Truth` from SPEC §7 effect names: cable_friction=μ, gravity=[gx,gy,gz] (with
-    tip_mass/segment_mass keys, defaults 5 g and 0.5 g), cable_stiffness=factor,
-    pretension, hole_radius, joint_stiffness, force_bias=[bx,by,bz], time_delay;
-    slip_length and mass_points tune the richer physics."""
-    kw: dict[str, object] = {}
+    """A `Truth` from `--effect` options (`OPTIONS`): name -> number or list of numbers."""
+    kw: dict[str, Any] = {}
+    defaults: dict[str, Any] = {}
     for name, value in effects.items():
-        if name == "cable_friction":
-            kw["mu"] = float(value)
-        elif name == "cable_stiffness":
-            kw["stiffness_factor"] = float(value)
-        elif name == "gravity":
-            kw["gravity"] = tuple(float(v) for v in value)
-            kw.setdefault("tip_mass", 5e-3)
-            kw.setdefault("segment_mass", 5e-4)
-        elif name in ("gravity", "force_bias"):
-            kw[name] = tuple(float(v) for v in value)
-        elif name in ("mass_points",):
-            kw[name] = int(value)
-        elif name in ("pretension", "hole_radius", "joint_stiffness", "time_delay", "tip_mass",
-                      "segment_mass", "slip_length"):
-            kw[name] = float(value)
-        else:
-            raise ValueError(f"unknown effect {name!r}; known: {', '.join(EFFECT_KEYS)}")
-    return Truth(**kw)
+        opt = OPTIONS.get(name)
+        if opt is None:
+            raise ValueError(f"unknown effect {name!r}; known: {', '.join(OPTIONS)}")
+        for key, v in opt.fields(name, value).items():
+            kw[key] = {**kw[key], **v} if isinstance(v, dict) and key in kw else v
+        defaults.update(opt.defaults)
+    return Truth(**(defaults | kw))

@@ -26,24 +26,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cables import span_lengths
-from .effects import Effects, hole_paths, hole_slides, slide_after
+from .effects import Candidate, Change, Effects, candidates, hole_paths, hole_slides, slide_after
 from .kinematics import cross
+from .model import Model, State
 from .params import RobotParams
 from .recording import Recording
 from .sqp import Estimator, joints_on_stops
-from .statics import Geometry, combine_terms, configuration_terms
+from .statics import combine_terms, configuration_terms, shares_geometry
 
-#: standard gravity (m/s²): the magnitude of the unknown gravity vector.
-G0 = 9.81
 #: moment tolerance of the continuation solves (N·m).
 MOMENT_TOLERANCE = 1e-10
 #: SQP iterations allowed per sample of a replay
 REPLAY_ITERATIONS = 40
-
-EFFECT_NAMES = (
-    "cable_friction", "gravity", "cable_stiffness", "pretension", "hole_radius",
-    "joint_stiffness", "force_bias", "time_delay",
-)
 
 
 def slide_directions(
@@ -73,104 +67,48 @@ def slide_directions(
 
 
 # ---------------------------------------------------------------------------------------
-# effects as parameterised changes of (robot, effects, inputs)
+# effects as parameterised changes of the model: the registered units' fit candidates
 # ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class EffectSpec:
-    """One effect of the library: parameter labels, finite-difference steps, bounds."""
-
-    name: str
-    labels: tuple[str, ...]
-    steps: tuple[float, ...]
-    lower: tuple[float, ...]
-
-    @property
-    def size(self) -> int:
-        """Number of parameters."""
-        return len(self.labels)
+#: every fit candidate of the registered effect units (`solver.effects`), by name
+SPECS: dict[str, Candidate] = candidates()
+#: the candidates `hrm diagnose` tries by default, in the registry's order
+EFFECT_NAMES = tuple(name for name, c in SPECS.items() if c.searched)
 
 
-SPECS: dict[str, EffectSpec] = {
-    s.name: s
-    for s in (
-        EffectSpec("cable_friction", ("mu",), (1e-4,), (0.0,)),
-        # weights (N): tip mass × g and segment mass × g, base frame
-        EffectSpec("gravity", ("w_tip_x", "w_tip_y", "w_tip_z", "w_seg_x", "w_seg_y", "w_seg_z"),
-                   (1e-4,) * 6, (-np.inf,) * 6),
-        EffectSpec("cable_stiffness", ("stiffness_factor",), (1e-5,), (0.05,)),
-        EffectSpec("pretension", ("pretension",), (1e-4,), (0.0,)),
-        EffectSpec("hole_radius", ("hole_radius",), (1e-8,), (1e-5,)),
-        EffectSpec("joint_stiffness", ("joint_stiffness",), (1e-6,), (0.0,)),
-        EffectSpec("force_bias", ("force_bias_x", "force_bias_y", "force_bias_z"), (1e-4,) * 3,
-                   (-np.inf,) * 3),
-        EffectSpec("time_delay", ("time_delay",), (1e-4,), (0.0,)),
-    )
-}
+def sizes_of(names: Sequence[str], total: int) -> list[int]:
+    """Parameter count of each of `names` in a vector of `total` values (a per-joint
+    candidate takes what the others leave)."""
+    fixed = [0 if SPECS[n].per_joint else SPECS[n].size for n in names]
+    rest = total - sum(fixed)
+    return [rest if SPECS[n].per_joint else f for n, f in zip(names, fixed, strict=True)]
 
 
 def nominal_values(p: RobotParams, names: Sequence[str]) -> np.ndarray:
     """Parameter vector π of effects `names` at which the model is the robot file `p`."""
-    vals: list[float] = []
-    for name in names:
-        vals += {
-            "cable_stiffness": [1.0], "pretension": [p.pretension], "hole_radius": [p.hole_radius],
-        }.get(name, [0.0] * SPECS[name].size)
-    return np.asarray(vals)
+    return np.concatenate([SPECS[n].nominal_for(p) for n in names]) if names else np.zeros(0)
 
 
-@dataclass(frozen=True)
-class Variant:
-    """A concrete model: robot p, effects, extra base-frame tip force (N), delay τ (s)."""
-
-    p: RobotParams
-    effects: Effects
-    extra_force: np.ndarray
-    delay: float
+def lower_bounds(p: RobotParams, names: Sequence[str]) -> np.ndarray:
+    """Lower bounds of π."""
+    return np.concatenate([SPECS[n].lower_for(p.n_joints) for n in names]) if names else np.zeros(0)
 
 
-def build(p: RobotParams, names: Sequence[str], values: np.ndarray) -> Variant:
-    """The model of robot `p` with effects `names` at parameters `values`."""
-    changes: dict[str, object] = {}
-    eff: dict[str, object] = {}
-    extra = np.zeros(3)
-    delay = 0.0
+def _change(p: RobotParams, names: Sequence[str], values: np.ndarray, physical: bool) -> Model:
+    change = Change()
     i = 0
-    for name in names:
-        v = values[i:i + SPECS[name].size]
-        i += SPECS[name].size
-        if name == "cable_friction":
-            eff["cable_friction"] = max(v[0], 0.0)
-        elif name == "gravity":
-            extra = extra + v[:3]  # a tip mass's weight is a tip force
-            if np.any(v[3:]):
-                changes.update(gravity=tuple(v[3:]), segment_mass=1.0, tip_mass=0.0)
-        elif name == "cable_stiffness":
-            changes["cable_youngs_modulus"] = p.cable_youngs_modulus * v[0]
-        elif name == "pretension":
-            changes["pretension"] = min(max(v[0], 0.0), 0.99 * p.cable_rated_tension)
-        elif name == "hole_radius":
-            changes["hole_radius"] = min(v[0], 0.95 * p.rolling_radius)
-        elif name == "joint_stiffness":
-            eff["joint_stiffness"] = max(v[0], 0.0)
-        elif name == "force_bias":
-            extra = extra - v  # the model uses F_read - b
-        elif name == "time_delay":
-            delay = max(v[0], 0.0)
-    return Variant(p.replace(**changes) if changes else p, Effects(**eff), extra, delay)
+    for name, size in zip(names, sizes_of(names, values.size), strict=True):
+        c = SPECS[name]
+        realise = c.physical if physical and c.physical is not None else c.realise
+        realise(values[i:i + size], p, change)
+        i += size
+    q = p.replace(**change.robot) if change.robot else p
+    return Model(q, Effects(**change.effects))
 
 
-def gravity_from_weights(values: np.ndarray) -> dict[str, object]:
-    """SPEC §7 gravity parameters from fitted weights (w_tip, w_seg) (N): the direction of
-    the total weight, |g| = G0, and the masses (kg) as projections on it."""
-    w_tip, w_seg = values[:3], values[3:6]
-    total = w_tip + w_seg
-    norm = float(np.linalg.norm(total))
-    u = total / norm if norm > 0 else np.array([0.0, 0.0, -1.0])
-    return {
-        "gravity": (G0 * u).tolist(),
-        "tip_mass": max(float(w_tip @ u), 0.0) / G0,
-        "segment_mass": max(float(w_seg @ u), 0.0) / G0,
-    }
+def build(p: RobotParams, names: Sequence[str], values: np.ndarray) -> Model:
+    """The model of robot `p` with effects `names` at parameters `values`, as fitted (gravity
+    as weights: a segment weight and a tip force)."""
+    return _change(p, names, values, physical=False)
 
 
 def physical_model(p: RobotParams, names: Sequence[str], values: np.ndarray) -> tuple[RobotParams, Effects]:
@@ -179,35 +117,31 @@ def physical_model(p: RobotParams, names: Sequence[str], values: np.ndarray) -> 
     Gravity becomes SPEC §1 gravity and masses; a time delay is kept in `Effects` (the
     live estimator cannot undo it, a replay can).
     """
-    var = build(p, names, values)
-    q, eff = var.p, dict(var.effects.to_dict())
-    if "gravity" in names:
-        g = gravity_from_weights(values_of(names, values, "gravity"))
-        q = q.replace(gravity=tuple(g["gravity"]), tip_mass=g["tip_mass"], segment_mass=g["segment_mass"])
-    if "force_bias" in names:
-        eff["force_bias"] = tuple(values_of(names, values, "force_bias"))
-    if var.delay:
-        eff["time_delay"] = var.delay
-    return q, Effects.from_dict(eff)
+    model = _change(p, names, values, physical=True)
+    return model.params, model.effects
 
 
 def values_of(names: Sequence[str], values: np.ndarray, name: str) -> np.ndarray:
     """The slice of π that belongs to effect `name`."""
     i = 0
-    for n in names:
+    for n, size in zip(names, sizes_of(names, values.size), strict=True):
         if n == name:
-            return values[i:i + SPECS[n].size]
-        i += SPECS[n].size
+            return values[i:i + size]
+        i += size
     raise KeyError(name)
 
 
-def _variant_geometry(base: Variant, geo: Geometry, var: Variant) -> Geometry:
-    """`geo` (computed for `base.p`) or, when `var.p` changes the geometry-dependent
-    terms (hole radius, masses, gravity), the configuration terms of `var.p`."""
-    q, p0 = var.p, base.p
-    same = (q.hole_radius, q.gravity, q.segment_mass, q.tip_mass) == (
-        p0.hole_radius, p0.gravity, p0.segment_mass, p0.tip_mass)
-    return geo if same else configuration_terms(q, geo.theta)
+def uses_friction(names: Sequence[str]) -> bool:
+    """True when one of the candidates `names` is a law of cable friction (which needs the
+    slide rule chosen)."""
+    return any(SPECS[n].effect == "cable_friction" for n in names)
+
+
+def report_parameters(
+    names: Sequence[str], values: np.ndarray, std: np.ndarray, name: str
+) -> dict[str, object]:
+    """SPEC §7 parameters of effect `name` fitted among `names`, with `<name>_std`."""
+    return SPECS[name].parameters(values_of(names, values, name), values_of(names, std, name))
 
 
 # ---------------------------------------------------------------------------------------
@@ -264,19 +198,20 @@ def replay(
     previous sample's equilibrium.
     """
     var = build(p, names, values)
-    q = var.p
+    q = var.params
     n, N, P = q.n_joints, idx.shape[0], values.shape[0]
-    L_all, F_all = inputs_at(data, idx, var.delay)
-    F_all = F_all + var.extra_force
-    bumped: list[tuple[Variant, np.ndarray, np.ndarray, float]] = []
+    L_all, F_all = inputs_at(data, idx, var.effects.time_delay)
+    # the bumped models for ∂M/∂π, ∂T/∂π by finite differences: model, its state, recorded
+    # inputs, step, whether it shares the configuration terms of `var`
+    bumped: list[tuple[Model, State, np.ndarray, np.ndarray, float, bool]] = []
     if jacobian:
-        steps = np.concatenate([SPECS[nm].steps for nm in names])
+        steps = np.concatenate([SPECS[nm].steps_for(p.n_joints) for nm in names])
         for a in range(P):
             v2 = values.copy()
             v2[a] += steps[a]
             var2 = build(p, names, v2)
-            L2, F2 = inputs_at(data, idx, var2.delay)
-            bumped.append((var2, L2, F2 + var2.extra_force, steps[a]))
+            L2, F2 = inputs_at(data, idx, var2.effects.time_delay)
+            bumped.append((var2, State(var2), L2, F2, steps[a], shares_geometry(q, var2.params)))
     tip = np.empty((N, 3))
     tens = np.empty((N, 4))
     thetas = np.empty((N, n))
@@ -303,9 +238,10 @@ def replay(
         if jacobian:
             dM = np.empty((n, P))
             dT = np.empty((4, P))
-            for a, (var2, L2, F2, h) in enumerate(bumped):
-                geo2 = _variant_geometry(var, geo, var2)
-                t2 = combine_terms(var2.p, geo2, L2[k], F2[k], "base", var2.effects, s)
+            for a, (var2, state2, L2, F2, h, same) in enumerate(bumped):
+                geo2 = geo if same else configuration_terms(var2.params, theta)
+                state2.set(slide=s)
+                t2 = combine_terms(var2, geo2, *var2.inputs(L2[k], F2[k]), "base", state2)
                 dM[:, a] = (t2.moments - terms.moments) / h
                 dT[:, a] = (t2.tensions - terms.tensions) / h
             dth = np.zeros((n, P))

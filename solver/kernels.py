@@ -36,8 +36,9 @@ from .effects import NOMINAL, Effects, friction_factors
 from .jit import NO_JIT_VARIABLE as NO_JIT_VARIABLE  # re-exported: the switch's name
 from .jit import NUMBA, available
 from .kinematics import Frames
+from .model import Model, State
 from .params import RobotParams
-from .statics import Geometry, StaticsTerms, _has_friction, with_stiffness_terms
+from .statics import Geometry, StaticsTerms, with_stiffness_terms
 from .structured import Hessian, Stiffness
 
 _NUMBA = NUMBA
@@ -68,6 +69,14 @@ _V, _A = "float64[::1]", "float64[:, ::1]"
 
 
 # --- the model vector: robot constants, immutable -------------------------------------------
+def supports(model: Model) -> bool:
+    """True when the compiled tick covers the model's effect units: the statics of the
+    robot with capstan friction and one joint stiffness for every joint, and any input-side
+    effect (applied before the tick).  Otherwise the estimator runs the numpy reference."""
+    eff = model.effects
+    return not eff.cable_friction_force and not isinstance(eff.joint_stiffness, tuple)
+
+
 def model_vector(p: RobotParams) -> np.ndarray:
     """The constants the kernels read: r, d, h, L_ee, masses, g, gravity switch, T_pre, k,
     then σ·p and c of every (joint, cable) pair (`cables.cable_geometry`), (12 + 8n,)."""
@@ -445,6 +454,9 @@ class TickWorkspace:
         self._slots = (_Slot(p), _Slot(p))
         self._ones = np.ones((p.n_joints, 4))  # the capstan factors without friction
         self._kappa = float(effects.joint_stiffness)
+        #: the model and a state for the numpy stiffness with friction
+        self._physics = Model(p, effects)
+        self._state = State(self._physics)
         self._k = p.k
         self._held = np.zeros(p.n_joints, dtype=bool)
         n = p.n_joints
@@ -484,7 +496,7 @@ class TickWorkspace:
         return slot.geometry
 
     def _friction(self, geo: Geometry, slide: np.ndarray | None, with_derivative: bool):
-        if not _has_friction(self.effects, slide):
+        if not (self.effects.cable_friction and slide is not None and slide.any()):
             return self._ones, None
         return friction_factors(geo.theta, self.effects.cable_friction, slide, with_derivative)
 
@@ -507,8 +519,9 @@ class TickWorkspace:
         (by numpy with friction: its wrap-angle derivative adds a lower triangle)."""
         if terms.jacobian is not None:
             return terms
-        if _has_friction(self.effects, slide):
-            return with_stiffness_terms(self.params, geo, terms, F, frame, self.effects, slide)
+        if self.effects.cable_friction and slide is not None and slide.any():
+            self._state.set(slide=slide)
+            return with_stiffness_terms(self._physics, geo, terms, F, frame, self._state)
         slot = self._slot_of(geo)
         stiffness_kernel(self.model, self.layout, slot.buffer, F, frame == "tip", self._kappa)
         return slot.stiff_terms[frame]

@@ -30,8 +30,9 @@ from scipy.linalg.lapack import dpotrf
 
 from . import kernels
 from .cables import span_terms
-from .effects import NOMINAL, Effects, hole_count, hole_paths, hole_slides, slide_after
+from .effects import NOMINAL, Effects
 from .kinematics import is_pan, tip_quaternion
+from .model import Model, State
 from .params import RobotParams
 from .statics import (
     Geometry,
@@ -329,11 +330,12 @@ STEPS = {"structured": StructuredStep, "dense": DenseStep}
 class Estimator:
     """Real-time equilibrium tracker: warm-started SQP with a per-tick iteration budget.
 
-    State is the previous estimate θ (the warm start), the trust radius (shrunk by a
-    rejected step, doubled by an accepted one up to `trust_radius`, and carried to the next
-    tick, so that a budget of one step per tick still converges), the step QP solver's
-    workspace (`step`: "structured", O(n), the default with numba; "dense", the OSQP
-    reference, the default without) and, with friction on, each cable's last sliding direction.
+    It runs a `Model` (robot and effects, fixed) and keeps the previous estimate θ (the
+    warm start), the trust radius (shrunk by a rejected step, doubled by an accepted one up
+    to `trust_radius`, and carried to the next tick, so that a budget of one step per tick
+    still converges), the step QP solver's workspace (`step`: "structured", O(n), the
+    default with numba; "dense", the OSQP reference, the default without) and the effects'
+    `State` (friction's slide history), which the statics read and the effect units update.
     A tick stops when max |M| <= `tolerance` and the next step would move the tip by at
     most `tip_tolerance` (default 2e-7 of the robot's length), or when its budget is spent.
     """
@@ -353,14 +355,17 @@ class Estimator:
     ) -> None:
         if max_iterations < 1:
             raise ValueError("max_iterations must be >= 1")
+        self.model = Model(params, effects)
         if compiled is None:
-            compiled = kernels.available()
+            compiled = kernels.available() and kernels.supports(self.model)
         if compiled and not kernels.available():
             raise ValueError("compiled=True needs numba, and HRM_NO_JIT unset")
         if step is None:
             step = "structured" if kernels.available() else "dense"
         if step not in STEPS:
             raise ValueError(f"step must be one of {sorted(STEPS)}, got {step!r}")
+        if compiled and not kernels.supports(self.model):
+            raise ValueError(f"the compiled tick does not cover the effects {effects!r}")
         self.params = params
         self.effects = effects
         self.max_iterations = int(max_iterations)
@@ -378,7 +383,6 @@ class Estimator:
         self._geometry: Geometry | None = None
         #: True when the last tick ended on an equilibrium that is not a minimum of U
         self.unstable = False
-        self._last_L: np.ndarray | None = None
         self.reset(theta0)
 
     @property
@@ -395,68 +399,36 @@ class Estimator:
     def slide(self) -> np.ndarray:
         """Current sliding directions for friction, +1 hauled in, -1 paid out: (4,) per cable
         ("command" rule) or (2n-1, 4) per hole ("holes" rule)."""
-        return self._slide.copy()
-
-    def _check_slide(self, slide: np.ndarray) -> np.ndarray:
-        s = np.asarray(slide, dtype=float)
-        if s.shape not in ((4,), (hole_count(self.params.n_joints), 4)) or not np.all(np.isfinite(s)):
-            raise ValueError(f"slide must be finite, (4,) or ({hole_count(self.params.n_joints)}, 4), "
-                             f"got shape {s.shape}")
-        return s
+        return self.state.get("slide").copy()
 
     def reset(self, theta0: np.ndarray | None = None) -> None:
-        """Forget the warm start; the next update starts from `theta0` or the kinematic guess."""
+        """Forget the warm start and the effects' state; the next update starts from
+        `theta0` or the kinematic guess."""
         if theta0 is not None:
             theta0 = check_vector("theta0", theta0, self.params.n_joints)
             lim = self.params.joint_limit
             theta0 = np.clip(theta0, -lim, lim)
         self._theta = theta0
         self._geometry = None
-        self._last_L = None
         self._inputs: np.ndarray | None = None  # (L, F/k) of the last tick
         self._motion: tuple[np.ndarray, np.ndarray] | None = None  # its change of θ and of the inputs
         self._radius = self.trust_radius
-        per_hole = self.effects.cable_friction_slide == "holes"
-        self._slide = np.zeros((hole_count(self.params.n_joints), 4) if per_hole else 4)
-        self._holes: tuple[np.ndarray, np.ndarray] | None = None
-        zeros = np.zeros((hole_count(self.params.n_joints), 4))
-        self._hole_motion = (zeros, zeros, np.zeros(4))
-
-    def _update_slide(self, L: np.ndarray) -> None:
-        """Sliding directions for friction from the command change: one per cable ("command"
-        rule) or one per hole ("holes" rule, `effects.hole_slides`, with the path and tension
-        changes of the last tick), each held while its cable stands still there."""
-        if self._last_L is not None:
-            dL = L - self._last_L
-            if self.effects.cable_friction_slide == "command":
-                haul = -dL
-            else:
-                haul = hole_slides(self.params, dL, *self._hole_motion)
-            self._slide = slide_after(self._slide, haul)
-        self._last_L = L.copy()
-
-    def _track_holes(self, geo: Geometry, tensions: np.ndarray) -> None:
-        """Remember the hole paths x_q and tensions of this estimate and their change."""
-        x = hole_paths(geo.spans)
-        if self._holes is not None:
-            self._hole_motion = (x, x - self._holes[0], tensions - self._holes[1])
-        self._holes = (x, tensions.copy())
+        self.state = State(self.model)
 
     def linearisation(
         self, L: np.ndarray, F: np.ndarray | None = None, frame: str = "base"
     ) -> tuple[Geometry, StaticsTerms]:
-        """Configuration terms and statics (with K = ∂M/∂θ) at the current estimate for inputs
-        L, F: what a sensitivity analysis of the equilibrium needs (dθ*/dπ = -K⁻¹ ∂M/∂π)."""
+        """Configuration terms and statics (with K = ∂M/∂θ) at the current estimate for the
+        recorded inputs L, F: what a sensitivity analysis of the equilibrium needs
+        (dθ*/dπ = -K⁻¹ ∂M/∂π)."""
         if self._theta is None:
             raise ValueError("no estimate yet: call update first")
         F = np.zeros(3) if F is None else np.asarray(F, dtype=float)
-        if any(self.effects.force_bias):
-            F = F - np.asarray(self.effects.force_bias)
+        L, F = self.model.inputs(np.asarray(L, dtype=float), F)
         geo = self._geometry
         if geo is None or geo.theta is not self._theta:
             geo = self._configuration(self._theta)
-        L = np.ascontiguousarray(L, dtype=float)
-        return geo, self._terms(geo, L, np.ascontiguousarray(F, dtype=float), frame)
+        return geo, self._terms(geo, np.ascontiguousarray(L), np.ascontiguousarray(F), frame)
 
     def _configuration(self, theta: np.ndarray, keep: Geometry | None = None) -> Geometry:
         """Configuration terms at θ; on the compiled path they fill the workspace slot that
@@ -470,8 +442,8 @@ class Estimator:
     ) -> StaticsTerms:
         """Statics of the model this estimator runs, at the configuration of `geo`."""
         if self._workspace is None:
-            return combine_terms(self.params, geo, L, F, frame, self.effects, self._slide, with_stiffness)
-        terms = self._workspace.terms(geo, L, F, frame, self._slide)
+            return combine_terms(self.model, geo, L, F, frame, self.state, with_stiffness)
+        terms = self._workspace.terms(geo, L, F, frame, self.state.get("slide"))
         return self._stiffened(geo, terms, F, frame) if with_stiffness else terms
 
     def _stiffened(self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str) -> StaticsTerms:
@@ -479,8 +451,8 @@ class Estimator:
         if terms.jacobian is not None:
             return terms
         if self._workspace is None:
-            return with_stiffness_terms(self.params, geo, terms, F, frame, self.effects, self._slide)
-        return self._workspace.stiffened(geo, terms, F, frame, self._slide)
+            return with_stiffness_terms(self.model, geo, terms, F, frame, self.state)
+        return self._workspace.stiffened(geo, terms, F, frame, self.state.get("slide"))
 
     def _held(self, moments: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """`joints_on_stops` at the joint limit of this robot (compiled: valid until the next call)."""
@@ -527,7 +499,8 @@ class Estimator:
     ) -> Estimate:
         """One tick: at most `max_iterations` SQP steps from the previous estimate.
 
-        L: cable commands (4,) m; F: tip force (3,) N in `frame`; `slide` ((4,) or (2n-1, 4)):
+        L: cable commands (4,) m; F: tip force (3,) N in `frame`, as recorded (the model's
+        input-side effects turn them into what the robot gets); `slide` ((4,) or (2n-1, 4)):
         the sliding directions for friction, when the caller knows them better than the
         estimator's own inference from the command stream.  Returns the best estimate
         reached; on a numerical failure the last good state is kept and the status says
@@ -538,16 +511,14 @@ class Estimator:
         L = np.ascontiguousarray(check_vector("cable lengths", L, 4))
         F = np.zeros(3) if F is None else np.ascontiguousarray(check_vector("tip force", F, 3))
         check_frame(frame)
-        if any(self.effects.force_bias):
-            F = F - np.asarray(self.effects.force_bias)
         budget = self.max_iterations if max_iterations is None else int(max_iterations)
         tol = self.tolerance if tolerance is None else float(tolerance)
-        prev_slide = self._slide.copy()
-        prev_L = None if self._last_L is None else self._last_L.copy()
+        saved = self.state.copy() if (self.model.stateful or slide is not None) else None
         if slide is not None:
-            self._slide = self._check_slide(slide)
-        elif self.effects.cable_friction > 0:
-            self._update_slide(L)
+            self.state.set(slide=slide)
+        else:
+            self.state.advance(L)
+        L, F = self.model.inputs(L, F)
         inputs = np.concatenate([L, F / p.k])  # a force F acts like a cable length change F/k
         # a copy: on the compiled path θ is a view on a workspace slot that this tick refills
         last = None if self._theta is None else self._theta.copy()
@@ -556,13 +527,13 @@ class Estimator:
         try:
             theta, terms, res, it, degraded = self._iterate(theta, L, F, frame, budget, tol)
         except ValueError:
-            self._slide, self._last_L = prev_slide, prev_L
+            if saved is not None:
+                self.state = saved
             raise
         if last is not None and self._inputs is not None and not degraded:
             self._motion = (theta - last, inputs - self._inputs)
         self._theta, self._inputs = theta, inputs
-        if self.effects.cable_friction > 0 and self.effects.cable_friction_slide == "holes":
-            self._track_holes(self._geometry, terms.tensions)
+        self.state.settle(self._geometry, terms.tensions)
         converged = res <= self.ok_tolerance and not self.unstable
         status = "degraded" if degraded else ("ok" if converged else "not_converged")
         fk = terms.frames
@@ -603,7 +574,7 @@ class Estimator:
         res = self._residual(terms.moments, theta)
         if not np.isfinite(res):
             raise ValueError("the model is not finite at the warm start")
-        conservative = frame == "base" and not self.effects.cable_friction
+        conservative = frame == "base" and self.model.conservative
         energy = None  # U at θ, computed when a step first needs it
         radius = self._radius
         loaded = bool(F.any() or p.has_gravity)
@@ -647,8 +618,8 @@ class Estimator:
                 # energy: keep it if it achieved a fair share of the decrease the quadratic
                 # model promised, shrink the region otherwise
                 if energy is None:
-                    energy = potential_at(p, geo, L, F, self.effects)
-                trial_energy = potential_at(p, trial_geo, L, F, self.effects)
+                    energy = potential_at(self.model, geo, L, F)
+                trial_energy = potential_at(self.model, trial_geo, L, F)
                 promised = float(model_moments @ step) - 0.5 * curvature
                 noise = 1e-13 * (abs(energy) + 1e-12)  # round-off in U
                 if energy - trial_energy < 0.1 * promised - noise:
@@ -690,7 +661,6 @@ class Estimator:
         solved again, at most ACTIVE_SET_ROUNDS times: otherwise a slack cable that the step
         makes taut is missing from H, the step overshoots and the energy test rejects it.
         """
-        p = self.params
         lo, hi, T_lin, taut = self._step_frame(geo, terms, L, theta, radius)
         M, K = terms.moments, terms.jacobian
         for _ in range(ACTIVE_SET_ROUNDS):
@@ -704,7 +674,7 @@ class Estimator:
             if not crossing:
                 break
             taut = ends_taut
-            dM, dK = tension_switch(p, geo, terms, L, taut, self.effects, self._slide)
+            dM, dK = tension_switch(self.model, geo, terms, L, taut, self.state)
             M, K = terms.moments + dM, terms.jacobian + dK
         return step, M, H, curvature, shifted
 

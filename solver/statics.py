@@ -12,8 +12,10 @@ force), masses hang in `gravity`.  The potential energy is
 and the joint moment is M_i = -∂U/∂θ_i: the moment about joint i's contact line of
 every force on the sub-chain distal to joint i.  `moments_and_stiffness` returns M
 and its exact Jacobian K = ∂M/∂θ (N·m/rad) from analytic derivatives: the
-equilibrium solver's linearisation.  Effects of `effects.py` (friction, joint
-stiffness) enter as extra terms here.
+equilibrium solver's linearisation.  The effect units of a `Model` (solver.effects)
+enter as their hooks say: inputs changed before (`Model.inputs`), the tension along
+each cable (`SpanLaw`: span i of cable j carries T_j·factor_ij - shift_ij), extra joint
+moments with diagonal stiffness, energies.
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cables import cable_lengths, span_terms
-from .effects import NOMINAL, Effects, friction_factors
+from .effects import NOMINAL, Effects, SpanLaw
 from .kinematics import Frames, cross, forward_kinematics
+from .model import Model, State
 from .params import RobotParams
 from .structured import Stiffness
 
@@ -177,52 +180,74 @@ def spring_tensions(p: RobotParams, geo: Geometry, L: np.ndarray) -> np.ndarray:
     return p.pretension + p.k * (geo.lengths - L)
 
 
+#: robot parameters that `configuration_terms` does not read (the cables' spring law)
+_SPRING_KEYS = ("cable_youngs_modulus", "cable_diameter", "cable_length", "pretension",
+                "cable_rated_tension")
+
+
+def shares_geometry(p: RobotParams, q: RobotParams) -> bool:
+    """True when robots p and q have the same configuration terms at every θ (they differ
+    at most in the cables' spring law)."""
+    if p is q:
+        return True
+    changes = {k: getattr(q, k) for k in _SPRING_KEYS}
+    return p.replace(**changes) == q
+
+
+def span_tensions(T: np.ndarray, law: SpanLaw | None) -> np.ndarray:
+    """Tension of every span (n,4) N from the actuator-side tensions T (4,) and the law
+    along the cables (T_ij = T_j·factor_ij - shift_ij)."""
+    if law is None:
+        return T[None, :]
+    out = T * law.factor if law.factor is not None else np.broadcast_to(T, law.shift.shape)
+    return out - law.shift if law.shift is not None else out
+
+
+def tension_gains(law: SpanLaw, shape: tuple[int, int]) -> np.ndarray:
+    """∂T_ij/∂T_j (n,4): how a span's tension follows its cable's actuator tension."""
+    gain = np.ones(shape) if law.factor is None else law.factor
+    return gain - law.dshift if law.dshift is not None else gain
+
+
 def combine_terms(
-    p: RobotParams,
+    model: Model,
     geo: Geometry,
     L: np.ndarray,
     F: np.ndarray,
     frame: str = "base",
-    effects: Effects = NOMINAL,
-    slide: np.ndarray | None = None,
+    state: State | None = None,
     with_stiffness: bool = True,
 ) -> StaticsTerms:
-    """M (and K unless `with_stiffness` is False) at `geo` for commands L (m), tip force F (N)
-    in `frame`: the cheap, per-input part of the statics."""
-    G = geo.dg
+    """M (and K unless `with_stiffness` is False) at `geo` for the inputs the robot gets,
+    cable lengths L (m) and tip force F (N) in `frame` (`Model.inputs` of the recorded
+    ones), in `state`: the cheap, per-input part of the statics."""
+    p, G = model.params, geo.dg
     T = np.maximum(0.0, spring_tensions(p, geo, L))
-    if _has_friction(effects, slide):
-        fac = friction_factors(geo.theta, effects.cable_friction, slide, False)[0]
-        M = -(T * fac * G).sum(axis=1)
-    else:
-        M = -G @ T
+    law = model.span_law(geo.theta, state, T, False)
+    M = -G @ T if law is None else -(span_tensions(T, law) * G).sum(axis=1)
     fk = geo.frames
     M += geo.tip_jacobian @ (fk.tip_rotation @ F if frame == "tip" else F)
     if geo.gravity is not None:
         M += geo.gravity[0]
-    if effects.joint_stiffness:
-        M -= effects.joint_stiffness * geo.theta
+    for unit in model.joint_units:
+        M += unit.joint_terms(model, geo, False)[0]
     terms = StaticsTerms(M, None, T, fk)
-    return with_stiffness_terms(p, geo, terms, F, frame, effects, slide) if with_stiffness else terms
-
-
-def _has_friction(effects: Effects, slide: np.ndarray | None) -> bool:
-    return effects.cable_friction > 0 and slide is not None and bool(np.asarray(slide).any())
+    return with_stiffness_terms(model, geo, terms, F, frame, state) if with_stiffness else terms
 
 
 def with_stiffness_terms(
-    p: RobotParams,
+    model: Model,
     geo: Geometry,
     terms: StaticsTerms,
     F: np.ndarray,
     frame: str = "base",
-    effects: Effects = NOMINAL,
-    slide: np.ndarray | None = None,
+    state: State | None = None,
 ) -> StaticsTerms:
     """`terms` (from `combine_terms` at `geo` for the same inputs) with K = ∂M/∂θ added, in
     O(n) generator form (`structured.Stiffness`, `.dense()` for the matrix)."""
-    T, fk = terms.tensions, geo.frames
-    K = cable_stiffness(p, geo, T, p.k * (T > 0), effects, slide)
+    p, T, fk = model.params, terms.tensions, geo.frames
+    law = model.span_law(geo.theta, state, T, True)
+    K = cable_stiffness(geo, law, T, p.k * (T > 0))
     F_base = fk.tip_rotation @ F if frame == "tip" else F
     loads = None
     if F_base.any():
@@ -233,61 +258,62 @@ def with_stiffness_terms(
         loads = geo.gravity[1] if loads is None else loads + geo.gravity[1]
     if loads is not None:
         K = K + loads
-    if effects.joint_stiffness:
-        K = K.plus_diagonal(-effects.joint_stiffness)
+    for unit in model.joint_units:
+        K = K.plus_diagonal(unit.joint_terms(model, geo, True)[1])
     return StaticsTerms(terms.moments, K, T, fk)
 
 
 def cable_stiffness(
-    p: RobotParams,
     geo: Geometry,
+    law: SpanLaw | None,
     T: np.ndarray,
     dT: np.ndarray,
-    effects: Effects = NOMINAL,
-    slide: np.ndarray | None = None,
-    switched: np.ndarray | None = None,
+    span: np.ndarray | None = None,
 ) -> Stiffness:
-    """∂M/∂θ of the cable moments M = -Σ_j T_ij·g'_ij for span tensions T_ij = T_j (or
-    T_j·exp(-μE_ij) with friction) and ∂T_j/∂l_j = dT (4,): -Σ_j dT_j·g_j g_jᵀ (rank 4,
-    g_j = ∂l_j/∂θ, rows weighted by the friction factors), the diagonal -Σ_j T_ij·g''_ij,
-    and with friction μ·Σ_j T_ij·g'_ij·∂E_ij/∂θ_m, strictly lower triangular on the
-    generators of `friction_factors` plus its diagonal.  `switched` (4,) scales the rank-4
-    part per cable instead of dT's mask (the tension switch's change)."""
+    """∂M/∂θ of the cable moments M = -Σ_j T_ij·g'_ij, span tensions T_ij = T_j·a_ij - b_ij(T_j)
+    (`law`; T_ij = T_j without one) of actuator tensions T (4,) with ∂T_j/∂l_j = dT (4,):
+
+    - the rank-4 part -Σ_j dT_j·(∂T_ij/∂T_j·g'_ij)·g_jᵀ (g_j = ∂l_j/∂θ),
+    - the diagonal -Σ_j T_ij·g''_ij (`span`, default the law's T_ij),
+    - the factor's own derivative -Σ_j T_j a_ij g'_ij ∂ln a_ij/∂θ_m, strictly lower
+      triangular on the law's generators (`SpanLaw.dlog`) plus its diagonal."""
     G = geo.dg
-    dT = dT if switched is None else p.k * switched
-    if not _has_friction(effects, slide):
+    if law is None:
         return Stiffness.symmetric(-(G * G) @ dT - geo.d2g @ T, G, -G * dT)
-    mu = effects.cable_friction
-    fac, (both, first) = friction_factors(geo.theta, mu, slide, True)
-    C = T * fac * G
-    K = Stiffness.low_rank(-fac * G * dT, G)
-    lower = Stiffness.strictly_lower(mu * np.einsum("ij,ij->i", C, first) - (T * fac * geo.d2g).sum(axis=1),
-                                     mu * C, both)
-    return K + lower
+    span = span_tensions(T, law) if span is None else span
+    d = -(span * geo.d2g).sum(axis=1)
+    K = Stiffness.low_rank(-tension_gains(law, G.shape) * G * dT, G)
+    if law.dlog is None:
+        return K.plus_diagonal(d)
+    lower, own = law.dlog
+    C = T * law.factor * G
+    return K + Stiffness.strictly_lower(d - np.einsum("ij,ij->i", C, own), -C, lower)
 
 
 def tension_switch(
-    p: RobotParams,
+    model: Model,
     geo: Geometry,
     terms: StaticsTerms,
     L: np.ndarray,
     taut: np.ndarray,
-    effects: Effects = NOMINAL,
-    slide: np.ndarray | None = None,
+    state: State | None = None,
 ) -> tuple[np.ndarray, Stiffness]:
     """(ΔM, ΔK) (n,) N·m and N·m/rad (generator form) that turn `terms` at `geo` into the
     moments and Jacobian of the springs taken on the other side of their kink: cables in
     the mask `taut` (4,) carry T = T_pre + k(l - L) (negative while slack), the others none.
 
     The tension max(0, ·) is piecewise linear; a step that makes a slack cable taut (or a
-    taut one slack) is modelled on the piece it ends on (an active-set step)."""
+    taut one slack) is modelled on the piece it ends on (an active-set step), with the
+    span law linearised in the tensions at the current ones."""
+    p = model.params
     T_model = np.where(taut, spring_tensions(p, geo, L), 0.0)
     dT = T_model - terms.tensions
-    switched = taut.astype(float) - (terms.tensions > 0)
-    friction = _has_friction(effects, slide)
-    C = geo.dg * friction_factors(geo.theta, effects.cable_friction, slide, False)[0] if friction else geo.dg
-    dM = -C @ dT
-    return dM, cable_stiffness(p, geo, dT, dT, effects, slide, switched)
+    switched = p.k * (taut.astype(float) - (terms.tensions > 0))
+    law = model.span_law(geo.theta, state, terms.tensions, True)
+    if law is None:
+        return -geo.dg @ dT, cable_stiffness(geo, None, dT, switched)
+    gain = tension_gains(law, geo.dg.shape)
+    return -(gain * geo.dg) @ dT, cable_stiffness(geo, law, dT, switched, gain * dT)
 
 
 def moments_and_stiffness(
@@ -299,28 +325,32 @@ def moments_and_stiffness(
     effects: Effects = NOMINAL,
     slide: np.ndarray | None = None,
 ) -> StaticsTerms:
-    """Joint moments M(θ) and K = ∂M/∂θ for commands L (m), tip force F (N) in `frame`.
+    """Joint moments M(θ) and K = ∂M/∂θ for recorded commands L (m) and tip force F (N)
+    in `frame`, with `effects` (their input side applied first).
 
     `slide` gives the cables' sliding directions for friction (+1 hauled in, -1 paid out,
     0 stuck): (4,) one per cable, or (2n-1, 4) one per hole (`effects.friction_factors`);
-    it is ignored when `effects.cable_friction` is zero.
+    it is ignored when friction is off.
     """
+    model = Model(p, effects)
+    state = State(model) if slide is None else State(model, slide=slide)
     geo = configuration_terms(p, np.asarray(theta, dtype=float))
-    return combine_terms(p, geo, L, F, frame, effects, slide)
+    L, F = model.inputs(np.asarray(L, dtype=float), np.asarray(F, dtype=float))
+    return combine_terms(model, geo, L, F, frame, state)
 
 
-def potential_at(
-    p: RobotParams, geo: Geometry, L: np.ndarray, F: np.ndarray, effects: Effects = NOMINAL
-) -> float:
-    """U(θ) (J) from already computed geometry, for a base-frame tip force."""
+def potential_at(model: Model, geo: Geometry, L: np.ndarray, F: np.ndarray) -> float:
+    """U(θ) (J) from already computed geometry, for the inputs the robot gets (base-frame
+    tip force); the energies of conservative effect units included."""
+    p = model.params
     stretch = np.maximum(0.0, geo.lengths - L + p.pretension / p.k)
     fk = geo.frames
     U = 0.5 * p.k * float(stretch @ stretch) - float(F @ fk.tip)
     if p.has_gravity:
         g = np.asarray(p.gravity)
         U -= p.tip_mass * float(g @ fk.tip) + p.segment_mass * float(fk.com.sum(axis=0) @ g)
-    if effects.joint_stiffness:
-        U += 0.5 * effects.joint_stiffness * float(geo.theta @ geo.theta)
+    for unit in model.joint_units:
+        U += unit.energy(model, geo)
     return U
 
 
@@ -347,8 +377,10 @@ def potential_energy(
     F: np.ndarray,
     effects: Effects = NOMINAL,
 ) -> float:
-    """U(θ) of SPEC §4 (J) for a base-frame tip force; friction is not conservative."""
+    """U(θ) of SPEC §4 (J) for a recorded base-frame tip force; friction is not conservative."""
     theta = check_vector("joint angles", theta, p.n_joints)
     L = check_vector("cable lengths", L, 4)
     F = check_vector("tip force", F, 3)
-    return potential_at(p, configuration_terms(p, theta), L, F, effects)
+    model = Model(p, effects)
+    L, F = model.inputs(L, F)
+    return potential_at(model, configuration_terms(p, theta), L, F)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from clients import bench_tick
-from solver import Effects, Estimator, RobotParams, cable_lengths, kernels, kinematic_angles
+from solver import Effects, Estimator, Model, RobotParams, State, cable_lengths, kernels, kinematic_angles
 from solver.effects import hole_count
 from solver.sqp import LIMIT_SLACK, joints_on_stops, moment_residual
 from solver.statics import combine_terms, configuration_terms, spring_tensions
@@ -91,7 +91,9 @@ def test_statics_kernels_equal_numpy_reference(p, frame, effects_slide):
             theta, L, F = random_inputs(p, slack)
             if unloaded:
                 F = np.zeros(3)
-            ref = combine_terms(p, configuration_terms(p, theta), L, F, frame, effects, slide)
+            model = Model(p, effects)
+            state = State(model) if slide is None else State(model, slide=slide)
+            ref = combine_terms(model, configuration_terms(p, theta), L, F, frame, state)
             geo = ws.configuration(theta)
             terms = ws.terms(geo, L, F, frame, slide)
             assert terms.stiffness is None
@@ -233,7 +235,7 @@ def test_prepared_hessian_is_the_stiffness_hessian(p, frame):
     built = Stiffness(K.d, K.sym, K.upper, K.lower).hessian()
     assert K.hessian().X.shape == built.X.shape
     assert_round_off(K.hessian().dense(), built.dense(), "H")
-    Kd = combine_terms(p, configuration_terms(p, theta), L, F, frame).stiffness
+    Kd = combine_terms(Model(p), configuration_terms(p, theta), L, F, frame).stiffness
     assert_round_off(K.hessian().dense(), -0.5 * (Kd + Kd.T), "H = -sym(K)")
 
 

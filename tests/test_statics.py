@@ -6,7 +6,9 @@ import pytest
 
 from solver import (
     Effects,
+    Model,
     RobotParams,
+    State,
     cable_lengths,
     cable_tensions,
     forward_kinematics,
@@ -84,9 +86,11 @@ def test_stiffness_matches_finite_differences(p, frame, effects, slide):
 
 def switched_model(p, theta, L, F, effects, slide, taut):
     """M and K of the springs re-modelled with the cables in `taut` taut (statics.tension_switch)."""
+    model = Model(p, effects)
+    state = State(model) if slide is None else State(model, slide=slide)
     geo = configuration_terms(p, theta)
-    terms = combine_terms(p, geo, L, F, "base", effects, slide)
-    dM, dK = tension_switch(p, geo, terms, L, taut, effects, slide)
+    terms = combine_terms(model, geo, L, F, "base", state)
+    dM, dK = tension_switch(model, geo, terms, L, taut, state)
     return terms.moments + dM, (terms.jacobian + dK).dense()
 
 

@@ -5,7 +5,7 @@ eigenpair against numpy, the box QP's KKT conditions; at n = 10, 50 and 200."""
 import numpy as np
 import pytest
 
-from solver import Effects, RobotParams, cable_lengths
+from solver import Effects, Model, RobotParams, State, cable_lengths
 from solver.cables import span_terms
 from solver.effects import friction_factors, hole_count, smooth_abs
 from solver.kinematics import cross
@@ -38,11 +38,18 @@ def case(p, rng, slack=True, on_limits=True):
     return theta, L, rng.normal(0, 0.5, 3)
 
 
+def model_state(p, effects, slide):
+    """The model of robot p with `effects` and its state with friction's `slide`."""
+    model = Model(p, effects)
+    return model, (State(model) if slide is None else State(model, slide=slide))
+
+
 def dense_stiffness(p, theta, L, F, frame, effects, slide):
     """K by the dense formulas (the reference the generator form replaced): n×n products."""
     geo = configuration_terms(p, theta)
     fk, G = geo.frames, geo.dg
-    T = combine_terms(p, geo, L, F, frame, effects, slide, with_stiffness=False).tensions
+    model, state = model_state(p, effects, slide)
+    T = combine_terms(model, geo, L, F, frame, state, with_stiffness=False).tensions
     dT = p.k * (T > 0)
     n = p.n_joints
     if effects.cable_friction and slide is not None and np.any(slide):
@@ -96,7 +103,8 @@ def test_structured_stiffness_is_the_dense_stiffness(n, frame, effect, gravity):
     if isinstance(slide, str):
         slide = np.sign(rng.normal(size=(hole_count(n), 4)))
     theta, L, F = case(p, rng)
-    terms = combine_terms(p, configuration_terms(p, theta), L, F, frame, effects, slide)
+    model, state = model_state(p, effects, slide)
+    terms = combine_terms(model, configuration_terms(p, theta), L, F, frame, state)
     assert terms.tensions[1] == 0.0  # the slack cable
     K = terms.jacobian
     ref = dense_stiffness(p, theta, L, F, frame, effects, slide)
@@ -116,7 +124,8 @@ def test_structured_stiffness_matches_finite_differences(frame):
     p = robot(50, gravity=True)
     effects, slide = Effects(cable_friction=0.1, joint_stiffness=0.01), np.sign(rng.normal(size=(99, 4)))
     theta, L, F = case(p, rng, on_limits=False)
-    K = combine_terms(p, configuration_terms(p, theta), L, F, frame, effects, slide).jacobian.dense()
+    model, state = model_state(p, effects, slide)
+    K = combine_terms(model, configuration_terms(p, theta), L, F, frame, state).jacobian.dense()
     h = 1e-6
     fd = np.empty_like(K)
     for i in range(p.n_joints):
@@ -136,9 +145,10 @@ def test_tension_switch_in_generator_form(n):
     theta, L, F = case(p, rng)
     for effects, slide in (EFFECTS["nominal"], EFFECTS["friction-per-cable"]):
         geo = configuration_terms(p, theta)
-        terms = combine_terms(p, geo, L, F, "base", effects, slide)
+        model, state = model_state(p, effects, slide)
+        terms = combine_terms(model, geo, L, F, "base", state)
         taut = np.array([True, True, False, True])
-        _, dK = tension_switch(p, geo, terms, L, taut, effects, slide)
+        _, dK = tension_switch(model, geo, terms, L, taut, state)
         switched = taut.astype(float) - (terms.tensions > 0)
         T_model = np.where(taut, p.pretension + p.k * (geo.lengths - L), 0.0)
         dT = T_model - terms.tensions

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..identify import SPECS, Channels, Replay, nominal_values, replay
+from ..identify import SPECS, Channels, Replay, lower_bounds, nominal_values, replay, sizes_of
 from ..params import RobotParams
 from ..recording import Recording
 from .noise import Noise
@@ -114,7 +114,8 @@ class Fit:
     def n_params(self) -> int:
         """Number of physical degrees of freedom (gravity: direction and two masses); the
         registration is in every model and not counted."""
-        return sum(4 if n == "gravity" else SPECS[n].size for n in self.names)
+        sizes = sizes_of(self.names, self.values.size)
+        return sum(SPECS[n].degrees_of_freedom(size) for n, size in zip(self.names, sizes, strict=True))
 
     @property
     def bic(self) -> float:
@@ -137,10 +138,10 @@ def _confounded(names: Sequence[str], A: np.ndarray) -> tuple[str, ...]:
     alone = np.diag(np.linalg.pinv(A[:P, :P]))
     ratio = np.sqrt(np.maximum(full, 0) / np.maximum(alone, 1e-300))
     out, i = [], 0
-    for n in names:
-        if np.any(ratio[i:i + SPECS[n].size] > CONFOUNDED):
+    for n, size in zip(names, sizes_of(names, P), strict=True):
+        if np.any(ratio[i:i + size] > CONFOUNDED):
             out.append(n)
-        i += SPECS[n].size
+        i += size
     return tuple(out)
 
 
@@ -166,13 +167,13 @@ def fit(
     """
     names = tuple(names)
     want_m = noise.markers is not None
-    P = sum(SPECS[n].size for n in names)
+    P = sum(SPECS[n].size_for(p.n_joints) for n in names)
     pi = nominal_values(p, names) if start is None else np.asarray(start, dtype=float).copy()
     rep = replay(p, names, pi, data, idx, slide, bool(names), want_m, progress, theta_start)
     nu = (initial_registration(data, idx, train, rep.channels, noise) if registration is None
           else np.asarray(registration, dtype=float).copy())
     x = np.concatenate([pi, nu])
-    lower = np.concatenate([*(SPECS[n].lower for n in names), np.full(N_REG, -np.inf)])
+    lower = np.concatenate([lower_bounds(p, names), np.full(N_REG, -np.inf)])
     r, J, valid = residual_vector(data, idx, rep, noise, nu)
     cost = float(np.sum(r[train] ** 2))
     lam, iterations = 1e-3, 0

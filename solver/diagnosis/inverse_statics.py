@@ -27,6 +27,7 @@ import numpy as np
 
 from ..identify import build, inputs_at, slide_directions
 from ..kinematics import cross
+from ..model import State
 from ..params import RobotParams
 from ..recording import Recording
 from ..sqp import joints_on_stops
@@ -96,21 +97,23 @@ def explain_residual(
     idx (its fitting subsample), with their coefficients and the fraction of the residual
     (normalised SSE) each removes."""
     var = build(p, final.names, final.values)
-    q = var.p
+    q = var.params
     n = q.n_joints
-    L_all, F_all = inputs_at(data, idx, var.delay)
-    F_all = F_all + var.extra_force
+    L_all, F_all = inputs_at(data, idx, var.effects.time_delay)
+    state = State(var)
     s_cmd = slide_directions(data.L)[idx]
     lower_tri = np.tril(np.ones((n, n), dtype=bool))
     nu = final.registration
     rows = []
     for k in range(idx.size):
         geo = configuration_terms(q, final.channels.theta[k])
-        terms = combine_terms(q, geo, L_all[k], F_all[k], "base", var.effects, slide[idx[k]])
+        state.set(slide=slide[idx[k]])
+        L, F = var.inputs(L_all[k], F_all[k])
+        terms = combine_terms(var, geo, L, F, "base", state)
         fk = geo.frames
         Jm = cross(fk.axes[None, :, :], fk.markers[:, None, :] - fk.contacts[None, :, :])
         Jm = np.where(lower_tri[:, :, None], Jm, 0.0)  # (s, b, 3)
-        Phi, direct = _patterns(geo.theta, terms.tensions, geo.dg, geo.tip_jacobian, F_all[k],
+        Phi, direct = _patterns(geo.theta, terms.tensions, geo.dg, geo.tip_jacobian, F,
                                 s_cmd[k], Jm)
         free = ~joints_on_stops(terms.moments, geo.theta, q.joint_limit)
         dth = np.zeros_like(Phi)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..effects import SLIDE_RULES, Effects
-from ..identify import Channels, physical_model, replay, slide_directions
+from ..identify import Channels, physical_model, replay, slide_directions, uses_friction
 from ..params import RobotParams
 from ..recording import Recording
 from .fit import initial_registration, mapped
@@ -179,13 +179,13 @@ def diagnose(
     sel = select_effects(p, clean, idx, train, slide, noise, progress=progress,
                          theta_start=nominal.theta[idx])
     rule = SLIDE_RULES[0]
-    if "cable_friction" in sel.final.names:
+    if uses_friction(sel.final.names):
         sel, slide, rule = _friction_slide_rule(p, clean, idx, train, noise, sel, slide, slide0,
                                                 progress)
     final = sel.final
     robot, effects = physical_model(p, final.names, final.values)
-    if "cable_friction" in final.names:
-        effects = replace(effects, cable_friction_slide=rule)
+    if uses_friction(final.names):
+        effects = effects.replace(cable_friction_slide=rule)
     base_nu = sel.baseline.registration
     chain_held = [heldout_tip_error(clean, mapped(nominal, base_nu), held)]
     fitted = nominal

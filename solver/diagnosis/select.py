@@ -232,7 +232,8 @@ def _swap(
     final = steps[-1]
     for k, name in enumerate(final.names):
         for rival in rivals:
-            if rival in final.names or SPECS[rival].size >= SPECS[name].size:
+            if rival in final.names or (SPECS[rival].size_for(p.n_joints)
+                                        >= SPECS[name].size_for(p.n_joints)):
                 continue
             names = tuple(rival if n == name else n for n in final.names)
             other = refit(p, names, data, idx, train, slide, noise, final, progress)

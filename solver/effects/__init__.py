@@ -1,0 +1,55 @@
+"""Physics beyond the seed paper's model, one unit per effect (SPEC §7 names).
+
+`base` says what a unit is and holds `Effects` (a model's effect values) and the
+registry `UNITS`; each other module is one unit (or a few small ones):
+
+- `friction`: `cable_friction`, capstan and/or constant (Coulomb), with its slide state;
+- `gravity`; `robot_values`: `cable_stiffness`, `pretension`, `hole_radius`;
+- `joint_stiffness`: uniform or per joint;
+- `inputs`: `force_bias`, `time_delay`, `cable_offset`.
+
+Adding an effect is adding a unit module, registering it here, and its tests.
+The order of registration is the order `hrm diagnose` tries the candidates.
+"""
+
+from .base import UNITS, Candidate, Change, Effect, Effects, SpanLaw, register, unit_of_key
+from .friction import (
+    FRICTION,
+    LAWS,
+    SLIDE_RULES,
+    WRAP_SMOOTHING,
+    CableFriction,
+    FrictionState,
+    coulomb_shares,
+    friction_factors,
+    friction_law,
+    hole_count,
+    hole_paths,
+    hole_slides,
+    slide_after,
+    smooth_abs,
+)
+from .gravity import G0, GRAVITY, gravity_from_weights
+from .inputs import CABLE_OFFSET, FORCE_BIAS, TIME_DELAY, ZERO_MEAN_OFFSETS, offsets_of
+from .joint_stiffness import JOINT_STIFFNESS
+from .robot_values import CABLE_STIFFNESS, HOLE_RADIUS, PRETENSION
+
+for _unit in (FRICTION, GRAVITY, CABLE_STIFFNESS, PRETENSION, HOLE_RADIUS, JOINT_STIFFNESS,
+              FORCE_BIAS, TIME_DELAY, CABLE_OFFSET):
+    register(_unit)
+
+NOMINAL = Effects()
+
+
+def candidates() -> dict[str, Candidate]:
+    """Every fit candidate of the registered units, by name, in registration order."""
+    return {c.name: c for unit in UNITS for c in unit.candidates()}
+
+
+__all__ = [
+    "G0", "LAWS", "NOMINAL", "SLIDE_RULES", "UNITS", "WRAP_SMOOTHING", "ZERO_MEAN_OFFSETS",
+    "CableFriction", "Candidate", "Change", "Effect", "Effects", "FrictionState", "SpanLaw",
+    "candidates", "coulomb_shares", "friction_factors", "friction_law", "gravity_from_weights",
+    "hole_count", "hole_paths", "hole_slides", "offsets_of", "register", "slide_after",
+    "smooth_abs", "unit_of_key",
+]

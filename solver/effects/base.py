@@ -1,0 +1,323 @@
+"""What an effect unit is: one physical term beside the seed paper's model, in one place.
+
+A unit (`Effect`) owns everything about its effect:
+
+- its model-file keys (the `[effects]` table, `keys`) with their defaults (the nominal
+  model) and their checks; effects that are other values of SPEC §1 parameters
+  (gravity, cable stiffness, pretension, hole radius) have none, their values are the
+  robot file's;
+- how it changes the inputs (`inputs`: the length a cable really gets, the force the
+  sensor really saw), the statics (`joint_terms`: a moment and its diagonal stiffness
+  per joint; `span_law`: how the tension varies along a cable, span by span) and the
+  energy (`energy`, for conservative terms);
+- its state, when it has one (`new_state`, `advance`, `settle`): kept in a per-tick
+  state object beside the immutable model (`solver.model.State`), never in the solver;
+- its fit candidates (`candidates`): parameters, bounds, finite-difference steps, how
+  fitted values change the robot and the effects, and the SPEC §7 report names.
+
+`Effects` is the immutable set of effect values a model runs (what a model file's
+`[effects]` table holds), keyed by the units' keys; `UNITS` lists the registered units.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from ..params import RobotParams
+
+if TYPE_CHECKING:
+    from ..model import Model
+    from ..statics import Geometry
+
+
+@dataclass
+class Change:
+    """What a set of fitted parameters does: SPEC §1 changes of the robot file and values
+    of `[effects]` keys, built up candidate by candidate."""
+
+    robot: dict[str, Any] = field(default_factory=dict)
+    effects: dict[str, Any] = field(default_factory=dict)
+
+    def add(self, key: str, value: np.ndarray) -> None:
+        """Add a vector to an `[effects]` value (two candidates acting on one input)."""
+        self.effects[key] = np.asarray(self.effects.get(key, 0.0), dtype=float) + value
+
+
+@dataclass(frozen=True)
+class SpanLaw:
+    """How the tension varies along the cables: span i of cable j carries
+    T_ij = T_j·factor_ij - shift_ij (factor, shift (n,4), None = 1 and 0) for actuator
+    tensions T_j; dshift_ij = ∂shift_ij/∂T_j; and, when the stiffness is needed, the
+    factor's derivative in O(n) generator form dlog = (lower, own), each (n,4):
+    ∂ ln factor_ij/∂θ_m = lower_mj for m < i, own_ij for m = i, 0 for m > i (a span's
+    factor depends on the joints up to its own)."""
+
+    factor: np.ndarray | None = None
+    shift: np.ndarray | None = None
+    dshift: np.ndarray | None = None
+    dlog: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def _zeros(size: int) -> Callable[[RobotParams], np.ndarray]:
+    return lambda p: np.zeros(size)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One way to fit a unit: parameters π (SI), their labels, finite-difference steps and
+    lower bounds; `realise(π, p, change)` says what they do to robot file `p`;
+    `physical(π, p, change)` the same for the model that is served (default `realise`);
+    `report(π, std)` gives the SPEC §7 parameters; `dof` counts the physical degrees of
+    freedom for the BIC (default: the parameters).  `per_joint`: labels, steps and bounds
+    are one joint's, repeated n times.  `searched`: tried by default by `hrm diagnose`."""
+
+    name: str
+    effect: str
+    labels: tuple[str, ...]
+    steps: tuple[float, ...]
+    lower: tuple[float, ...]
+    meaning: str
+    realise: Callable[[np.ndarray, RobotParams, Change], None]
+    nominal: Callable[[RobotParams], np.ndarray] | None = None
+    report: Callable[[np.ndarray, np.ndarray], dict[str, Any]] | None = None
+    physical: Callable[[np.ndarray, RobotParams, Change], None] | None = None
+    dof: int | None = None
+    per_joint: bool = False
+    searched: bool = True
+
+    @property
+    def size(self) -> int:
+        """Number of parameters (per joint when `per_joint`)."""
+        return len(self.labels)
+
+    def size_for(self, n_joints: int) -> int:
+        """Number of parameters for a robot of `n_joints` joints."""
+        return self.size * (n_joints if self.per_joint else 1)
+
+    def steps_for(self, n_joints: int) -> np.ndarray:
+        """Finite-difference steps of the parameters."""
+        return np.tile(self.steps, n_joints if self.per_joint else 1)
+
+    def lower_for(self, n_joints: int) -> np.ndarray:
+        """Lower bounds of the parameters."""
+        return np.tile(self.lower, n_joints if self.per_joint else 1)
+
+    def nominal_for(self, p: RobotParams) -> np.ndarray:
+        """Parameters at which the model is the robot file `p`."""
+        if self.nominal is not None:
+            return np.asarray(self.nominal(p), dtype=float)
+        return np.zeros(self.size_for(p.n_joints))
+
+    def parameters(self, values: np.ndarray, std: np.ndarray) -> dict[str, Any]:
+        """SPEC §7 parameters with `<name>_std` uncertainties."""
+        if self.report is not None:
+            return self.report(values, std)
+        label = self.labels[0]
+        if self.size == 1 and not self.per_joint:
+            return {label: float(values[0]), f"{label}_std": float(std[0])}
+        return {label: values.tolist(), f"{label}_std": std.tolist()}
+
+    def degrees_of_freedom(self, size: int) -> int:
+        """Physical degrees of freedom of `size` fitted parameters."""
+        return size if self.dof is None else self.dof
+
+
+class Effect:
+    """An effect unit.  Subclasses set `name` and the hooks they need; the defaults are
+    "no contribution"."""
+
+    #: SPEC §7 effect name
+    name: ClassVar[str]
+    #: `[effects]` keys this unit owns and their nominal values
+    keys: ClassVar[dict[str, Any]] = {}
+    #: whether `inputs`, `joint_terms`, `span_law`, `energy` are used
+    transforms_inputs: ClassVar[bool] = False
+    has_joint_terms: ClassVar[bool] = False
+    has_span_law: ClassVar[bool] = False
+    stateful: ClassVar[bool] = False
+    #: names of the state values a caller may give (`set_state`)
+    state_keys: ClassVar[tuple[str, ...]] = ()
+    #: whether the term derives from a potential (the solver's energy test relies on it)
+    conservative: ClassVar[bool] = True
+
+    # -- values ----------------------------------------------------------------------------
+    def check(self, key: str, value: Any) -> Any:
+        """The value of `key` normalised (floats, tuples), or a ValueError saying why not."""
+        return _non_negative(key, value)
+
+    def active(self, effects: Effects) -> bool:
+        """True when the unit changes the model."""
+        return any(key in effects.values for key in self.keys)
+
+    def validate(self, p: RobotParams, effects: Effects) -> None:
+        """ValueError when the values do not fit robot `p` (e.g. a list per joint)."""
+
+    # -- physics ---------------------------------------------------------------------------
+    def inputs(self, effects: Effects, L: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The inputs the robot really gets from recorded commands L (m) and force F (N)."""
+        return L, F
+
+    def joint_terms(
+        self, model: Model, geo: Geometry, with_stiffness: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Extra joint moments (n,) N·m and the diagonal of their stiffness ∂M_i/∂θ_i (n,)
+        N·m/rad (None unless `with_stiffness`)."""
+        raise NotImplementedError
+
+    def energy(self, model: Model, geo: Geometry) -> float:
+        """The term's potential energy (J) at `geo`, when conservative."""
+        return 0.0
+
+    def span_law(
+        self, model: Model, theta: np.ndarray, state: Any, T: np.ndarray, derivative: bool
+    ) -> SpanLaw | None:
+        """How the unit changes the tension along the cables at θ in `state`, for actuator
+        tensions T (4,) N."""
+        return None
+
+    # -- state -----------------------------------------------------------------------------
+    def new_state(self, model: Model) -> Any:
+        """The unit's state before the first tick."""
+        return None
+
+    def set_state(self, model: Model, state: Any, key: str, value: Any) -> Any:
+        """`state` with a caller's known value of `key` (e.g. friction's `slide`)."""
+        raise ValueError(f"{self.name} has no state {key!r}")
+
+    def advance(self, model: Model, state: Any, L: np.ndarray) -> None:
+        """Update `state` for a new command L before the tick's solve."""
+
+    def settle(self, model: Model, state: Any, geo: Geometry, tensions: np.ndarray) -> None:
+        """Update `state` with the tick's equilibrium."""
+
+    def copy_state(self, state: Any) -> Any:
+        """An independent copy of `state`."""
+        return state
+
+    # -- fitting ---------------------------------------------------------------------------
+    def candidates(self) -> tuple[Candidate, ...]:
+        """The ways `hrm diagnose` can fit this unit."""
+        return ()
+
+
+def _non_negative(key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise ValueError(f"{key} must be a number, got {value!r}")
+    v = float(value)
+    if not np.isfinite(v) or v < 0:
+        raise ValueError(f"{key} must be finite and non-negative, got {v}")
+    return v
+
+
+def finite_vector(key: str, value: Any, size: int) -> tuple[float, ...]:
+    """`value` as `size` finite floats, or a ValueError."""
+    if isinstance(value, str | bytes) or not hasattr(value, "__len__"):
+        raise ValueError(f"{key} must be {size} finite numbers, got {value!r}")
+    try:
+        vec = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{key} must be {size} finite numbers, got {value!r}") from None
+    if len(vec) != size or not all(np.isfinite(vec)):
+        raise ValueError(f"{key} must be {size} finite numbers, got {value!r}")
+    return vec
+
+
+#: the registered units, in the order `hrm diagnose` tries their candidates
+UNITS: list[Effect] = []
+
+
+def register(unit: Effect) -> Effect:
+    """Add a unit to the registry (its keys must be new)."""
+    taken = {k for u in UNITS for k in u.keys}
+    if taken & set(unit.keys) or any(u.name == unit.name for u in UNITS):
+        raise ValueError(f"effect {unit.name!r} or one of its keys is registered already")
+    UNITS.append(unit)
+    return unit
+
+
+def unit_of_key(key: str) -> Effect:
+    """The unit owning `[effects]` key `key`, or a ValueError naming the known keys."""
+    for unit in UNITS:
+        if key in unit.keys:
+            return unit
+    known = ", ".join(k for u in UNITS for k in u.keys)
+    raise ValueError(f"unknown effect {key!r}; known: {known}")
+
+
+def _frozen(value: Any) -> Any:
+    if isinstance(value, list | tuple | np.ndarray):
+        return tuple(_frozen(v) for v in value)
+    return value
+
+
+class Effects:
+    """The effect values a model runs, by `[effects]` key (SPEC §7 names); a key left out
+    has its unit's nominal value.  Immutable; `Effects(joint_stiffness=0.02)`."""
+
+    __slots__ = ("values",)
+    values: dict[str, Any]
+
+    def __init__(self, **values: Any) -> None:
+        checked: dict[str, Any] = {}
+        for key, value in values.items():
+            unit = unit_of_key(key)
+            v = _frozen(unit.check(key, value))
+            if v != _frozen(unit.keys[key]):
+                checked[key] = v
+        object.__setattr__(self, "values", checked)
+
+    def __getattr__(self, key: str) -> Any:
+        if key.startswith("__"):
+            raise AttributeError(key)
+        try:
+            unit = unit_of_key(key)
+        except ValueError:
+            raise AttributeError(key) from None
+        return self.values.get(key, unit.keys[key])
+
+    def __setattr__(self, key: str, value: Any) -> None:
+        raise AttributeError("Effects is immutable; use replace()")
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Effects) and self.values == other.values
+
+    def __hash__(self) -> int:
+        return hash(tuple(sorted(self.values.items())))
+
+    def __repr__(self) -> str:
+        return "Effects(" + ", ".join(f"{k}={v!r}" for k, v in self.values.items()) + ")"
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_effects_from, (self.values,))
+
+    def replace(self, **changes: Any) -> Effects:
+        """A copy with some values changed."""
+        return Effects(**{**self.values, **changes})
+
+    @property
+    def units(self) -> tuple[Effect, ...]:
+        """The registered units these values switch on."""
+        return tuple(u for u in UNITS if u.active(self))
+
+    @property
+    def is_nominal(self) -> bool:
+        """True when no effect is switched on."""
+        return not self.units
+
+    def to_dict(self) -> dict[str, Any]:
+        """The values of the units switched on (lists for vectors), for TOML and status."""
+        active = {k for u in self.units for k in u.keys}
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.values.items() if k in active}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Effects:
+        """Effects from a mapping of `[effects]` keys; unknown keys are an error."""
+        return cls(**data)
+
+
+def _effects_from(values: dict[str, Any]) -> Effects:
+    return Effects(**values)

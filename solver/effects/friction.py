@@ -1,0 +1,255 @@
+"""Cable friction at the holes (SPEC §7 `cable_friction`): one unit, two laws.
+
+The spring law gives the actuator-side tension T_j of cable j.  Friction at the 2n-1
+holes q the cable passes before its last span lowers the tension distally while the
+cable is hauled in (s_qj = +1, it slides towards the actuator) and raises it while it is
+paid out (s_qj = -1); s_qj is the last direction held while the cable stands still.
+Span i lies beyond the holes q <= 2i and carries
+
+    T_ij = T_j·exp(-μ·E_ij) - min(f, T_j)·C_ij,
+    E_ij = Σ_{q<=2i} s_qj·w_q   (w_q = |θ_{q//2}|/2, the wrap of hole q),
+    C_ij = Σ_{q<=2i} s_qj / (2n-1),
+
+- `capstan` law (key `cable_friction` = μ): the tension falls by the capstan factor
+  e^(-μ·w) at every hole, so it scales with the tension and the wrap;
+- `constant` (Coulomb) law (key `cable_friction_force` = f, N): a dry-friction force of
+  f per cable, shared equally by its holes (f/(2n-1) each), independent of tension and
+  wrap; a cable sliding the same way at every hole loses f from the actuator to its
+  last span.  Below f of actuator tension the friction is min(f, T_j): a cable that
+  carries less cannot be held by more (continuous at T_j = 0, where a slack cable carries
+  no friction, and never a pushing span when hauled).  (A rigid-body
+  simulator that gives a cable one dry-friction force, e.g. a tendon's friction loss,
+  puts all of f on every span: the same total, spread evenly rather than growing along
+  the cable; see docs/diagnose.md.)
+- `both`: both keys set.
+
+How the slide is known is part of the model (key `cable_friction_slide`, `SLIDE_RULES`):
+"holes" finds it at every hole from the command change, the change of the path to that
+hole and of the cable's stretch (`hole_slides`); "command" uses the command change alone,
+one direction per cable.  The slide history is the unit's state (`FrictionState`), kept
+per tick beside the model, not in the solver.  Only the capstan factor depends on θ
+beyond the spans' own terms; the constant law adds diagonal stiffness only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from ..params import RobotParams
+from .base import Candidate, Change, Effect, SpanLaw
+
+if TYPE_CHECKING:
+    from ..model import Model
+    from ..statics import Geometry
+
+#: how a cable's sliding direction is inferred: from the command and the stretch, or the command
+SLIDE_RULES = ("holes", "command")
+#: |θ| is smoothed as √(θ² + ε²) so the friction term has a continuous Jacobian (rad).
+WRAP_SMOOTHING = 1e-4
+#: friction laws (SPEC §7 `law`)
+LAWS = ("capstan", "constant", "both")
+
+
+def hole_paths(span_lengths: np.ndarray) -> np.ndarray:
+    """x_q: cable path from the base to each hole q (2n-1, 4), m, from the spans g (n, 4).
+
+    Hole q = 2i is the exit from segment i into span i, q = 2i+1 the entry into segment
+    i+1 from span i, so x_q is the sum of the spans before index (q+1)//2.
+    """
+    before = np.vstack([np.zeros((1, 4)), np.cumsum(span_lengths, axis=0)])
+    return before[(np.arange(hole_count(span_lengths.shape[0])) + 1) // 2]
+
+
+def hole_slides(
+    p: RobotParams, dL: np.ndarray, x: np.ndarray, dx: np.ndarray, dT: np.ndarray
+) -> np.ndarray:
+    """How far the cable material moves towards the actuator at every hole (2n-1, 4), m.
+
+    The material at hole q sits at ρ_q = C - L + (l_free + x_q)/(1 + ε) along the cable
+    (l_free = l_ini - robot length outside the robot, ε = T/(k·l_ini) its strain), so a
+    step moves it by Δρ_q ≈ -ΔL + Δx_q - (l_free + x_q)·ΔT/(k·l_ini): the command hauls
+    the cable in, a longer path to the hole pulls material through it, stretch lets less
+    through.  Near the anchor at the tip the first two cancel and the cable hardly slides.
+    Leading sample axes broadcast: dL, dT (..., 4), x, dx (..., 2n-1, 4).
+    """
+    free = p.cable_length - p.straight_tip_z
+    return -dL[..., None, :] + dx - (free + x) * (dT / (p.k * p.cable_length))[..., None, :]
+
+
+def slide_after(last: np.ndarray, haul: np.ndarray, threshold: float = 1e-9) -> np.ndarray:
+    """Sliding direction per cable (+1 hauled in, -1 paid out) after a move of `haul` (m):
+    its sign where the cable moved by more than `threshold`, else the last direction."""
+    return np.where(np.abs(haul) > threshold, np.sign(haul), last)
+
+
+def smooth_abs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """√(θ² + ε²) - ε and its derivative: |θ| with a continuous slope (rad, -)."""
+    root = np.sqrt(theta * theta + WRAP_SMOOTHING**2)
+    return root - WRAP_SMOOTHING, theta / root
+
+
+def hole_count(n_joints: int) -> int:
+    """Holes a cable passes before its last span: per joint the exit from segment i-1 and
+    the entry into segment i, 2n - 1 in all (the entry into the last segment carries no span)."""
+    return 2 * n_joints - 1
+
+
+def friction_factors(
+    theta: np.ndarray, mu: float, slide: np.ndarray, with_derivative: bool = True
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    """Capstan factors exp(-μ E_ij) (n,4) of every span and cable and the generators
+    (both, first) (n,4 each) of ∂E_ij/∂θ_m (None unless `with_derivative`):
+    ∂E_ij/∂θ_m = both_mj for m < i, first_ij for m = i, 0 for m > i.
+
+    Hole q (0..2n-2) wraps w_q = |θ_{q//2}|/2; span i lies beyond holes q <= 2i, so its
+    exposure is E_ij = Σ_{q<=2i} s_qj·w_q with s_qj the cable's sliding direction at the
+    hole: `slide` (4,) is one direction per cable, the same at every hole (then
+    E_ij = s_j·(Σ_{m<i}|θ_m| + |θ_i|/2)), or (2n-1, 4) one per hole.
+    """
+    n = theta.shape[0]
+    a, da = smooth_abs(theta)
+    s = np.broadcast_to(np.asarray(slide, dtype=float), (hole_count(n), 4))
+    w = np.repeat(a / 2, 2)[: hole_count(n)]
+    E = np.cumsum(s * w[:, None], axis=0)[0::2]
+    if not with_derivative:
+        return np.exp(-mu * E), None
+    # hole q = 2m and 2m+1 wrap joint m: both lie before span i > m, only q = 2m before span m
+    s_pad = np.vstack([s, np.zeros((1, 4))])
+    both = (s_pad[0::2] + s_pad[1::2]) * (da / 2)[:, None]  # (n,4): joint m's two holes
+    first = s_pad[0::2] * (da / 2)[:, None]  # (n,4): joint m's exit hole only
+    return np.exp(-mu * E), (both, first)
+
+def coulomb_shares(slide: np.ndarray, n: int) -> np.ndarray:
+    """C_ij = Σ_{q<=2i} s_qj/(2n-1) (n,4): the share of the constant friction force that
+    span i of cable j has lost, from `slide` (4,) per cable or (2n-1, 4) per hole."""
+    s = np.broadcast_to(np.asarray(slide, dtype=float), (hole_count(n), 4))
+    return np.cumsum(s, axis=0)[0::2] / hole_count(n)
+
+
+def friction_law(mu: float, force: float) -> str:
+    """SPEC §7 `law` of friction with capstan coefficient μ and constant force f (N)."""
+    return "both" if mu and force else ("constant" if force else "capstan")
+
+
+@dataclass
+class FrictionState:
+    """Friction's slide history: the directions (4,) or (2n-1, 4), the last command L (m),
+    the hole paths x_q (2n-1, 4) m and tensions (4,) N of the last estimate, and the last
+    tick's (x, Δx, ΔT) that the "holes" rule reads."""
+
+    slide: np.ndarray
+    last_L: np.ndarray | None
+    holes: tuple[np.ndarray, np.ndarray] | None
+    motion: tuple[np.ndarray, np.ndarray, np.ndarray]
+
+    def copy(self) -> FrictionState:
+        """An independent copy."""
+        return FrictionState(self.slide.copy(), None if self.last_L is None else self.last_L.copy(),
+                             self.holes, self.motion)
+
+
+class CableFriction(Effect):
+    """Capstan and/or constant friction of the cables at the holes, with its slide state."""
+
+    name = "cable_friction"
+    keys: ClassVar[dict[str, Any]] = {
+        "cable_friction": 0.0, "cable_friction_force": 0.0, "cable_friction_slide": SLIDE_RULES[0]}
+    has_span_law = True
+    stateful = True
+    state_keys = ("slide",)
+    conservative = False
+
+    def check(self, key: str, value: Any) -> Any:
+        if key == "cable_friction_slide":
+            if value not in SLIDE_RULES:
+                raise ValueError(f"cable_friction_slide must be one of {SLIDE_RULES}, got {value!r}")
+            return value
+        return super().check(key, value)
+
+    def active(self, effects: Any) -> bool:
+        return bool(effects.cable_friction or effects.cable_friction_force)
+
+    def span_law(
+        self, model: Model, theta: np.ndarray, state: FrictionState, T: np.ndarray, derivative: bool
+    ) -> SpanLaw | None:
+        slide = state.slide
+        if not slide.any():
+            return None
+        eff = model.effects
+        mu, force = eff.cable_friction, eff.cable_friction_force
+        factor = dlog = shift = dshift = None
+        if mu:
+            factor, dE = friction_factors(theta, mu, slide, derivative)
+            dlog = None if dE is None else (-mu * dE[0], -mu * dE[1])
+        if force:
+            C = coulomb_shares(slide, theta.shape[0])
+            shift = C * np.minimum(force, T)
+            dshift = C * (T < force)
+        return SpanLaw(factor, shift, dshift, dlog)
+
+    # -- state -----------------------------------------------------------------------------
+    def new_state(self, model: Model) -> FrictionState:
+        holes = hole_count(model.params.n_joints)
+        per_hole = model.effects.cable_friction_slide == "holes"
+        zeros = np.zeros((holes, 4))
+        return FrictionState(np.zeros((holes, 4) if per_hole else 4), None, None,
+                             (zeros, zeros, np.zeros(4)))
+
+    def set_state(self, model: Model, state: FrictionState, key: str, value: Any) -> FrictionState:
+        holes = hole_count(model.params.n_joints)
+        s = np.asarray(value, dtype=float)
+        if s.shape not in ((4,), (holes, 4)) or not np.all(np.isfinite(s)):
+            raise ValueError(f"slide must be finite, (4,) or ({holes}, 4), got shape {s.shape}")
+        state.slide = s
+        return state
+
+    def advance(self, model: Model, state: FrictionState, L: np.ndarray) -> None:
+        """Sliding directions from the command change: one per cable ("command" rule) or
+        one per hole ("holes" rule, `hole_slides`, with the path and tension changes of the
+        last tick), each held while its cable stands still there."""
+        if state.last_L is not None:
+            dL = L - state.last_L
+            if model.effects.cable_friction_slide == "command":
+                haul = -dL
+            else:
+                haul = hole_slides(model.params, dL, *state.motion)
+            state.slide = slide_after(state.slide, haul)
+        state.last_L = L.copy()
+
+    def settle(self, model: Model, state: FrictionState, geo: Geometry, tensions: np.ndarray) -> None:
+        """Remember the hole paths x_q and tensions of this estimate and their change."""
+        if model.effects.cable_friction_slide != "holes":
+            return
+        x = hole_paths(geo.spans)
+        if state.holes is not None:
+            state.motion = (x, x - state.holes[0], tensions - state.holes[1])
+        state.holes = (x, tensions.copy())
+
+    def copy_state(self, state: FrictionState) -> FrictionState:
+        return state.copy()
+
+    # -- fitting ---------------------------------------------------------------------------
+    def candidates(self) -> tuple[Candidate, ...]:
+        def mu(v: np.ndarray, p: RobotParams, change: Change) -> None:
+            change.effects["cable_friction"] = max(float(v[0]), 0.0)
+
+        def force(v: np.ndarray, p: RobotParams, change: Change) -> None:
+            change.effects["cable_friction_force"] = max(float(v[0]), 0.0)
+
+        return (
+            Candidate("cable_friction", self.name, ("mu",), (1e-4,), (0.0,),
+                      "capstan friction at the holes (hauling and paying out differ)", mu,
+                      report=lambda v, s: {"mu": float(v[0]), "mu_std": float(s[0]), "law": "capstan"}),
+            Candidate("cable_friction_constant", self.name, ("friction_force",), (1e-4,), (0.0,),
+                      "a constant (Coulomb) friction force per cable at the holes (hauling and "
+                      "paying out differ by a fixed force)", force,
+                      report=lambda v, s: {"friction_force": float(v[0]),
+                                           "friction_force_std": float(s[0]), "law": "constant"},
+                      searched=False),
+        )
+
+
+FRICTION = CableFriction()

@@ -1,0 +1,99 @@
+"""Effects on the inputs rather than the mechanics: what the robot really gets.
+
+- `cable_offset` [4] m: an actuator zeroing error, cable j really gets L_j + o_j.  A
+  common offset on all four cables is exactly a pretension change (T_j = T_pre +
+  k·(l_j - L_j - o_j), so o_j = c for all j is T_pre → T_pre - k·c): the fit therefore
+  has three parameters, the offsets' components orthogonal to the common mode (their
+  mean is zero), and `pretension` carries the common part.
+- `force_bias` [3] N: the force sensor reads F + b, so the model uses F_read - b.
+- `time_delay` τ s: measurements lag the commands by τ; a replay of a recording reads the
+  inputs at t - τ (the live estimator cannot undo it, it only reports it).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ..params import RobotParams
+from .base import Candidate, Change, Effect, finite_vector
+
+#: an orthonormal basis (4, 3) of cable offsets with zero mean (orthogonal to (1,1,1,1))
+ZERO_MEAN_OFFSETS = np.linalg.qr(np.vstack([np.ones(4), np.eye(4)[:3]]).T)[0][:, 1:]
+
+
+def offsets_of(coordinates: np.ndarray) -> np.ndarray:
+    """Cable offsets o (4,) m of zero mean from their coordinates (3,) in `ZERO_MEAN_OFFSETS`."""
+    return ZERO_MEAN_OFFSETS @ coordinates
+
+
+class CableOffset(Effect):
+    """Per-cable zeroing error of the actuators."""
+
+    name = "cable_offset"
+    keys: ClassVar[dict[str, Any]] = {"cable_offset": (0.0, 0.0, 0.0, 0.0)}
+    transforms_inputs = True
+
+    def check(self, key: str, value: Any) -> Any:
+        return finite_vector(key, value, 4)
+
+    def inputs(self, effects: Any, L: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return L + np.asarray(effects.cable_offset), F
+
+    def candidates(self) -> tuple[Candidate, ...]:
+        def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
+            change.add("cable_offset", offsets_of(v))
+
+        def report(v: np.ndarray, s: np.ndarray) -> dict[str, Any]:
+            # std of o = B·c is √diag(B·diag(s²)·Bᵀ) (the coordinates' covariance taken diagonal)
+            std = np.sqrt((ZERO_MEAN_OFFSETS**2) @ (s**2))
+            return {"cable_offset": offsets_of(v).tolist(), "cable_offset_std": std.tolist(),
+                    "common_mode": "in pretension"}
+
+        return (Candidate("cable_offset", self.name, ("offset_a", "offset_b", "offset_c"),
+                          (1e-7,) * 3, (-np.inf,) * 3,
+                          "actuator zeroing errors that differ between the cables", realise,
+                          report=report, searched=False),)
+
+
+class ForceBias(Effect):
+    """A constant offset of the tip force sensor."""
+
+    name = "force_bias"
+    keys: ClassVar[dict[str, Any]] = {"force_bias": (0.0, 0.0, 0.0)}
+    transforms_inputs = True
+
+    def check(self, key: str, value: Any) -> Any:
+        return finite_vector(key, value, 3)
+
+    def inputs(self, effects: Any, L: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return L, F - np.asarray(effects.force_bias)
+
+    def candidates(self) -> tuple[Candidate, ...]:
+        def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
+            change.add("force_bias", v)
+
+        return (Candidate("force_bias", self.name, ("force_bias_x", "force_bias_y", "force_bias_z"),
+                          (1e-4,) * 3, (-np.inf,) * 3, "a constant offset of the force sensor",
+                          realise,
+                          report=lambda v, s: {"force_bias": v.tolist(), "force_bias_std": s.tolist()}),)
+
+
+class TimeDelay(Effect):
+    """Measurements lagging the commands (applied where a recording is replayed)."""
+
+    name = "time_delay"
+    keys: ClassVar[dict[str, Any]] = {"time_delay": 0.0}
+
+    def candidates(self) -> tuple[Candidate, ...]:
+        def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
+            change.effects["time_delay"] = max(float(v[0]), 0.0)
+
+        return (Candidate("time_delay", self.name, ("time_delay",), (1e-4,), (0.0,),
+                          "measurements lagging the commands", realise),)
+
+
+FORCE_BIAS = ForceBias()
+TIME_DELAY = TimeDelay()
+CABLE_OFFSET = CableOffset()

@@ -1,0 +1,121 @@
+"""A model: the robot parameters and the effect units it runs, beside its per-tick state.
+
+As in Pinocchio (an immutable `Model` beside a mutable `Data`): `Model(params, effects)`
+is fixed for an estimator's life; `State` holds what changes from tick to tick (friction's
+slide history), one part per stateful unit.  The statics (`solver.statics`) are
+functions of (model, state, θ, inputs); the SQP sees only those.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .effects import NOMINAL, UNITS, Effect, Effects, SpanLaw
+from .params import RobotParams
+
+
+class Model:
+    """Robot parameters and the effects they run with, sorted by what each unit changes."""
+
+    __slots__ = ("conservative", "effects", "input_units", "joint_units", "params", "span_units",
+                 "stateful")
+
+    def __init__(self, params: RobotParams, effects: Effects = NOMINAL) -> None:
+        active = effects.units
+        for unit in active:
+            unit.validate(params, effects)
+        self.params = params
+        self.effects = effects
+        self.input_units: tuple[Effect, ...] = tuple(u for u in active if u.transforms_inputs)
+        self.joint_units: tuple[Effect, ...] = tuple(u for u in active if u.has_joint_terms)
+        self.span_units: tuple[Effect, ...] = tuple(u for u in active if u.has_span_law)
+        #: stateful units switched on (their state is tracked tick by tick)
+        self.stateful: tuple[Effect, ...] = tuple(u for u in active if u.stateful)
+        self.conservative = all(u.conservative for u in active)
+
+    def __repr__(self) -> str:
+        return f"Model({self.params!r}, {self.effects!r})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Model) and (self.params, self.effects) == (other.params, other.effects)
+
+    def __hash__(self) -> int:
+        return hash((self.params, self.effects))
+
+    def inputs(self, L: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cable lengths (m) and tip force (N) the robot really gets from the recorded
+        command L and force reading F."""
+        for unit in self.input_units:
+            L, F = unit.inputs(self.effects, L, F)
+        return L, F
+
+    def span_law(
+        self, theta: np.ndarray, state: State | None, T: np.ndarray, derivative: bool
+    ) -> SpanLaw | None:
+        """How the tension varies along the cables at θ for actuator tensions T (None: the
+        actuator's everywhere).  The units' factors multiply, their log-derivatives add;
+        their shifts add (each taken from T, to first order in the others)."""
+        if not self.span_units or state is None:
+            return None
+        laws = [law for u in self.span_units
+                if (law := u.span_law(self, theta, state.parts[u.name], T, derivative)) is not None]
+        if len(laws) <= 1:
+            return laws[0] if laws else None
+
+        def total(values: list[np.ndarray | None], combine: Any) -> np.ndarray | None:
+            given = [v for v in values if v is not None]
+            return combine(given, axis=0) if given else None
+
+        dlogs = [w.dlog for w in laws if w.dlog is not None]
+        dlog = (sum(d[0] for d in dlogs), sum(d[1] for d in dlogs)) if dlogs else None
+        return SpanLaw(total([w.factor for w in laws], np.prod), total([w.shift for w in laws], np.sum),
+                       total([w.dshift for w in laws], np.sum), dlog)
+
+
+class State:
+    """The mutable per-tick state of a model's stateful units (`parts`, by unit name).
+
+    Every registered stateful unit has a part, so a caller can give one (`set`) even when
+    the unit is off; only the units switched on follow the ticks (`advance`, `settle`)."""
+
+    __slots__ = ("model", "parts")
+
+    def __init__(self, model: Model, **given: Any) -> None:
+        self.model = model
+        self.parts: dict[str, Any] = {u.name: u.new_state(model) for u in UNITS if u.stateful}
+        self.set(**given)
+
+    def set(self, **given: Any) -> None:
+        """Take a caller's known state values (e.g. `slide=` for friction); ValueError if a
+        value is malformed or no unit has it."""
+        for key, value in given.items():
+            unit = next((u for u in UNITS if key in u.state_keys), None)
+            if unit is None:
+                raise ValueError(f"no effect has a state {key!r}")
+            self.parts[unit.name] = unit.set_state(self.model, self.parts[unit.name], key, value)
+
+    def get(self, key: str) -> Any:
+        """A state value by name (e.g. friction's `slide`)."""
+        for part in self.parts.values():
+            if hasattr(part, key):
+                return getattr(part, key)
+        raise KeyError(key)
+
+    def advance(self, L: np.ndarray) -> None:
+        """Follow a new command L (m) before the tick's solve."""
+        for unit in self.model.stateful:
+            unit.advance(self.model, self.parts[unit.name], L)
+
+    def settle(self, geo: Any, tensions: np.ndarray) -> None:
+        """Take in the tick's equilibrium (its configuration terms and tensions)."""
+        for unit in self.model.stateful:
+            unit.settle(self.model, self.parts[unit.name], geo, tensions)
+
+    def copy(self) -> State:
+        """An independent copy (to restore after a rejected tick)."""
+        out = State.__new__(State)
+        out.model = self.model
+        out.parts = {u.name: u.copy_state(self.parts[u.name]) for u in UNITS if u.stateful}
+        return out

@@ -1,0 +1,275 @@
+"""Effect units (solver.effects): the registry, each new unit's statics against finite
+differences (moments against -∂U/∂θ, K against ∂M/∂θ), the fit's sensitivities against
+finite differences of the replay, the degeneracy of a common cable offset, and the model
+file and the service running them."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from solver import Effects, Estimator, Model, RobotParams, State, identify, solve_equilibrium
+from solver.cables import cable_lengths, span_terms
+from solver.effects import (
+    UNITS,
+    ZERO_MEAN_OFFSETS,
+    candidates,
+    coulomb_shares,
+    hole_count,
+    unit_of_key,
+)
+from solver.kinematics import kinematic_angles
+from solver.model_file import load_model, model_toml
+from solver.recording import Recording
+from solver.statics import (
+    combine_terms,
+    configuration_terms,
+    joint_moments,
+    moments_and_stiffness,
+    potential_energy,
+    span_tensions,
+    tension_gains,
+    tension_switch,
+)
+
+P = RobotParams()
+RNG = np.random.default_rng(5)
+H = 1e-6
+N = P.n_joints
+PER_JOINT = tuple(np.linspace(0.005, 0.03, N))
+PER_HOLE = RNG.choice([-1.0, 0.0, 1.0], size=(hole_count(N), 4))
+
+
+def case(slack: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    theta = RNG.uniform(-0.3, 0.3, N)
+    L = cable_lengths(P, theta) + RNG.normal(0, 5e-5, 4)
+    if slack:
+        L[1] += 1e-3  # cable 1 slack
+    return theta, L, RNG.normal(0, 0.5, 3)
+
+
+def fd_jacobian(fun, x: np.ndarray) -> np.ndarray:
+    cols = []
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = H
+        cols.append((fun(x + e) - fun(x - e)) / (2 * H))
+    return np.column_stack(cols)
+
+
+# -- the registry ---------------------------------------------------------------------------
+def test_every_key_and_candidate_belongs_to_one_unit():
+    keys = [k for u in UNITS for k in u.keys]
+    assert len(keys) == len(set(keys))
+    assert all(unit_of_key(k).keys[k] is not None for k in keys)
+    cands = candidates()
+    assert {c.effect for c in cands.values()} <= {u.name for u in UNITS}
+    assert {"cable_offset", "cable_friction_constant", "joint_stiffness_per_joint"} <= set(cands)
+    # the SPEC §7 names of the library
+    assert {u.name for u in UNITS} == {
+        "cable_friction", "gravity", "cable_stiffness", "pretension", "hole_radius",
+        "joint_stiffness", "force_bias", "time_delay", "cable_offset"}
+
+
+def test_effects_values_check_and_round_trip(tmp_path):
+    eff = Effects(cable_friction=0.05, cable_friction_force=0.4, cable_friction_slide="command",
+                  joint_stiffness=list(PER_JOINT), cable_offset=(1e-4, -1e-4, 0.0, 0.0),
+                  force_bias=(0.0, 0.1, 0.0), time_delay=0.01)
+    assert Effects.from_dict(eff.to_dict()) == eff
+    path = tmp_path / "m.toml"
+    path.write_text(model_toml(P, eff, "test"))
+    assert load_model(path) == (P, eff)
+    assert eff.units and Effects().is_nominal and Effects(joint_stiffness=[0.0] * N).is_nominal
+    for bad, message in [({"cable_offset": (1.0, 2.0)}, "4 finite"),
+                         ({"cable_friction_force": -1.0}, "non-negative"),
+                         ({"joint_stiffness": [0.1, -0.1]}, "non-negative"),
+                         ({"cable_friction_slide": "sideways"}, "cable_friction_slide"),
+                         ({"backlash": 1.0}, "unknown effect")]:
+        with pytest.raises(ValueError, match=message):
+            Effects(**bad)
+    with pytest.raises(ValueError, match="10 joints"):
+        Model(P, Effects(joint_stiffness=[0.01, 0.02]))
+
+
+# -- statics of the new units -----------------------------------------------------------------
+CONSERVATIVE = [Effects(joint_stiffness=list(PER_JOINT)), Effects(cable_offset=(2e-4, -1e-4, 0.0, 5e-5)),
+                Effects(joint_stiffness=0.01, cable_offset=(0.0, 1e-4, 0.0, -1e-4), force_bias=(0.1, 0, 0))]
+
+
+@pytest.mark.parametrize("effects", CONSERVATIVE, ids=["per_joint", "offset", "mixed"])
+@pytest.mark.parametrize("slack", [False, True])
+def test_conservative_units_moments_are_minus_energy_gradient(effects, slack):
+    theta, L, F = case(slack)
+    M = joint_moments(P, theta, L, F, effects=effects)
+    fd = -fd_jacobian(lambda th: np.array([potential_energy(P, th, L, F, effects)]), theta)[0]
+    assert np.abs(M - fd).max() < 1e-9
+
+
+FRICTION = [
+    (Effects(cable_friction_force=0.8), np.array([1.0, -1.0, 0.0, 1.0])),
+    (Effects(cable_friction_force=0.8), PER_HOLE),
+    (Effects(cable_friction=0.12, cable_friction_force=0.5), PER_HOLE),
+    (Effects(cable_friction_force=0.6, joint_stiffness=list(PER_JOINT),
+             cable_offset=(1e-4, 0.0, -1e-4, 0.0)), np.ones(4)),
+]
+
+
+@pytest.mark.parametrize(("effects", "slide"), FRICTION, ids=["constant", "constant-holes", "both", "all"])
+@pytest.mark.parametrize("frame", ["base", "tip"])
+@pytest.mark.parametrize("slack", [False, True])
+def test_stiffness_of_the_units_matches_finite_differences(effects, slide, frame, slack):
+    theta, L, F = case(slack)
+    K = moments_and_stiffness(P, theta, L, F, frame, effects, slide).stiffness
+    fd = fd_jacobian(lambda th: joint_moments(P, th, L, F, frame, effects, slide), theta)
+    assert np.abs(K - fd).max() < 1e-8
+
+
+@pytest.mark.parametrize(("effects", "slide"), FRICTION[:3], ids=["constant", "constant-holes", "both"])
+def test_tension_switch_with_constant_friction(effects, slide):
+    """The active-set model of a slack cable taken taut carries that cable's friction too;
+    its K matches finite differences of its M."""
+    theta, L, F = case(slack=True)
+    model = Model(P, effects)
+    taut = np.ones(4, dtype=bool)
+
+    def switched(th):
+        state = State(model, slide=slide)
+        geo = configuration_terms(P, th)
+        terms = combine_terms(model, geo, L, F, "base", state)
+        dM, dK = tension_switch(model, geo, terms, L, taut, state)
+        return terms.moments + dM, (terms.jacobian + dK).dense()
+
+    M, K = switched(theta)
+    assert np.abs(K - fd_jacobian(lambda th: switched(th)[0], theta)).max() < 1e-8
+    # the switched model is the span law linearised in the tensions, continued to the spring
+    # law without its clamp: T_ij(T) + ∂T_ij/∂T_j·(T_model - T)
+    T_model = P.pretension + P.k * (cable_lengths(P, theta) - L)
+    T = np.maximum(T_model, 0.0)
+    assert T_model[1] < 0
+    G = span_terms(P, theta)[1]
+    law = model.span_law(theta, State(model, slide=slide), T, False)
+    span = span_tensions(T, law) + tension_gains(law, G.shape) * (T_model - T)
+    tip = moments_and_stiffness(P, theta, L, F).moments + G @ T  # the tip force's moment
+    assert np.abs(M - (tip - (span * G).sum(axis=1))).max() < 1e-9
+
+
+def test_constant_friction_is_a_share_per_hole():
+    """Sliding the same way at every hole, span i has lost f·(2i+1)/(2n-1): the last span f."""
+    shares = coulomb_shares(np.ones(4), N)
+    assert np.allclose(shares[:, 0], (2 * np.arange(N) + 1) / (2 * N - 1))
+    assert np.allclose(shares[-1], 1.0)
+    theta = np.full(N, 0.15)
+    L = cable_lengths(P, theta)
+    f = 0.7
+    G = span_terms(P, theta)[1]
+    for s in (1.0, -1.0):
+        M = joint_moments(P, theta, L, np.zeros(3), effects=Effects(cable_friction_force=f),
+                          slide=s * np.ones(4))
+        M0 = joint_moments(P, theta, L, np.zeros(3))
+        assert np.allclose(M - M0, (s * f * shares * G).sum(axis=1), atol=1e-12)
+
+
+def test_common_cable_offset_is_a_pretension_change():
+    """o_j = c on every cable is exactly T_pre - k·c: why the fit keeps the offsets' mean zero."""
+    theta, L, F = case()
+    c = 1e-4
+    M_off = joint_moments(P, theta, L, F, effects=Effects(cable_offset=(c,) * 4))
+    M_pre = joint_moments(P.replace(pretension=P.pretension - P.k * c), theta, L, F)
+    assert np.abs(M_off - M_pre).max() < 1e-12
+    assert np.allclose(ZERO_MEAN_OFFSETS.T @ ZERO_MEAN_OFFSETS, np.eye(3))
+    assert np.allclose(ZERO_MEAN_OFFSETS.sum(axis=0), 0.0)
+
+
+def test_constant_friction_hysteresis_in_the_estimator():
+    """Hauled in, a cable with constant friction bends the robot less than paid out to the
+    same command; the estimator converges with it and follows the slide itself."""
+    L = cable_lengths(P, kinematic_angles(P, np.deg2rad(50), 0.0))
+    eff = Effects(cable_friction_force=0.8, cable_friction_slide="command")
+    up = solve_equilibrium(P, L, effects=eff, slide=np.array([-1.0, 1.0, -1.0, 1.0]))
+    down = solve_equilibrium(P, L, effects=eff, slide=np.array([1.0, -1.0, 1.0, -1.0]))
+    plain = solve_equilibrium(P, L)
+    assert up.moment_residual < 1e-9 and down.moment_residual < 1e-9
+    bend = [abs(e.joint_angles.sum()) for e in (up, plain, down)]
+    assert bend[0] < bend[1] < bend[2]
+    est = Estimator(P, Effects(cable_friction_force=0.8), max_iterations=30, tolerance=1e-10)
+    for deg in np.linspace(0, 50, 11):
+        e = est.update(cable_lengths(P, kinematic_angles(P, np.deg2rad(deg), 0.0)))
+    assert e.moment_residual < 1e-9 and est.slide.shape == (hole_count(N), 4)
+
+
+# -- the fit's sensitivities ------------------------------------------------------------------
+def short_recording() -> Recording:
+    t = np.arange(0.0, 2.0, 0.1)
+    bend = np.deg2rad(60) * np.sin(np.pi * t / 2.0)
+    L = np.array([cable_lengths(P, kinematic_angles(P, b, 0.3 * b)) for b in bend])
+    F = np.column_stack([np.zeros_like(t), 0.2 * t, np.zeros_like(t)])
+    tip = np.zeros((t.size, 3))
+    return Recording(t, L, F, tip, T=np.zeros((t.size, 4)), markers=np.zeros((t.size, N, 3)))
+
+
+@pytest.mark.parametrize(("name", "values"), [
+    ("cable_offset", np.array([1e-4, -5e-5, 2e-5])),
+    ("joint_stiffness_per_joint", np.asarray(PER_JOINT)),
+    ("cable_friction_constant", np.array([0.5])),
+])
+def test_replay_sensitivities_match_finite_differences(name, values):
+    """d(tip, markers, tensions)/dπ of a replay (implicit function theorem on the units'
+    ∂M/∂π, ∂T/∂π) against central differences of two replays."""
+    data = short_recording()
+    idx = np.arange(len(data))
+    slide = identify.slide_directions(data.L)
+    rep = identify.replay(P, (name,), values, data, idx, slide, True, True)
+    steps = identify.SPECS[name].steps_for(N) * 10
+    for a in range(values.size):
+        e = np.zeros_like(values)
+        e[a] = steps[a]
+        hi = identify.replay(P, (name,), values + e, data, idx, slide, False, True).channels
+        lo = identify.replay(P, (name,), values - e, data, idx, slide, False, True).channels
+        for got, up, down in [(rep.d_tip[..., a], hi.tip, lo.tip),
+                              (rep.d_tensions[..., a], hi.tensions, lo.tensions),
+                              (rep.d_markers[..., a], hi.markers, lo.markers)]:
+            fd = (up - down) / (2 * steps[a])
+            assert np.abs(got - fd).max() <= 1e-3 * np.abs(fd).max() + 1e-9
+
+
+def test_candidate_reports_and_degrees_of_freedom():
+    specs = identify.SPECS
+    v = np.array([1e-4, 0.0, 0.0])
+    par = specs["cable_offset"].parameters(v, np.full(3, 1e-6))
+    assert np.isclose(sum(par["cable_offset"]), 0.0) and len(par["cable_offset"]) == 4
+    per = specs["joint_stiffness_per_joint"].parameters(np.asarray(PER_JOINT), np.zeros(N))
+    assert specs["joint_stiffness_per_joint"].effect == "joint_stiffness" and len(per["joint_stiffness"]) == N
+    const = specs["cable_friction_constant"].parameters(np.array([0.3]), np.array([0.01]))
+    assert const["law"] == "constant" and const["friction_force"] == 0.3
+    assert identify.sizes_of(("gravity", "joint_stiffness_per_joint", "pretension"), 6 + N + 1) == [6, N, 1]
+    robot, eff = identify.physical_model(P, ("joint_stiffness_per_joint", "cable_offset"),
+                                         np.concatenate([PER_JOINT, v]))
+    assert robot == P and np.allclose(eff.joint_stiffness, PER_JOINT)
+    assert np.allclose(eff.cable_offset, ZERO_MEAN_OFFSETS @ v)
+
+
+# -- served ------------------------------------------------------------------------------------
+def test_serve_runs_the_new_units(service_factory, client_factory, tmp_path) -> None:
+    """`hrm serve --model` runs constant friction, cable offsets and per-joint stiffness."""
+    effects = Effects(cable_friction_force=0.8, cable_friction_slide="command",
+                      cable_offset=(2e-4, 0.0, -2e-4, 0.0), joint_stiffness=list(PER_JOINT))
+    path = tmp_path / "fitted.toml"
+    path.write_text(model_toml(P, effects, "fitted by a test"))
+    service_factory("--model", str(path))
+    c = client_factory()
+    c.wait_ready()
+    commands = [cable_lengths(P, kinematic_angles(P, np.deg2rad(d), 0.0)) for d in np.linspace(0, 60, 13)]
+    for L in commands:
+        for _ in range(8):
+            c.send_lengths(L)
+            shape = c.next_shape()
+    assert shape["model"] == "nominal+cable_friction+cable_offset+joint_stiffness"
+    est = Estimator(P, effects, max_iterations=60, tolerance=1e-11)
+    for L in commands:
+        ref = est.update(L)
+    nominal = solve_equilibrium(P, commands[-1])
+    np.testing.assert_allclose(shape["joint_angles"], ref.joint_angles, atol=1e-5)
+    assert np.abs(ref.joint_angles - nominal.joint_angles).max() > 1e-3  # the effects matter
+    time.sleep(0.01)
