@@ -236,16 +236,20 @@ def register(unit: Effect) -> Effect:
     if taken & set(unit.keys) or any(u.name == unit.name for u in UNITS):
         raise ValueError(f"effect {unit.name!r} or one of its keys is registered already")
     UNITS.append(unit)
+    _OWNERS.update(dict.fromkeys(unit.keys, unit))
     return unit
+
+
+#: the unit owning each `[effects]` key
+_OWNERS: dict[str, Effect] = {}
 
 
 def unit_of_key(key: str) -> Effect:
     """The unit owning `[effects]` key `key`, or a ValueError naming the known keys."""
-    for unit in UNITS:
-        if key in unit.keys:
-            return unit
-    known = ", ".join(k for u in UNITS for k in u.keys)
-    raise ValueError(f"unknown effect {key!r}; known: {known}")
+    unit = _OWNERS.get(key)
+    if unit is None:
+        raise ValueError(f"unknown effect {key!r}; known: {', '.join(_OWNERS)}")
+    return unit
 
 
 def _frozen(value: Any) -> Any:
@@ -273,10 +277,9 @@ class Effects:
     def __getattr__(self, key: str) -> Any:
         if key.startswith("__"):
             raise AttributeError(key)
-        try:
-            unit = unit_of_key(key)
-        except ValueError:
-            raise AttributeError(key) from None
+        unit = _OWNERS.get(key)
+        if unit is None:
+            raise AttributeError(key)
         return self.values.get(key, unit.keys[key])
 
     def __setattr__(self, key: str, value: Any) -> None:
