@@ -6,15 +6,21 @@ import argparse
 import json
 
 import numpy as np
+import pytest
 from rrd import read_entities
 
 from clients import diagnose as diagnose_cli
 from clients import generate as generate_cli
 from clients.recording import read_recording
-from solver import solve_equilibrium
-from solver.generate import Truth, paper_protocol, simulate
+from solver import Effects, identify, solve_equilibrium
+from solver.diagnosis.fit import fit as fit_effects
+from solver.diagnosis.heldout import heldout_blocks, strata
+from solver.diagnosis.noise import estimate_noise
+from solver.diagnosis.pipeline import fit_subsample
+from solver.generate import OPTIONS, Truth, paper_protocol, simulate, truth_from_effects
 from solver.model_file import load_model
 from solver.params import RobotParams
+from solver.recording import Recording
 
 P = RobotParams()
 SHORT = paper_protocol(planes_deg=(0.0, 90.0), load_planes_deg=(0.0,), sweep_time=2.0,
@@ -80,3 +86,116 @@ def test_generate_then_diagnose_cli(tmp_path, capsys):
     shapes = read_entities(out / "d.rrd")  # measured, nominal and fitted shapes over time
     assert {"/shape/measured", "/shape/nominal", "/shape/fitted"} <= set(shapes)
     assert len(shapes["/shape/fitted"]) >= 1
+
+
+# -- the calibration, friction and out-of-library options -----------------------------------
+def test_options_table_parses_and_refuses():
+    truth = truth_from_effects({"cable_offset": [2.5e-4, 0, 0, 0], "stiff_joint": [4, 0.05],
+                                "friction_force": 0.5, "stiffening_cable": [1, 1e-4],
+                                "gravity": [0, -9.81, 0], "tip_mass": 8e-3})
+    assert truth.cable_offset == (2.5e-4, 0.0, 0.0, 0.0) and truth.stiff_joints == {4: 0.05}
+    assert truth.friction_force == 0.5 and truth.stiffening == {1: 1e-4}
+    assert truth.tip_mass == 8e-3 and truth.segment_mass == 5e-4  # the gravity option's default
+    assert np.allclose(truth.joint_stiffnesses(10), np.where(np.arange(1, 11) == 4, 0.05, 0.0))
+    for bad, message in [({"backlash": 1.0}, "unknown effect 'backlash'; known: cable_friction"),
+                         ({"cable_offset": [1e-4, 0.0]}, "4 comma-separated"),
+                         ({"stiff_joint": 0.05}, "2 comma-separated"),
+                         ({"friction_force": [1.0, 2.0]}, "one number")]:
+        with pytest.raises(ValueError, match=message):
+            truth_from_effects(bad)
+    with pytest.raises(ValueError, match=r"joints 1\.\.10"):
+        simulate(P, truth_from_effects({"stiff_joint": [11, 0.05]}), SHORT, dt=0.5)
+    assert all(name in generate_cli.options_help() for name in OPTIONS)
+
+
+@pytest.mark.parametrize(("truth", "effects", "offset"), [
+    (Truth(cable_offset=(2.5e-4, 0.0, -1e-4, 0.0)), Effects(), np.array([2.5e-4, 0.0, -1e-4, 0.0])),
+    (Truth(stiff_joints={4: 0.05}), Effects(joint_stiffness=[0.05 if i == 3 else 0.0 for i in range(10)]),
+     np.zeros(4)),
+], ids=["cable_offset", "stiff_joint"])
+def test_calibration_options_are_the_model_of_the_solver(truth, effects, offset):
+    """Without friction the generator's robot is the estimator's model with the effect:
+    its shapes are the solver's equilibria for the commands (plus the offsets)."""
+    sim = simulate(P, truth, SHORT, dt=0.25, noise=0.0, tension_noise=0.0)
+    plain = simulate(P, Truth(), SHORT, dt=0.25, noise=0.0, tension_noise=0.0)
+    assert np.abs(sim.tip - plain.tip).max() > 2e-4  # the effect shows
+    for k in range(0, len(sim.t), 7):
+        est = solve_equilibrium(P, sim.L[k] + offset, sim.F[k], effects=effects)
+        assert np.allclose(est.tip, sim.tip[k], atol=2e-6)
+
+
+def test_constant_friction_gives_a_load_independent_hysteresis():
+    """Coulomb friction per cable: the way up and the way down differ at the same command,
+    and the gap does not vanish at small bends as capstan friction's (wrap-driven) does."""
+    sched = paper_protocol(planes_deg=(0.0,), load_planes_deg=(), sweep_time=2.0)
+    t = np.arange(0.0, sched.times[-1] + 1e-9, 0.1)
+    plain = simulate(P, Truth(), sched, dt=0.1, noise=0.0)
+    gaps = {}
+    for name, truth in [("constant", Truth(friction_force=0.5)), ("capstan", Truth(mu=0.05))]:
+        sim = simulate(P, truth, sched, dt=0.1, noise=0.0)
+        gap = []
+        for frac in (0.1, 0.5):  # 9 and 45 degrees, on the way up and down
+            up, down = np.argmin(np.abs(t - 2 * frac)), np.argmin(np.abs(t - 4 + 2 * frac))
+            assert np.allclose(plain.L[up], plain.L[down])
+            gap.append(np.linalg.norm(sim.tip[up] - sim.tip[down]))
+        gaps[name] = gap
+    assert min(gaps["constant"]) > 1e-4
+    assert gaps["constant"][0] / gaps["constant"][1] > 2 * gaps["capstan"][0] / gaps["capstan"][1]
+
+
+def test_stiffening_cable_is_outside_the_library():
+    """A stiffening cable raises its own tension only where it is stretched beyond the
+    pretension state, by k·u²/u0, and leaves the others' spring laws alone."""
+    sched = paper_protocol(planes_deg=(0.0, 90.0), load_planes_deg=(0.0,), sweep_time=2.0)
+    plain = simulate(P, Truth(), sched, dt=0.2, noise=0.0, tension_noise=0.0)
+    stiff = simulate(P, Truth(stiffening={1: 1e-4}), sched, dt=0.2, noise=0.0, tension_noise=0.0)
+    dT = stiff.T[:, 1] - plain.T[:, 1]
+    stretched = plain.T[:, 1] > P.pretension + 0.5
+    relaxed = plain.T[:, 1] < P.pretension - 0.5
+    assert dT[stretched].min() > 0.1 and np.abs(dT[relaxed]).max() < 0.05
+    assert np.abs(stiff.tip - plain.tip).max() > 2e-4
+
+
+def fitted(effects: dict, names: tuple[str, ...], dt: float = 0.15):
+    """The diagnosis's fit of candidates `names` (with the registration) on a generated
+    recording, all channels: the fit and the noise levels."""
+    sim = simulate(P, truth_from_effects(effects), FIT_SCHEDULE, dt=dt, seed=2)
+    data = Recording.of(sim)
+    every = np.arange(len(data))
+    slide0 = identify.slide_directions(data.L)
+    nominal = identify.replay(P, (), np.zeros(0), data, every, slide0, False, True).channels
+    slide = identify.slide_directions(data.L, P, nominal.theta, nominal.tensions)
+    noise = estimate_noise(data, nominal, True, True)
+    held = heldout_blocks(strata(P, data.L, data.F))
+    idx = fit_subsample(len(data), 120)
+    fit = fit_effects(P, names, data, idx, ~held[idx], slide, noise, theta_start=nominal.theta[idx])
+    return fit, noise
+
+
+FIT_SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
+
+
+def test_fit_recovers_cable_offsets_with_the_common_mode_in_the_pretension():
+    offset = np.array([2.5e-4, 0.0, 0.0, 0.0])
+    fit, noise = fitted({"cable_offset": offset.tolist()}, ("cable_offset", "pretension"))
+    got = identify.values_of(fit.names, fit.values, "cable_offset")
+    zero_mean = offset - offset.mean()
+    par = identify.SPECS["cable_offset"].parameters(got, np.zeros(3))
+    assert np.linalg.norm(np.asarray(par["cable_offset"]) - zero_mean) <= 0.2 * np.linalg.norm(zero_mean)
+    pretension = identify.values_of(fit.names, fit.values, "pretension")[0]
+    assert abs((P.pretension - pretension) - P.k * offset.mean()) <= 0.2 * P.k * offset.mean()
+    assert fit.heldout_tip_error <= 2 * noise.tip_floor
+
+
+def test_fit_recovers_a_single_stiff_joint_per_joint():
+    fit, noise = fitted({"stiff_joint": [4, 0.05]}, ("joint_stiffness_per_joint",))
+    kappa = fit.values
+    assert abs(kappa[3] - 0.05) <= 0.2 * 0.05
+    assert np.abs(np.delete(kappa, 3)).max() <= 0.2 * 0.05
+    assert fit.heldout_tip_error <= 2 * noise.tip_floor
+
+
+def test_fit_recovers_constant_friction_from_stick_slip_holes():
+    fit, noise = fitted({"friction_force": 0.5}, ("cable_friction_constant",))
+    assert abs(fit.values[0] - 0.5) <= 0.2 * 0.5
+    assert fit.heldout_tip_error <= 2 * noise.tip_floor
