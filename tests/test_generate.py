@@ -166,7 +166,7 @@ def fitted(effects: dict, names: tuple[str, ...], dt: float = 0.15):
     nominal = identify.replay(P, (), np.zeros(0), data, every, slide0, False, True).channels
     slide = identify.slide_directions(data.L, P, nominal.theta, nominal.tensions)
     noise = estimate_noise(data, nominal, True, True)
-    held = heldout_blocks(strata(P, data.L, data.F))
+    held = heldout_blocks(strata(nominal.theta, data.F))
     idx = fit_subsample(len(data), 120)
     fit = fit_effects(P, names, data, idx, ~held[idx], slide, noise, theta_start=nominal.theta[idx])
     return fit, noise
