@@ -1,7 +1,8 @@
 """rosbag2 recordings (MCAP): the robot's traffic as ROS 2 messages, and a ROS 2 bag as a `Recording`.
 
-Topics (under an optional namespace, `--ros-namespace`; names and types of the first six
-are those of the live ROS 2 topics, `service.ros_types`):
+Topics (under an optional namespace, `--ros-namespace`): the inputs and outputs are the live
+ROS 2 topics (names, types and conversions from `service.ros_types`); the two measured
+topics are this module's:
 
     cable_lengths      sensor_msgs/msg/JointState       in: names cable_0..cable_3, position = path
                                                         length m, effort = measured tension N or empty
