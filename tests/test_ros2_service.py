@@ -312,3 +312,27 @@ def test_bench_latency_with_ros2(tmp_path):
     assert set(per_s) == set(rt.RosTopics().outputs())
     # capped at --ros-rate 100 Hz and --ros-viz-rate 30 Hz (the window is a little longer than 1 s)
     assert 5 <= per_s["joint_states"] <= 110 and 2 <= per_s["diagnostics"] <= 35
+
+
+def test_serve_options(monkeypatch):
+    """--ros-domain defaults to $ROS_DOMAIN_ID (else 0); bad values are refused."""
+    import argparse
+
+    from service import serve
+
+    parser = argparse.ArgumentParser()
+    serve.add_arguments(parser)
+
+    def options(*argv: str):
+        return serve.ros2_options(parser.parse_args(list(argv)))
+
+    monkeypatch.delenv("ROS_DOMAIN_ID", raising=False)
+    assert options() is None
+    o = options("--ros2", "--ros-namespace", "/r1")
+    assert (o.domain, o.namespace, o.rate, o.viz_rate) == (0, "/r1", 100.0, 30.0)
+    monkeypatch.setenv("ROS_DOMAIN_ID", "4")
+    assert options("--ros2").domain == 4
+    assert options("--ros2", "--ros-domain", "2").domain == 2
+    for bad in (["--ros-domain", "300"], ["--ros-namespace", "9lives"], ["--ros-rate", "0"]):
+        with pytest.raises(ValueError):
+            options("--ros2", *bad)
