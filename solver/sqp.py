@@ -559,7 +559,7 @@ class Estimator:
         if not 0.0 < scale <= 2.0 or float(off @ off) > 0.01 * float(d_now @ d_now):
             return theta
         lim = self.params.joint_limit
-        return np.clip(theta + scale * d_theta, -lim, lim)
+        return np.minimum(np.maximum(theta + scale * d_theta, -lim), lim)  # np.clip, cheaper
 
     def _iterate(
         self, theta: np.ndarray, L: np.ndarray, F: np.ndarray, frame: str, budget: int, tol: float
