@@ -23,7 +23,8 @@ Timelines: `time` (the command's message time t) and `seq` (its seq).
 
 The layout (`live_blueprint`): the 3-D view on two thirds of the window, beside a column
 of plots: the four tensions (named, in the cables' colours), latency with solve time, the
-moment residual, and, once their data arrive, the tip error and the model health.
+moment residual, and, once their data arrive, the load cells, the tip error and the model
+health.
 """
 
 from __future__ import annotations
@@ -129,11 +130,12 @@ def check_port_free(port: int) -> None:
             raise OSError(e.errno, f"Rerun gRPC port {port} is not free: {e.strerror}") from e
 
 
-def live_blueprint(tracker: bool = False, health: bool = False) -> Any:
+def live_blueprint(cells: bool = False, tracker: bool = False, health: bool = False) -> Any:
     """The live view's layout: the robot in 3-D on two thirds of the window, and a column of
-    plots over the last `PLOT_WINDOW` s: tensions, latency and solve time, moment residual,
-    then (when `tracker`) the measured-vs-estimated tip error and (when `health`) the model
-    health.  Side panels start collapsed."""
+    plots over the last `PLOT_WINDOW` s: the estimated tensions, (when `cells`) the load
+    cells' tensions, latency and solve time, moment residual, then (when `tracker`) the
+    measured-vs-estimated tip error and (when `health`) the model health.  Side panels start
+    collapsed; the time cursor follows the newest data."""
     import rerun.blueprint as rrb
 
     window = rrb.VisibleTimeRange("time", start=rrb.TimeRangeBoundary.cursor_relative(seconds=-PLOT_WINDOW),
@@ -143,9 +145,11 @@ def live_blueprint(tracker: bool = False, health: bool = False) -> Any:
         return rrb.TimeSeriesView(name=name, contents=list(paths), time_ranges=window,
                                   plot_legend=rrb.PlotLegend(corner="LeftTop"))
 
-    plots = [plot("cable tensions (N)", "series/tension/**", "series/measured_tension/**"),
-             plot("latency and solve time (s)", "series/latency", "series/solve_time"),
-             plot("moment residual (N·m)", "series/moment_residual")]
+    plots = [plot("cable tensions (N)", "series/tension/**")]
+    if cells:
+        plots.append(plot("load cells (N)", "series/measured_tension/**"))
+    plots += [plot("latency and solve time (s)", "series/latency", "series/solve_time"),
+              plot("moment residual (N·m)", "series/moment_residual")]
     if tracker:
         plots.append(plot("tip error, measured - estimated (m)", TIP_ERROR))
     if health:
@@ -250,7 +254,7 @@ class RerunDrawer:
         self._trail = np.zeros((TRAIL_POINTS, 3))  # ring of the last tips, m
         self._trail_count = 0
         self._ghost: tuple[bytes, np.ndarray] | None = None  # (command, kinematic backbone)
-        self._panels = {"tracker": False, "health": False}
+        self._panels = {"cells": False, "tracker": False, "health": False}
         self._health_state: str | None = None
         self._log_styles()
         self.rec.send_blueprint(live_blueprint())
@@ -261,7 +265,8 @@ class RerunDrawer:
         self.rec.disconnect()
 
     def _show(self, panel: str) -> None:
-        """Add `panel` ("tracker" or "health") to the layout the first time its data come."""
+        """Add `panel` ("cells", "tracker" or "health") to the layout the first time its data
+        come."""
         if not self._panels[panel]:
             self._panels[panel] = True
             self.rec.send_blueprint(live_blueprint(**self._panels))
@@ -273,6 +278,7 @@ class RerunDrawer:
         and load-cell tensions (m, 4) N, residual (m,) N·m, solve time and latency (m,) s."""
         cols = {f"series/tension/{j}": tensions[:, j] for j in range(4)}
         if measured_tensions is not None:
+            self._show("cells")
             cols.update({f"series/measured_tension/{j}": measured_tensions[:, j] for j in range(4)})
         cols["series/moment_residual"] = moment_residual
         cols["series/solve_time"] = solve_time
@@ -335,8 +341,8 @@ class RerunDrawer:
             rec.log(path, rr.Points3D.from_fields(radii=5e-4, colors=MEASURED_COLOUR), static=True)
         for j, colour in enumerate(CABLE_COLOURS.astype(int)):
             rec.log(f"series/tension/{j}", rr.SeriesLines(colors=colour, names=f"cable {j}"), static=True)
-            rec.log(f"series/measured_tension/{j}", rr.SeriesLines(
-                colors=(colour + 255) // 2, names=f"cable {j} load cell", widths=0.5), static=True)
+            rec.log(f"series/measured_tension/{j}",
+                    rr.SeriesLines(colors=colour, names=f"cable {j} load cell"), static=True)
         for path, (name, colour) in SERIES_STYLES.items():
             rec.log(path, rr.SeriesLines(colors=colour, names=name), static=True)
 

@@ -304,8 +304,9 @@ def view_of(layout: dict, name: str) -> dict:
 def test_the_rrd_carries_the_layout_and_the_tip_error(service_factory, client_factory,
                                                       tmp_path: Path) -> None:
     """The blueprint: the 3-D view on two thirds beside a column of plots (tensions,
-    latency + solve time, moment residual), then the tip-error plot once a tracker sends;
-    each measured tip is paired with the estimate of the command sent before it."""
+    latency + solve time, moment residual), joined by the load cells' plot and the
+    tip-error plot once those data come; each measured tip is paired with the estimate of
+    the command sent before it."""
     rrd = tmp_path / "layout.rrd"
     svc = service_factory("--rerun", str(rrd))
     c = client_factory()
@@ -313,22 +314,24 @@ def test_the_rrd_carries_the_layout_and_the_tip_error(service_factory, client_fa
     shapes = drive(c, 40)  # a measured tip (the estimate's own) after commands 0, 10, 20, 30
     assert svc.stop() == 0
     layouts = read_layouts(rrd)
-    # at start, when the first measured tip came, and at the service's first health report
-    # (its monitor judges the same tips: service.monitor)
-    assert len(layouts) == 3
-    assert view_of(layouts[2], "model health (residual / noise)")
-    layouts = layouts[:2]
+    # sent at start, then once each at the first load-cell tensions, the first measured tip
+    # and the service's first health report (its monitor judges the same tips: service.monitor)
+    assert len(layouts) == 4
     for layout in layouts:
         assert layout["kind"] == "horizontal" and layout["shares"] == [2.0, 1.0]
         robot, plots = layout["children"]
         assert robot["class"] == "3D" and robot["origin"] == "robot"
         assert plots["kind"] == "vertical"
-        assert all(v["class"] == "TimeSeries" for v in plots["children"])
-    first, last = (lay["children"][1]["children"] for lay in layouts)
+    first, last = (lay["children"][1]["children"] for lay in (layouts[0], layouts[-1]))
     assert [v["contents"] for v in first] == [
-        ["series/tension/**", "series/measured_tension/**"], ["series/latency", "series/solve_time"],
-        ["series/moment_residual"]]
-    assert last[:3] == first and last[3]["contents"] == [TIP_ERROR]
+        ["series/tension/**"], ["series/latency", "series/solve_time"], ["series/moment_residual"]]
+    assert [v["contents"] for v in last[:5]] == [
+        ["series/tension/**"], ["series/measured_tension/**"], ["series/latency", "series/solve_time"],
+        ["series/moment_residual"], [TIP_ERROR]]
+    assert all(v["class"] == "TimeSeries" for v in last[:5])
+    health_plot, health_state = last[5]["children"]
+    assert health_plot["contents"] == [HEALTH_RESIDUAL, HEALTH_THRESHOLD]
+    assert health_state["class"] == "TextLog" and health_state["origin"] == HEALTH_STATE
     assert view_of(layouts[-1], "tip error, measured - estimated (m)")
     ent = read_entities(rrd)
     err = [v[0] for v in column(ent[f"/{TIP_ERROR}"], "Scalars:scalars")]
