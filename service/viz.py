@@ -141,26 +141,31 @@ def live_blueprint(cells: bool = False, tracker: bool = False, health: bool = Fa
     window = rrb.VisibleTimeRange("time", start=rrb.TimeRangeBoundary.cursor_relative(seconds=-PLOT_WINDOW),
                                   end=rrb.TimeRangeBoundary.cursor_relative())
 
-    def plot(name: str, *paths: str) -> Any:
+    def plot(name: str, *paths: str, legend: bool = True) -> Any:
         return rrb.TimeSeriesView(name=name, contents=list(paths), time_ranges=window,
-                                  plot_legend=rrb.PlotLegend(corner="LeftTop"))
+                                  plot_legend=rrb.PlotLegend(corner="LeftTop", visible=legend))
 
-    plots = [plot("cable tensions (N)", "series/tension/**")]
-    if cells:
-        plots.append(plot("load cells (N)", "series/measured_tension/**"))
+    plots, shares = [plot("cable tensions (N)", "series/tension/**")], [3.0]
+    if cells:  # the cables' colours again: the tension plot's legend names them
+        plots.append(plot("load cells (N), in the cables' colours", "series/measured_tension/**",
+                          legend=False))
+        shares.append(2.0)
     plots += [plot("latency and solve time (s)", "series/latency", "series/solve_time"),
               plot("moment residual (N·m)", "series/moment_residual")]
+    shares += [2.0, 2.0]
     if tracker:
         plots.append(plot("tip error, measured - estimated (m)", TIP_ERROR))
+        shares.append(2.0)
     if health:
         plots.append(rrb.Vertical(plot("model health (residual / noise)", HEALTH_RESIDUAL, HEALTH_THRESHOLD),
                                   rrb.TextLogView(name="health state", origin=HEALTH_STATE),
                                   row_shares=[3, 1]))
+        shares.append(3.0)
     robot = rrb.Spatial3DView(
         name="robot: estimate, kinematic model (grey), measured (green)", origin="robot",
-        eye_controls=rrb.EyeControls3D(position=(0.05, -0.075, 0.06), look_target=(0.0, 0.0, 0.035),
+        eye_controls=rrb.EyeControls3D(position=(0.042, -0.062, 0.052), look_target=(0.0, 0.002, 0.03),
                                        eye_up=(0.0, 0.0, 1.0)))
-    return rrb.Blueprint(rrb.Horizontal(robot, rrb.Vertical(*plots), column_shares=[2, 1]),
+    return rrb.Blueprint(rrb.Horizontal(robot, rrb.Vertical(*plots, row_shares=shares), column_shares=[2, 1]),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(state="collapsed", timeline="time", play_state="following"),
                          auto_views=False)

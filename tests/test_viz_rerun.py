@@ -392,6 +392,7 @@ def test_health_reports_reach_their_panel(tmp_path: Path) -> None:
     assert column(ent[f"/{HEALTH_THRESHOLD}"], "seq") == list(range(10))
     assert column(ent[f"/{HEALTH_STATE}"], "TextLog:text") == [["settling"], ["ok"], ["drift"]]
     assert column(ent[f"/{HEALTH_STATE}"], "seq") == [0, 3, 7]
+    assert read_layouts(rrd)[-1]["children"][1]["shares"] == [3.0, 2.0, 2.0, 3.0]
     health = view_of(read_layouts(rrd)[-1], "model health (residual / noise)")
     assert health["contents"] == [HEALTH_RESIDUAL, HEALTH_THRESHOLD]
     assert view_of(read_layouts(rrd)[-1], "health state")["origin"] == HEALTH_STATE
