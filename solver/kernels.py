@@ -454,6 +454,7 @@ class TickWorkspace:
         self._slots = (_Slot(p), _Slot(p))
         self._ones = np.ones((p.n_joints, 4))  # the capstan factors without friction
         self._kappa = float(effects.joint_stiffness)
+        self._mu = float(effects.cable_friction)
         #: the model and a state for the numpy stiffness with friction
         self._physics = Model(p, effects)
         self._state = State(self._physics)
@@ -496,9 +497,9 @@ class TickWorkspace:
         return slot.geometry
 
     def _friction(self, geo: Geometry, slide: np.ndarray | None, with_derivative: bool):
-        if not (self.effects.cable_friction and slide is not None and slide.any()):
+        if not (self._mu and slide is not None and slide.any()):
             return self._ones, None
-        return friction_factors(geo.theta, self.effects.cable_friction, slide, with_derivative)
+        return friction_factors(geo.theta, self._mu, slide, with_derivative)
 
     def terms(
         self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str,
@@ -519,7 +520,7 @@ class TickWorkspace:
         (by numpy with friction: its wrap-angle derivative adds a lower triangle)."""
         if terms.jacobian is not None:
             return terms
-        if self.effects.cable_friction and slide is not None and slide.any():
+        if self._mu and slide is not None and slide.any():
             self._state.set(slide=slide)
             return with_stiffness_terms(self._physics, geo, terms, F, frame, self._state)
         slot = self._slot_of(geo)
