@@ -7,7 +7,9 @@ stand-in); their ratio; and how one update scales with the number of joints, for
 and a fast sweep: median, p99 and p99/median, the step QPs per tick and the work per QP
 (active-set rounds of the structured step, each one O(n) factorisation; ADMM iterations
 of the dense reference with --step dense), and the tip error in metres and relative to
-the robot's length.
+the robot's length.  "CPU p99/median" is the same ratio of the thread's CPU time per
+update: the solver's own spread, without the time the thread waited for a core on a
+loaded machine.
 """
 
 from __future__ import annotations
@@ -55,11 +57,12 @@ def bench_estimator(
     relative to the robot's length) against converged equilibria."""
     Ls, F = _trajectory(p, ticks, rate, period)
     est = Estimator(p, step=step)
-    times, solves, work, errors = np.empty(ticks), np.empty(ticks), np.empty(ticks), []
+    times, cpu, solves, work, errors = (np.empty(ticks), np.empty(ticks), np.empty(ticks),
+                                        np.empty(ticks), [])
     for k in _progress(range(ticks), f"estimator n={p.n_joints}", ticks):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         e = est.update(Ls[k], F[k])
-        times[k] = time.perf_counter() - t0
+        times[k], cpu[k] = time.perf_counter() - t0, time.thread_time() - c0
         solves[k], work[k] = e.qp_solves, e.qp_iterations
         if k % reference_every == 0:
             ref = solve_equilibrium(p, Ls[k], F[k], theta0=e.joint_angles, step=step)
@@ -67,7 +70,9 @@ def bench_estimator(
     per_qp = work[solves > 0] / solves[solves > 0]
     tip_error = float(max(errors)) if errors else float("nan")
     median, p99 = float(np.median(times)), float(np.percentile(times, 99))
+    cpu_median, cpu_p99 = float(np.median(cpu)), float(np.percentile(cpu, 99))
     return {"median": median, "p99": p99, "p99/median": p99 / median,
+            "cpu_median": cpu_median, "cpu_p99": cpu_p99, "cpu_p99/median": cpu_p99 / cpu_median,
             "qps_per_tick": float(solves.mean()), "max_qps_per_tick": float(solves.max()),
             "work_per_qp": float(per_qp.mean()) if per_qp.size else 0.0,
             "max_work_per_qp": float(per_qp.max()) if per_qp.size else 0.0,
@@ -121,12 +126,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"speed-up (median SLSQP / median update): {base['median'] / est['median']:.0f}x")
     for sweep, period in SWEEPS:
         print(f"\nScaling of one update with n_joints, {sweep} ({args.scaling_ticks} ticks at 1 kHz)")
-        print(f"{'n_joints':>9}{'median (us)':>13}{'p99 (us)':>12}{'p99/median':>12}{'QPs/tick':>10}"
-              f"{'rounds/QP':>11}{'max':>6}{'tip error (m)':>15}{'/ length':>10}")
+        print(f"{'n_joints':>9}{'median (us)':>13}{'p99 (us)':>12}{'p99/median':>12}"
+              f"{'CPU p99/median':>16}{'QPs/tick':>10}{'rounds/QP':>11}{'max':>6}"
+              f"{'tip error (m)':>15}{'/ length':>10}")
         for n in args.joints:
             r = bench_estimator(RobotParams(n_joints=n), args.scaling_ticks, rate, reference_every=37,
                                 period=period, step=args.step)
             print(f"{n:>9}{r['median'] * 1e6:>13.1f}{r['p99'] * 1e6:>12.1f}{r['p99/median']:>12.2f}"
-                  f"{r['qps_per_tick']:>10.2f}{r['work_per_qp']:>11.2f}{r['max_work_per_qp']:>6.0f}"
+                  f"{r['cpu_p99/median']:>16.2f}{r['qps_per_tick']:>10.2f}{r['work_per_qp']:>11.2f}{r['max_work_per_qp']:>6.0f}"
                   f"{r['tip_error']:>15.2e}{r['relative_tip_error']:>10.1e}", flush=True)
     return 0

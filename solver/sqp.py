@@ -1,6 +1,6 @@
-"""Equilibrium by a warm-started sequential QP on the linearised moment balance (OSQP).
+"""Equilibrium by a warm-started sequential QP on the linearised moment balance.
 
-Each SQP iteration linearises M(θ + δ) ≈ M + K·δ and solves, with OSQP,
+Each SQP iteration linearises M(θ + δ) ≈ M + K·δ and solves
 
     min_δ  ½ δᵀ H δ - Mᵀ δ     s.t.  max(-θ_max - θ, -Δ) <= δ <= min(θ_max - θ, Δ)
 
@@ -10,11 +10,13 @@ limits are bounds, Δ a trust region (steps that do not halve the residual must 
 fair share of the promised energy decrease); slack cables enter through their zero
 tension and stiffness.  Under a load an equilibrium can be a saddle of U (buckling): it
 is left along its unstable mode, so the iteration settles on a stable equilibrium.
-OSQP is set up once per robot and afterwards only updated (values, never the
-sparsity) and warm-started from its previous primal and dual solution.
 
-`Estimator.update` is one control tick (a bounded number of iterations from the
-previous estimate); `solve_equilibrium` iterates to max |M| < 1e-9 N·m.
+The QP is solved in O(n) (`StructuredStep`: K and H in generator form, an LDLᵀ
+active-set solve, `structured.py`); `DenseStep` is the dense OSQP reference (set up once
+per robot, then only updated and warm-started), the default without numba.
+
+`Estimator.update` is one control tick (a bounded number of iterations from a predicted
+start); `solve_equilibrium` iterates to max |M| < 1e-9 N·m.
 """
 
 from __future__ import annotations
