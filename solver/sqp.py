@@ -539,6 +539,8 @@ class Estimator:
             raise
         if last is not None and self._inputs is not None and not degraded:
             self._motion = (theta - last, inputs - self._inputs)
+        else:  # no motion to extrapolate after a first or failed tick
+            self._motion = None
         self._theta, self._inputs = theta, inputs
         self.state.settle(self._geometry, terms.tensions)
         converged = res <= self.ok_tolerance and not self.unstable
