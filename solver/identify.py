@@ -219,9 +219,12 @@ def replay(
     d_tip = np.zeros((N, 3, P)) if jacobian else None
     d_tens = np.zeros((N, 4, P)) if jacobian else None
     d_marks = np.zeros((N, n, 3, P)) if jacobian and want_markers else None
-    # the real-time estimator's solver, iterated to convergence: continuation from sample to sample
+    # the real-time estimator's solver, iterated to convergence: continuation from sample to sample,
+    # on the dense reference step from the last estimate, as the diagnosis was validated (with the
+    # structured step, the predictor and the tip test the friction-from-tips fit of
+    # tests/test_diagnose.py moved from mu 0.15 to 0.11: open)
     est = Estimator(q, var.effects, max_iterations=REPLAY_ITERATIONS, tolerance=MOMENT_TOLERANCE,
-                    ok_tolerance=MOMENT_TOLERANCE)
+                    ok_tolerance=MOMENT_TOLERANCE, step="dense", tip_tolerance=np.inf, predict=False)
     lower_tri = np.tril(np.ones((n, n), dtype=bool))  # [s, b]: marker s moves with joint b <= s
     for k in range(N):
         L, F, s = L_all[k], F_all[k], slide[idx[k]]

@@ -49,7 +49,7 @@ from .statics import (
     tension_switch,
     with_stiffness_terms,
 )
-from .structured import Factor, Hessian, NotDefinite, Stiffness, box_qp, warm_up
+from .structured import Factor, Hessian, Stiffness, box_qp, warm_up
 
 #: max |M| (N·m) below which `solve_equilibrium` stops.
 EQUILIBRIUM_TOLERANCE = 1e-9
@@ -204,20 +204,14 @@ class StructuredStep:
     ) -> tuple[np.ndarray, Hessian, float, bool, int] | None:
         """(δ, the convexified H, δᵀHδ, whether H needed a shift, rounds) for the QP of K, M
         on [lo, hi] with the joints `held` by their stops fixed; None on a numerical
-        failure.  The QP's first factorisation also tests H against its floor; only when
-        that fails is the shift found (`shifted_to_floor`) and the QP solved again."""
-        H, floor = decoupled_hessian(K.hessian(), held)
-        side0 = np.zeros(held.shape[0], dtype=np.int8)
+        failure.  H is tested against its floor by an LDLᵀ of H - floor·I (exactly
+        λ_min >= floor, as the dense reference tests it) and shifted only when that fails."""
+        H, shifted = convexified_hessian(K.hessian(), held)
+        side = np.zeros(held.shape[0], dtype=np.int8)
         if held.any():
-            side0[held] = np.where(hi[held] <= 0.0, 1, -1)
-        shifted = False
+            side[held] = np.where(hi[held] <= 0.0, 1, -1)
         try:
-            try:
-                step, rounds, _, factor = box_qp(H, M, lo, hi, side0.copy(), self.MAX_ROUNDS, floor)
-            except NotDefinite:
-                H, shifted = shifted_to_floor(H, floor), True
-                step, rounds, _, factor = box_qp(H, M, lo, hi, side0, self.MAX_ROUNDS)
-                rounds += 1
+            step, rounds, _, factor = box_qp(H, M, lo, hi, side, self.MAX_ROUNDS)
         except np.linalg.LinAlgError:
             return None
         if not np.isfinite(step).all():
@@ -354,6 +348,7 @@ class Estimator:
         compiled: bool | None = None,
         step: str | None = None,
         tip_tolerance: float | None = None,
+        predict: bool = True,
     ) -> None:
         if max_iterations < 1:
             raise ValueError("max_iterations must be >= 1")
@@ -377,6 +372,8 @@ class Estimator:
         #: a tick goes on past `tolerance` while the next step would move the tip by more (m)
         self.tip_tolerance = float(
             TIP_TOLERANCE * params.straight_tip_z if tip_tolerance is None else tip_tolerance)
+        #: whether a tick starts from the secant predictor (`_predicted`) or the last estimate
+        self.predict = bool(predict)
         self._qp = STEPS[step](params.n_joints)
         self._qp_solves = self._qp_iterations = 0
         #: the compiled kernels' data, or None: the numpy reference tick
@@ -529,7 +526,10 @@ class Estimator:
         inputs = np.concatenate([L, F / p.k])  # a force F acts like a cable length change F/k
         # a copy: on the compiled path θ is a view on a workspace slot that this tick refills
         last = None if self._theta is None else self._theta.copy()
-        theta = kinematic_guess(p, L) if last is None else self._predicted(last, inputs)
+        if last is None:
+            theta = kinematic_guess(p, L)
+        else:
+            theta = self._predicted(last, inputs) if self.predict else last
         self._qp_solves = self._qp_iterations = 0
         try:
             theta, terms, res, it, degraded = self._iterate(theta, L, F, frame, budget, tol)
