@@ -175,7 +175,8 @@ def select_effects(
         pool = [f.names[-1] for f in trials if f is not best][:shortlist]
     if len(steps) >= 2:
         steps, alternatives = _prune(p, data, idx, train, slide, noise, steps, alternatives, progress)
-        runners_up = [f.names[-1] for f in rounds[0][:4]]
+        # rivals: first-round fits that would have been accepted alone
+        runners_up = [f.names[-1] for f in rounds[0][:4] if f.bic < baseline.bic - BIC_TIE]
         steps, alternatives = _swap(p, data, idx, train, slide, noise, steps, alternatives,
                                     runners_up, progress)
     chosen = set(steps[-1].names) if steps else set()
