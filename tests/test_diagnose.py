@@ -150,3 +150,16 @@ def test_friction_of_a_plain_capstan_simulator():
     assert within(par["mu"], 0.12, 0.1) and par["slide"] == "command"
     assert diag.effects.cable_friction_slide == "command"
     assert_modelled_to_noise(rep)
+
+
+@pytest.mark.slow
+def test_gravity_and_friction_on_a_horizontal_robot():
+    """Gravity's moment depends on the pose, a force bias acts at the tip only: on a
+    horizontal robot with friction both are found, and gravity, not a force bias."""
+    rep = diagnose({"gravity": [0.0, -9.81, 0.0], "tip_mass": 8e-3, "segment_mass": 1e-3,
+                    "cable_friction": 0.1})
+    names = [f["effect"] for f in rep["findings"]]
+    assert names[0] == "gravity" and "cable_friction" in names and "force_bias" not in names
+    g = params_of(rep, "gravity")
+    assert np.dot(g["gravity"], [0, -1, 0]) / 9.81 > 0.95 and within(g["tip_mass"], 8e-3)
+    assert_modelled_to_noise(rep)
