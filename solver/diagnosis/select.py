@@ -22,7 +22,9 @@ from .noise import Noise
 #: ΔBIC below which two explanations count as equally good.
 BIC_TIE = 10.0
 #: two fits tie on held-out data when their held-out SSEs differ by less than this
-#: fraction of the improvement the better one makes over the current model
+#: fraction of the lower one and by less than `HELD_TIE` of the improvement it makes over
+#: the current model (so a large unexplained rest does not make every candidate tie)
+HELD_SSE_TIE = 0.02
 HELD_TIE = 0.05
 #: a held command whose residual RMS stays above this (× noise) contradicts a time delay
 HOLD_RMS = 2.0
@@ -111,7 +113,8 @@ def select_effects(
     (after the first round only the `shortlist` best of the previous round).  A time
     delay whose held samples keep the error is not admissible (`_delay_contradicted`).
     The winner is the simplest admissible fit tied with the lowest BIC (within `BIC_TIE`)
-    or the lowest held-out SSE (within `HELD_TIE` of its improvement); it is accepted when
+    or the lowest held-out SSE (within `HELD_SSE_TIE` of it and `HELD_TIE` of its
+    improvement); it is accepted when
     it lowers the BIC by more than `BIC_TIE` and the held-out SSE by more than 5 %.  The
     search stops when the held-out RMS falls below `explained_rms`.
     """
@@ -153,8 +156,8 @@ def select_effects(
             break
         lowest_bic, lowest_sse = admissible[0].bic, min(f.sse_held for f in admissible)
         gain = max(current.sse_held - lowest_sse, 0.0)
-        tied = [f for f in admissible
-                if f.bic < lowest_bic + BIC_TIE or f.sse_held <= lowest_sse + HELD_TIE * gain]
+        window = min(HELD_SSE_TIE * lowest_sse, HELD_TIE * gain)
+        tied = [f for f in admissible if f.bic < lowest_bic + BIC_TIE or f.sse_held <= lowest_sse + window]
         best = min(tied, key=lambda f: (f.n_params, f.bic))
         accepted = best.bic < current.bic - BIC_TIE and best.sse_held < 0.95 * current.sse_held
         for f in admissible:
