@@ -1,7 +1,7 @@
 """Held-out blocks that cover every part of a recording (stratified).
 
-Each sample gets a stratum from its inputs alone (through the nominal model's shape):
-the bend growing, shrinking or held; the bending direction (quadrant of (Θ_x, Θ_y), or
+Each sample gets a stratum from its inputs alone: the commanded bend growing, shrinking
+or held; the bending direction (quadrant of (Θ_x, Θ_y), or
 straight); loaded or not.
 A *phase* is a run of samples with one stratum (one leg of a sweep in one direction,
 one load level at one pose).  Every phase is cut into `every` contiguous parts and one
@@ -24,10 +24,10 @@ LOADED = 0.02
 
 
 def strata(theta: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Stratum code per sample (N,) of the configurations θ (N,n) the inputs give (e.g. the
-    nominal model's) and the tip loads F (N,3): motion of the bend |(Θ_x, Θ_y)| (0 held,
-    1 growing, 2 shrinking) × direction (0 straight, 1-4 quadrant) × load (0 unloaded,
-    1 loaded)."""
+    """Stratum code per sample (N,) of the commanded configurations θ (N,n) (the kinematic
+    ones, `sqp.kinematic_guess`, so a load moves no sample between strata) and the tip
+    loads F (N,3): motion of the bend |(Θ_x, Θ_y)| (0 held, 1 growing, 2 shrinking) ×
+    direction (0 straight, 1-4 quadrant) × load (0 unloaded, 1 loaded)."""
     bx, by = theta[:, 0::2].sum(axis=1), theta[:, 1::2].sum(axis=1)
     bend, direction = np.hypot(bx, by), np.arctan2(by, bx)
     d = np.diff(bend, prepend=bend[:1])

@@ -21,6 +21,7 @@ from ..effects import SLIDE_RULES, Effects
 from ..identify import Channels, physical_model, replay, slide_directions, uses_friction
 from ..params import RobotParams
 from ..recording import Recording
+from ..sqp import kinematic_guess
 from .fit import initial_registration, mapped
 from .heldout import heldout_blocks, strata
 from .inverse_statics import explain_residual
@@ -173,7 +174,7 @@ def diagnose(
     if not use_T:
         clean = clean.with_measured(clean.tip, clean.markers, None)
     noise = estimate_noise(clean, seen, use_m, use_T)
-    held = heldout_blocks(strata(nominal.theta, data.F))
+    held = heldout_blocks(strata(np.array([kinematic_guess(p, x) for x in data.L]), data.F))
     idx = fit_subsample(N, max_fit_samples)
     train = ~held[idx]
     sel = select_effects(p, clean, idx, train, slide, noise, progress=progress,
