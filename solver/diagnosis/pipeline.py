@@ -28,7 +28,7 @@ from .inverse_statics import explain_residual
 from .locate import locate, unexplained_location
 from .noise import Noise, estimate_noise, robust_sigma
 from .outliers import point_outliers
-from .select import BIC_TIE, Selection, chain, refit, select_effects
+from .select import BIC_TIE, Selection, chain, per_joint_stiffness, refit, select_effects
 
 #: smallest position noise (m) the outlier test assumes: no tracker resolves better
 OUTLIER_SIGMA_FLOOR = 1e-6
@@ -183,6 +183,7 @@ def diagnose(
     if uses_friction(sel.final.names):
         sel, slide, rule = _friction_slide_rule(p, clean, idx, train, noise, sel, slide, slide0,
                                                 progress)
+    sel = per_joint_stiffness(p, clean, idx, train, slide, noise, sel, progress)
     final = sel.final
     robot, effects = physical_model(p, final.names, final.values)
     if uses_friction(final.names):

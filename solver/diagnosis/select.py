@@ -9,11 +9,11 @@ physical effect explains better.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..identify import EFFECT_NAMES, SPECS, nominal_values, values_of
+from ..identify import SPECS, nominal_values, values_of
 from ..params import RobotParams
 from ..recording import Recording
 from .fit import Fit, fit
@@ -28,6 +28,10 @@ HELD_SSE_TIE = 0.02
 HELD_TIE = 0.05
 #: a held command whose residual RMS stays above this (× noise) contradicts a time delay
 HOLD_RMS = 2.0
+#: a stiffness per joint is tried after the search, where the markers can show it
+PER_JOINT = "joint_stiffness_per_joint"
+#: the candidates of the search: every fit candidate of the effect units but `PER_JOINT`
+SEARCHED = tuple(n for n in SPECS if n != PER_JOINT)
 #: fewest held samples that can judge a delay
 MIN_HOLDS = 10
 #: input changes smaller than these count as held: commands (m), forces (N)
@@ -100,7 +104,7 @@ def select_effects(
     train: np.ndarray,
     slide: np.ndarray,
     noise: Noise,
-    candidates: Sequence[str] = EFFECT_NAMES,
+    candidates: Sequence[str] = SEARCHED,
     max_effects: int = 3,
     explained_rms: float = 1.03,
     shortlist: int = 7,
@@ -248,3 +252,38 @@ def _swap(
                 alts[k] = sorted({*alts[k], name} - {rival})
                 return chain(p, data, idx, train, slide, noise, other, progress), alts
     return steps, alternatives
+
+
+def per_joint_stiffness(
+    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
+    noise: Noise, sel: Selection, progress: Callable[[int], None] | None,
+) -> Selection:
+    """A stiffness per joint where the markers show that one joint differs: in place of an
+    accepted uniform `joint_stiffness`, or added when the final model's held-out residual
+    stays above 1.2× the noise; kept by the rule of every other effect (ΔBIC < -`BIC_TIE`, held-out SSE 5 %
+    lower), recorded in `rejected` otherwise."""
+    final = sel.final
+    if noise.markers is None or PER_JOINT not in SPECS or PER_JOINT in final.names:
+        return sel
+    if "joint_stiffness" in final.names:
+        names = tuple(PER_JOINT if n == "joint_stiffness" else n for n in final.names)
+    elif final.held_rms > 1.2 and len(final.names) < 3:
+        names = (*final.names, PER_JOINT)
+    else:
+        return sel
+    start = np.concatenate([
+        np.full(p.n_joints, float(values_of(final.names, final.values, "joint_stiffness")[0]))
+        if n == PER_JOINT and "joint_stiffness" in final.names
+        else nominal_values(p, [n]) if n == PER_JOINT else values_of(final.names, final.values, n)
+        for n in names])
+    other = fit(p, names, data, idx, train, slide, noise, start, final.registration,
+                progress=progress, theta_start=final.channels.theta)
+    if other.bic < final.bic - BIC_TIE and other.sse_held < 0.95 * final.sse_held:
+        steps = chain(p, data, idx, train, slide, noise, other, progress)
+        alternatives = sel.alternatives + [[]] * (len(steps) - len(sel.alternatives))
+        return replace(sel, steps=steps, alternatives=alternatives)
+    sel.rejected.append(Rejected(
+        "joint_stiffness (per joint)", len(sel.rounds) + 1, float(other.bic - final.bic),
+        float(other.sse_held / max(final.sse_held, 1e-300) - 1.0),
+        "a stiffness per joint does not explain the data better than the model without it"))
+    return sel

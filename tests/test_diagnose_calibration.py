@@ -1,0 +1,53 @@
+"""`hrm diagnose` where the location points: a cable zeroed off, one stiff joint, constant
+(Coulomb) cable friction, and a cable law outside the library (SPEC §7 `cable_offset`,
+per-joint `joint_stiffness`, `cable_friction` laws, `unexplained`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_diagnose import assert_modelled_to_noise, diagnose, params_of, within
+
+
+@pytest.mark.slow
+def test_a_cable_zeroed_off_is_found_on_the_right_cable():
+    rep = diagnose({"cable_offset": [0.0, 2.5e-4, 0.0, 0.0]})
+    assert rep["verdict"] == "cable_offset"
+    off = np.asarray(params_of(rep, "cable_offset")["cable_offset"])
+    # a common offset is a pretension change: the offsets are reported with zero mean
+    truth = np.array([0.0, 2.5e-4, 0.0, 0.0]) - 2.5e-4 / 4
+    assert int(np.argmax(np.abs(off))) == 1
+    assert np.linalg.norm(off - truth) <= 0.2 * np.linalg.norm(truth)
+    assert_modelled_to_noise(rep)
+    assert not rep["unexplained"]
+
+
+@pytest.mark.slow
+def test_one_stiff_joint_is_found_per_joint():
+    rep = diagnose({"stiff_joint": [4, 0.05]})
+    assert rep["verdict"] == "joint_stiffness"
+    kappa = np.asarray(params_of(rep, "joint_stiffness")["joint_stiffness"])
+    assert kappa.shape == (10,) and int(np.argmax(kappa)) == 3
+    assert within(kappa[3], 0.05)
+    assert np.max(np.abs(np.delete(kappa, 3))) < 0.2 * 0.05
+    assert_modelled_to_noise(rep)
+
+
+@pytest.mark.slow
+def test_constant_friction_is_friction_not_a_delay():
+    rep = diagnose({"friction_force": 0.3}, tip_only=True, dt=0.1)
+    names = [f["effect"] for f in rep["findings"]]
+    assert rep["verdict"] == "cable_friction" and "time_delay" not in names
+    par = params_of(rep, "cable_friction")
+    assert par["law"] in ("constant", "both")
+    assert within(par["friction_force"], 0.3)
+    assert_modelled_to_noise(rep)
+
+
+@pytest.mark.slow
+def test_a_cable_law_outside_the_library_is_unexplained_on_that_cable():
+    rep = diagnose({"stiffening_cable": [1, 1e-4]})
+    assert rep["unexplained"] is True
+    where = rep["unexplained_location"]
+    assert where["cable"] == 1 and where["text"]
+    assert rep["rejected"]
