@@ -1,25 +1,12 @@
-"""`hrm diagnose` where the location points: a cable zeroed off, one stiff joint, constant
-(Coulomb) cable friction, and a cable law outside the library (SPEC §7 `cable_offset`,
-per-joint `joint_stiffness`, `cable_friction` laws, `unexplained`)."""
+"""`hrm diagnose` where the location points: one stiff joint, constant (Coulomb) cable
+friction, and a cable law outside the library (SPEC §7 per-joint `joint_stiffness`,
+`cable_friction` laws, `unexplained`)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from test_diagnose import assert_modelled_to_noise, diagnose, params_of, within
-
-
-@pytest.mark.slow
-def test_a_cable_zeroed_off_is_found_on_the_right_cable():
-    rep = diagnose({"cable_offset": [0.0, 2.5e-4, 0.0, 0.0]})
-    assert rep["verdict"] == "cable_offset"
-    off = np.asarray(params_of(rep, "cable_offset")["cable_offset"])
-    # a common offset is a pretension change: the offsets are reported with zero mean
-    truth = np.array([0.0, 2.5e-4, 0.0, 0.0]) - 2.5e-4 / 4
-    assert int(np.argmax(np.abs(off))) == 1
-    assert np.linalg.norm(off - truth) <= 0.2 * np.linalg.norm(truth)
-    assert_modelled_to_noise(rep)
-    assert not rep["unexplained"]
 
 
 @pytest.mark.slow

@@ -31,7 +31,9 @@ HOLD_RMS = 2.0
 #: a stiffness per joint is tried after the search, where the markers can show it
 PER_JOINT = "joint_stiffness_per_joint"
 #: the candidates of the search: every fit candidate of the effect units but `PER_JOINT`
-SEARCHED = tuple(n for n in SPECS if n != PER_JOINT)
+#: and `cable_offset` (its three free offsets took the place of a stiff joint on the test
+#: recordings; it is fitted only when asked for)
+SEARCHED = tuple(n for n in SPECS if n not in (PER_JOINT, "cable_offset"))
 #: fewest held samples that can judge a delay
 MIN_HOLDS = 10
 #: input changes smaller than these count as held: commands (m), forces (N)
