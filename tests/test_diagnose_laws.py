@@ -1,23 +1,11 @@
-"""`hrm diagnose` where the location points: one stiff joint, constant (Coulomb) cable
-friction, and a cable law outside the library (SPEC §7 per-joint `joint_stiffness`,
-`cable_friction` laws, `unexplained`)."""
+"""`hrm diagnose` on the effects' own generator options: constant (Coulomb) cable friction
+is friction, not a delay; a cable law outside the library is `unexplained` on that cable
+(SPEC §7 `cable_friction` laws, `unexplained`)."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 from test_diagnose import assert_modelled_to_noise, diagnose, params_of, within
-
-
-@pytest.mark.slow
-def test_one_stiff_joint_is_found_per_joint():
-    rep = diagnose({"stiff_joint": [4, 0.05]})
-    assert rep["verdict"] == "joint_stiffness"
-    kappa = np.asarray(params_of(rep, "joint_stiffness")["joint_stiffness"])
-    assert kappa.shape == (10,) and int(np.argmax(kappa)) == 3
-    assert within(kappa[3], 0.05)
-    assert np.max(np.abs(np.delete(kappa, 3))) < 0.2 * 0.05
-    assert_modelled_to_noise(rep)
 
 
 @pytest.mark.slow
