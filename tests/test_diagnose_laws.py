@@ -1,22 +1,10 @@
-"""`hrm diagnose` on the effects' own generator options: constant (Coulomb) cable friction
-is friction, not a delay; a cable law outside the library is `unexplained` on that cable
-(SPEC §7 `cable_friction` laws, `unexplained`)."""
+"""`hrm diagnose` on a generator option outside the fitted library: a stiffening cable is
+`unexplained`, on that cable (SPEC §7 `unexplained`)."""
 
 from __future__ import annotations
 
 import pytest
-from test_diagnose import assert_modelled_to_noise, diagnose, params_of, within
-
-
-@pytest.mark.slow
-def test_constant_friction_is_friction_not_a_delay():
-    rep = diagnose({"friction_force": 0.3}, tip_only=True, dt=0.1)
-    names = [f["effect"] for f in rep["findings"]]
-    assert rep["verdict"] == "cable_friction" and "time_delay" not in names
-    par = params_of(rep, "cable_friction")
-    assert par["law"] in ("constant", "both")
-    assert within(par["friction_force"], 0.3)
-    assert_modelled_to_noise(rep)
+from test_diagnose import diagnose
 
 
 @pytest.mark.slow

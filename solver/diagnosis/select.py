@@ -30,10 +30,10 @@ HELD_TIE = 0.05
 HOLD_RMS = 2.0
 #: a stiffness per joint is tried after the search, where the markers can show it
 PER_JOINT = "joint_stiffness_per_joint"
-#: the candidates of the search: every fit candidate of the effect units but `PER_JOINT`
-#: and `cable_offset` (its three free offsets took the place of a stiff joint on the test
-#: recordings; it is fitted only when asked for)
-SEARCHED = tuple(n for n in SPECS if n not in (PER_JOINT, "cable_offset"))
+#: the candidates of the search: the effect units' searched candidates (`cable_offset` took
+#: a stiff joint's place and the constant friction law a plain capstan's on the test
+#: recordings, so neither is searched yet)
+SEARCHED = tuple(n for n, c in SPECS.items() if c.searched)
 #: fewest held samples that can judge a delay
 MIN_HOLDS = 10
 #: input changes smaller than these count as held: commands (m), forces (N)
