@@ -177,7 +177,8 @@ def tracker_readings(p: RobotParams, traj: Trajectory, args: argparse.Namespace
                      ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """`--measure`: the true robot's tip and markers at --measure-rate over all passes,
     with the --effect physics from --effect-at s on (`clients.sim_truth`)."""
-    from clients.sim_truth import measured_run, parse_effects
+    from clients.generate import parse_effects
+    from clients.sim_truth import measured_run
     L, F = traj.commands(p), traj.F
     n = len(traj.t) * args.repeat
     every = max(1, round(args.rate / args.measure_rate))

@@ -25,18 +25,6 @@ class Measured:
     markers: np.ndarray
 
 
-def parse_effects(items: list[str]) -> dict[str, object]:
-    """NAME=VALUE or NAME=V1,V2,V3 strings -> {name: float or list of floats}."""
-    out: dict[str, object] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"effect {item!r} must be NAME=VALUE")
-        parts = [float(v) for v in value.split(",")]
-        out[name.strip()] = parts if len(parts) > 1 else parts[0]
-    return out
-
-
 def measured_run(p: RobotParams, L: np.ndarray, F: np.ndarray, effects: dict[str, object],
                  on_from: int = 0, noise: float = 5e-5, seed: int = 0,
                  registration: Registration = IDENTITY,
