@@ -2,7 +2,11 @@
 
 The recording hides friction and a force bias behind a tracker that was not registered
 to the base (1.8 mm, 1.5 deg), drops 2 % of its rows and puts 1 % of its samples a few mm
-off (`--clean` for none of the tracker's faults).
+off (`--clean` for none of the tracker's faults).  Prints the elapsed time of the diagnosis
+(not of generating the recording) and its stages: the nominal replay on every sample, the
+outliers / noise / held-out blocks, the search (LM fits on the fit subsample), the friction
+slide rule, the stiffness per joint, the full replays of the accepted models, the location
+and verdict, and building the report.
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
     diag = run_diagnosis(p, data)
     elapsed = time.perf_counter() - t0
     report = build_report(data, diag)
+    stages = {**diag.timings, "report": time.perf_counter() - t0 - elapsed}
+    elapsed += stages["report"]
     reg = report["measurement"][0]["parameters"]
     s = report["samples"]
     held = report["final"]["heldout_mean_tip_error"]
@@ -48,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
           f"{np.rad2deg(np.linalg.norm(reg['rotation'])):.2f} deg; {s['missing_tip']} without a tip, "
           f"{s['outliers']} outliers; held-out {held * 1e3:.3f} mm "
           f"({held / report['noise']['tip_floor']:.1f}× the noise floor)")
+    for name, seconds in stages.items():
+        print(f"  {seconds:6.1f} s  {100 * seconds / elapsed:3.0f} %  {name}")
     return 0
 
 

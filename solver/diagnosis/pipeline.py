@@ -29,6 +29,7 @@ from .locate import locate, unexplained_location
 from .noise import Noise, estimate_noise, robust_sigma
 from .outliers import point_outliers
 from .select import BIC_TIE, Selection, chain, per_joint_stiffness, refit, select_effects
+from .stages import Stages
 
 #: smallest position noise (m) the outlier test assumes: no tracker resolves better
 OUTLIER_SIGMA_FLOOR = 1e-6
@@ -50,7 +51,7 @@ class Diagnosis:
     and the outlier mask; sample counts; held-out mean tip errors of the nominal model and
     of each accepted step, from full replays; whether the final model leaves more than
     the noise (and by how much per channel), where, and the dictionary terms that would
-    explain it.
+    explain it; the seconds each stage took.
     """
 
     noise: Noise
@@ -72,6 +73,8 @@ class Diagnosis:
     unexplained_location: dict[str, object] | None = None
     candidates: list[dict[str, object]] = field(default_factory=list)
     excess: dict[str, float] = field(default_factory=dict)
+    #: wall-clock seconds per stage (`Stages`)
+    timings: dict[str, float] = field(default_factory=dict)
 
     @property
     def nominal_tracker(self) -> Channels:
@@ -157,6 +160,7 @@ def diagnose(
     progress: Callable[[int], None] | None = None,
 ) -> Diagnosis:
     """Baseline, location, attribution, registration and the fitted model for `data`."""
+    stages = Stages()
     N = len(data)
     every = np.arange(N)
     use_m = data.markers is not None and bool(np.isfinite(data.markers).any())
@@ -164,6 +168,7 @@ def diagnose(
     slide0 = slide_directions(data.L)
     nominal = replay(p, (), np.zeros(0), data, every, slide0, False, use_m, progress).channels
     slide = slide_directions(data.L, p, nominal.theta, nominal.tensions)
+    stages.done("nominal replay")
     # outliers and noise against the nominal model in a first guess of the tracker frame
     # (equal weights), so that a large registration does not read as model motion
     rough = Noise(1.0, 1.0 if use_m else None, None)
@@ -177,13 +182,17 @@ def diagnose(
     held = heldout_blocks(strata(np.array([kinematic_guess(p, x) for x in data.L]), data.F))
     idx = fit_subsample(N, max_fit_samples)
     train = ~held[idx]
+    stages.done("outliers, noise, held-out blocks")
     sel = select_effects(p, clean, idx, train, slide, noise, progress=progress,
                          theta_start=nominal.theta[idx])
+    stages.done("search")
     rule = SLIDE_RULES[0]
     if uses_friction(sel.final.names):
         sel, slide, rule = _friction_slide_rule(p, clean, idx, train, noise, sel, slide, slide0,
                                                 progress)
+        stages.done("friction slide rule")
     sel = per_joint_stiffness(p, clean, idx, train, slide, noise, sel, progress)
+    stages.done("stiffness per joint")
     final = sel.final
     robot, effects = physical_model(p, final.names, final.values)
     if uses_friction(final.names):
@@ -195,6 +204,7 @@ def diagnose(
         fitted = replay(p, step.names, step.values, clean, every, slide, False, use_m, progress,
                         nominal.theta).channels
         chain_held.append(heldout_tip_error(clean, mapped(fitted, step.registration), held))
+    stages.done("full replays of the accepted models")
     diag = Diagnosis(noise, nominal, fitted, base_nu, final.registration, final.registration_std,
                      held, sel, locate(p, clean, mapped(nominal, base_nu)), robot, effects, clean,
                      outliers, _samples(data, outliers), chain_held)
@@ -213,5 +223,7 @@ def diagnose(
                 f"{c['meaning']} ({c['value']:.3g} {c['unit']}, {100 * c['explained']:.0f} % of "
                 "the residual)" for c in diag.candidates) + "."
         diag.unexplained_location = where
+    stages.done("location and verdict")
+    diag.timings = stages.seconds
     return diag
 
