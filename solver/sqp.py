@@ -319,8 +319,16 @@ class DenseStep:
         return _continuing(v, theta)
 
 
-#: the step QP solvers by name: "structured" (O(n), the default) and "dense" (the reference)
-STEPS = {"structured": StructuredStep, "dense": DenseStep}
+def _lifted_step(n: int) -> StructuredStep:
+    """`lifted.LiftedStep` (imported here: it builds on this module's StructuredStep)."""
+    from .lifted import LiftedStep
+
+    return LiftedStep(n)
+
+
+#: the step QP solvers by name: "structured" (O(n), the default), "dense" (the reference)
+#: and "lifted" (O(n) on OSQP, `lifted.py`)
+STEPS = {"structured": StructuredStep, "dense": DenseStep, "lifted": _lifted_step}
 
 
 class Estimator:

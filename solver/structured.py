@@ -182,6 +182,14 @@ class Hessian:
         _factor_solve(self.d, self.X, self.Y, free, np.ascontiguousarray(b, dtype=float), x)
         return x
 
+    def factorised(self, free: np.ndarray | None = None) -> Factor:
+        """The LDLᵀ factorisation of H[free, free] (L_ba = Y_b·W_a), O(n r²); its pivots D
+        are positive exactly when H is positive definite there."""
+        free = _all_free(self.n) if free is None else np.ascontiguousarray(free)
+        D, W = np.empty(self.n), np.empty(self.X.shape)
+        _factor(self.d, self.X, self.Y, free, 0.0, D, W)
+        return Factor(self, free, D, W)
+
     def decoupled(self, held: np.ndarray, value: float) -> Hessian:
         """H with the joints in `held` cut from the rest and given the diagonal `value`."""
         if not held.any():

@@ -181,11 +181,12 @@ def test_baselines():
     assert np.linalg.norm(forward_kinematics(P, kin).tip - ref.tip) > 1e-3  # kinematic model is off
 
 
-def test_one_step_crosses_the_slack_taut_kink_of_a_cable():
+@pytest.mark.parametrize("step", [None, "lifted"], ids=["default", "lifted"])
+def test_one_step_crosses_the_slack_taut_kink_of_a_cable(step):
     """Sweeping 0 → 90° → 0 in pan at 1 kHz the paid-out cable goes slack and taut again; with a
     budget of one SQP step per tick every tick still converges, because the step is modelled
     on the side of the tension kink it ends on (an active-set step on max(0, ·))."""
-    est = Estimator(P, max_iterations=1)
+    est = Estimator(P, max_iterations=1, step=step)
     slack_ticks = 0
     for k in range(2001):
         s = 0.5 - 0.5 * np.cos(2 * np.pi * k / 2000)
@@ -195,13 +196,14 @@ def test_one_step_crosses_the_slack_taut_kink_of_a_cable():
     assert 0 < slack_ticks < 2000  # the sweep does cross the kink
 
 
-def test_one_step_per_tick_converges_under_load():
+@pytest.mark.parametrize("step", [None, "lifted"], ids=["default", "lifted"])
+def test_one_step_per_tick_converges_under_load(step):
     """With a budget of one SQP step per tick, a held command under a compressive tip load
     converges: the trust radius that a rejected step shrank is carried to the next tick
     (with the radius reset every tick the same step was rejected forever, at 0.03 N·m)."""
     rng = np.random.default_rng(0)
     for _ in range(30):
-        est = Estimator(P, max_iterations=1)
+        est = Estimator(P, max_iterations=1, step=step)
         bx, by = rng.uniform(-90, 90, 2)
         F = rng.normal(0, 0.5, 3)
         F[2] = -abs(rng.uniform(0, 4))
@@ -225,14 +227,16 @@ def long_cases(n):
 
 
 @pytest.mark.parametrize("n", [10, 50, 200])
-def test_structured_step_reaches_the_dense_steps_equilibria(n):
-    """The O(n) step and the dense OSQP reference converge to the same equilibria (to
-    1e-9 N·m) with joints on limits, slack cables, loads and buckling; a buckled shape may
-    come out as its mirror image (tilt joints negated), which has the same energy."""
+@pytest.mark.parametrize("step", ["structured", "lifted"])
+def test_o_n_steps_reach_the_dense_steps_equilibria(step, n):
+    """The O(n) steps (the structured LDLᵀ active set, the lifted sparse QP on OSQP) and the
+    dense OSQP reference converge to the same equilibria (to 1e-9 N·m) with joints on
+    limits, slack cables, loads and buckling; a buckled shape may come out as its mirror
+    image (tilt joints negated), which has the same energy."""
     p, cases = long_cases(n)
     seen = set()
     for name, (L, F) in cases.items():
-        a = solve_equilibrium(p, L, F)
+        a = solve_equilibrium(p, L, F, step=step)
         b = solve_equilibrium(p, L, F, step="dense")
         assert a.status == b.status == "ok", name
         assert a.moment_residual < 1e-9 and b.moment_residual < 1e-9, name

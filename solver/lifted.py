@@ -1,0 +1,211 @@
+"""The step QP on OSQP in O(n): a lifted sparse QP with auxiliary variables.
+
+The step's Hessian H = -sym(K) is symmetric semiseparable (`structured.Hessian`), so dense
+it has n² entries and OSQP's factorisation of it costs O(n³) (`sqp.DenseStep`).  OSQP needs
+P positive semidefinite, so the lifting is of a factor of H, not of H: the convexified H =
+L D Lᵀ with L unit lower triangular, L_ba = Y_b·W_a (b > a), from one O(n r²) scan
+(`structured.Hessian.factorised`).  With z = Lᵀδ the objective is ½ zᵀDz - Mᵀδ, and
+
+    z_a = δ_a + W_a·s_a,    s_a = Σ_{b>a} Y_b δ_b = s_{a+1} + Y_{a+1} δ_{a+1},   s_{n-1} = 0,
+
+so with the auxiliary r-vectors s_a (the suffix sums) every constraint row couples a joint
+only with its neighbour:
+
+    variables  x = (δ ∈ Rⁿ, z ∈ Rⁿ, s ∈ R^{(n-1) r}),   P = diag(0, D, 0) (PSD),
+    rows       z_a - δ_a - W_a·s_a = 0                          (n rows, r + 2 entries)
+               s_a - s_{a+1} - Y_{a+1} δ_{a+1} = 0               ((n-1) r rows, <= 3 entries)
+               lo_a <= δ_a <= hi_a                               (n rows, 1 entry).
+
+P and A have O(n r) nonzeros, and the KKT matrix of OSQP's linear system is banded in the
+joint order (every row and column of joint a touches joints a and a + 1 only), so its
+sparse LDLᵀ stays O(n r²) whatever ordering OSQP picks that does not undo the band (AMD
+keeps it).  The sparsity pattern depends only on n and r, so OSQP is set up once per
+pattern (the symbolic factorisation), afterwards only updated (P's D, A's W and Y, q, l, u)
+and warm-started from the last QP; ADMM finds the active set of the box and OSQP's
+polishing then solves the reduced KKT system directly (with iterative refinement), so the
+step is exact to round-off once the active set is right, not to ADMM's tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .sqp import StructuredStep, convexified_hessian
+from .structured import Factor, Hessian, Stiffness
+
+#: OSQP outcomes whose iterate is a usable step (ADMM at its iteration cap still holds a
+#: box-feasible iterate, which the SQP's energy test then judges)
+_USABLE = (
+    osqp.SolverStatus.OSQP_SOLVED,
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+)
+
+#: OSQP settings: ADMM (ρ = 1 on the unit-scaled objective, no Ruiz scaling, which
+#: undid the column scaling of `lifted_values`; no adaptive ρ: each change of ρ is a
+#: numeric refactorisation) to a tolerance that finds the active set, then polishing
+OSQP_SETTINGS = dict(
+    verbose=False, warm_starting=True, polishing=True, polish_refine_iter=5,
+    eps_abs=1e-9, eps_rel=1e-6, max_iter=400, check_termination=5, adaptive_rho=False,
+    rho=1.0, scaling=0,
+)
+#: the equality rows' weight (`lifted_values`): 1 let ADMM drift off them, 100 slowed
+#: the box's convergence
+EQ_SCALE = 10.0
+
+
+@dataclass(frozen=True)
+class LiftedPattern:
+    """The lifted QP's sparsity for n joints and r generators: P (upper triangle) and A in
+    CSC order, and where the per-tick values go.  `a_template` holds A's constant entries
+    (±1); W's and Y's entries land at `w_slots`, `y_slots` (negated); `eq_slots` are the
+    entries of the equality rows."""
+
+    n: int
+    r: int
+    P: sp.csc_matrix
+    A: sp.csc_matrix
+    a_template: np.ndarray
+    w_slots: np.ndarray
+    y_slots: np.ndarray
+    eq_slots: np.ndarray
+
+    @property
+    def variables(self) -> int:
+        return 2 * self.n + (self.n - 1) * self.r
+
+    @property
+    def rows(self) -> int:
+        return 2 * self.n + (self.n - 1) * self.r
+
+    @property
+    def nonzeros(self) -> int:
+        """Nonzeros of P's upper triangle and of A."""
+        return int(self.P.nnz + self.A.nnz)
+
+    def kkt(self) -> sp.csc_matrix:
+        """OSQP's KKT pattern [[P, Aᵀ], [A, -I]] (full, symmetric), for inspecting its band."""
+        P = self.P + sp.triu(self.P, 1).T
+        return sp.bmat([[P + sp.identity(self.variables), self.A.T],
+                        [self.A, -sp.identity(self.rows)]], format="csc")
+
+    def joint_of_variable(self) -> np.ndarray:
+        """The joint each variable belongs to (δ_a, z_a, s_a: joint a)."""
+        n, r = self.n, self.r
+        return np.concatenate([np.arange(n), np.arange(n), np.repeat(np.arange(n - 1), r)])
+
+    def joint_of_row(self) -> np.ndarray:
+        """The joint each constraint row belongs to (z_a's row, s_a's rows, δ_a's box: a)."""
+        n, r = self.n, self.r
+        return np.concatenate([np.arange(n), np.repeat(np.arange(n - 1), r), np.arange(n)])
+
+
+def lifted_pattern(n: int, r: int) -> LiftedPattern:
+    """The sparsity of the lifted step QP (module docstring) for n joints, r generators."""
+    s = 2 * n + np.arange((n - 1) * r).reshape(n - 1, r)  # s_a's variables (n-1, r)
+    joints = np.arange(n)
+    # rows z_a - δ_a - W_a·s_a = 0
+    z_rows = np.concatenate([joints, joints, np.repeat(joints[:-1], r)])
+    z_cols = np.concatenate([n + joints, joints, s.ravel()])
+    z_vals = np.concatenate([np.ones(n), -np.ones(n), np.zeros((n - 1) * r)])
+    w_entries = 2 * n + np.arange((n - 1) * r)  # their positions in the entry list
+    # rows s_a - s_{a+1} - Y_{a+1} δ_{a+1} = 0, numbered n + a r + k
+    s_rows = n + np.arange((n - 1) * r).reshape(n - 1, r)
+    y_rows = s_rows.ravel()
+    y_cols = np.repeat(joints[1:], r)
+    next_rows, next_cols = s_rows[:-1].ravel(), s[1:].ravel()
+    rows = np.concatenate([z_rows, s_rows.ravel(), next_rows, y_rows, n + (n - 1) * r + joints])
+    cols = np.concatenate([z_cols, s.ravel(), next_cols, y_cols, joints])
+    vals = np.concatenate([z_vals, np.ones((n - 1) * r), -np.ones(next_rows.size),
+                           np.zeros(y_rows.size), np.ones(n)])
+    first_y = z_rows.size + (n - 1) * r + next_rows.size
+    y_entries = first_y + np.arange(y_rows.size)
+    m, nv = 2 * n + (n - 1) * r, 2 * n + (n - 1) * r
+    # entry k carries the value k + 1 through the CSC conversion: where each entry went
+    order = sp.csc_matrix((np.arange(1.0, rows.size + 1), (rows, cols)), shape=(m, nv))
+    order.sort_indices()
+    entry_at = order.data.astype(np.int64) - 1  # CSC slot -> entry
+    slot_of = np.empty_like(entry_at)
+    slot_of[entry_at] = np.arange(entry_at.size)
+    A = sp.csc_matrix((np.ones(rows.size), order.indices.copy(), order.indptr.copy()), shape=(m, nv))
+    P = sp.csc_matrix((np.ones(n), (n + joints, n + joints)), shape=(nv, nv))
+    eq_slots = np.flatnonzero(order.indices < m - n)
+    return LiftedPattern(n, r, P, A, vals[entry_at], slot_of[w_entries], slot_of[y_entries], eq_slots)
+
+
+def lifted_values(
+    pat: LiftedPattern, H: Hessian, factor: Factor, M: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+    eq_scale: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The lifted QP's data (P's and A's values in `pat`'s CSC order, q, l, u) for the step
+    min ½δᵀHδ - Mᵀδ on lo <= δ <= hi, from H's LDLᵀ `factor` (over all joints).
+
+    Scaled for ADMM: the objective by the mean pivot (P ≈ I); s_a = c ∘ s̃_a with
+    c_k = Σ_b |Y_bk|, so that |s̃_a| <= max |δ| (the raw suffix sums of a long robot are
+    10³-10⁴ times δ, and OSQP's proximal term σ‖s - s_k‖² then stalls ADMM); the equality
+    rows times `eq_scale` (OSQP weights them by 10³ ρ, this by eq_scale² more)."""
+    n = pat.n
+    scale = max(float(factor.D.mean()), 1e-300)
+    c = np.abs(H.Y).sum(axis=0) + 1e-300
+    Ax = pat.a_template.copy()
+    Ax[pat.w_slots] = -(factor.W[:-1] * c).ravel()
+    Ax[pat.y_slots] = -(H.Y[1:] / c).ravel()
+    Ax[pat.eq_slots] *= eq_scale
+    q = np.zeros(pat.variables)
+    q[:n] = -M / scale
+    lower, upper = np.zeros(pat.rows), np.zeros(pat.rows)
+    lower[-n:], upper[-n:] = lo, hi
+    return factor.D / scale, Ax, q, lower, upper
+
+
+class LiftedStep(StructuredStep):
+    """The step QP on OSQP with O(n r) nonzeros (module docstring): the convexified H and
+    its LDLᵀ as in `StructuredStep`, the box QP by OSQP's ADMM on the lifted form, warm
+    started from the last QP, then polished (a direct solve on the active set); the
+    iterations it reports are ADMM's.  The Newton prediction and the saddle escape are
+    `StructuredStep`'s, on the same factorisation."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__(n)
+        self._solvers: dict[int, tuple[LiftedPattern, object]] = {}
+
+    def solver(self, r: int) -> tuple[LiftedPattern, object]:
+        """The pattern for r generators and OSQP's extension object set up on it: once per
+        r (r is fixed by the robot, its effects and the force's frame)."""
+        if r not in self._solvers:
+            pat = lifted_pattern(self.n, r)
+            m = pat.rows
+            solver = osqp.OSQP()
+            solver.setup(pat.P, np.zeros(pat.variables), pat.A, -np.ones(m), np.ones(m),
+                         **OSQP_SETTINGS)
+            # the extension object directly (the wrapper rebuilds dictionaries every call)
+            self._solvers[r] = (pat, solver._solver)
+        return self._solvers[r]
+
+    def solve(
+        self, K: Stiffness, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
+    ) -> tuple[np.ndarray, Hessian, float, bool, int] | None:
+        """As `StructuredStep.solve`, the iterations being OSQP's ADMM iterations."""
+        H, shifted = convexified_hessian(K.hessian(), held)
+        # the decoupled H's held rows have X = Y = 0, so its LDLᵀ over all joints is the
+        # one over the free joints (D = the decoupled value, W = 0 on the held ones)
+        factor = H.factorised()
+        if not (np.isfinite(factor.D).all() and np.isfinite(factor.W).all()) or factor.D.min() <= 0:
+            return None
+        pat, native = self.solver(H.Y.shape[1])
+        Px, Ax, q, lower, upper = lifted_values(pat, H, factor, M, lo, hi, EQ_SCALE)
+        native.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+        native.update_data_vec(q=q, l=lower, u=upper)
+        native.solve()
+        if native.info.status_val not in _USABLE:
+            return None
+        x = native.solution.x[: self.n]
+        if not np.isfinite(x).all():
+            return None
+        self._factor = Factor(H, ~held, factor.D, factor.W)
+        x = np.minimum(np.maximum(x, lo), hi)
+        return x, H, float(x @ H.matvec(x)), shifted, int(native.info.iter)
