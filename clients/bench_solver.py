@@ -6,10 +6,10 @@ same for SLSQP on Σ|M| warm-started from its previous solution (the paper's fmi
 stand-in); their ratio; and how one update scales with the number of joints, for a slow
 and a fast sweep: median, p99 and p99/median, the step QPs per tick and the work per QP
 (active-set rounds of the structured step, each one O(n) factorisation; ADMM iterations
-of the dense reference with --step dense), and the tip error in metres and relative to
-the robot's length.  "CPU p99/median" is the same ratio of the thread's CPU time per
-update: the solver's own spread, without the time the thread waited for a core on a
-loaded machine.
+of the dense reference, --step dense, and of the lifted O(n) QP on OSQP, --step lifted),
+and the tip error in metres and relative to the robot's length.  "CPU p99/median" is the
+same ratio of the thread's CPU time per update: the solver's own spread, without the time
+the thread waited for a core on a loaded machine.
 """
 
 from __future__ import annotations
@@ -108,8 +108,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     help="joint counts for the scaling table")
     ap.add_argument("--scaling-ticks", type=int, default=2000,
                     help="ticks per joint count and sweep (default 2000)")
-    ap.add_argument("--step", choices=sorted(STEPS), default=None,
-                    help="the step QP solver (default: structured, O(n); dense: the OSQP reference)")
+    ap.add_argument("--step", choices=sorted(STEPS), nargs="+", default=[None],
+                    help="the step QP solver (default: structured, O(n); dense: the OSQP reference; "
+                         "lifted: O(n) on OSQP); with several, the scaling table runs each in turn "
+                         "per joint count (the first one is timed against SLSQP)")
     ap.set_defaults(func=run)
 
 
@@ -117,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     """Print the solver benchmark tables."""
     rate = 1000.0
     p = RobotParams()
-    est = bench_estimator(p, args.ticks, rate, reference_every=10, step=args.step)
+    est = bench_estimator(p, args.ticks, rate, reference_every=10, step=args.step[0])
     base = bench_slsqp(p, args.ticks, rate, args.slsqp_every, args.slsqp_ftol)
     print(f"\nReal-time update vs SLSQP, n = 10, {args.ticks} ticks at 1 kHz (sweep 0-90-0 deg + 0-100 g)")
     print(f"{'method':<22}{'median (us)':>12}{'p99 (us)':>12}{'max tip error (m)':>20}")
@@ -126,13 +128,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"speed-up (median SLSQP / median update): {base['median'] / est['median']:.0f}x")
     for sweep, period in SWEEPS:
         print(f"\nScaling of one update with n_joints, {sweep} ({args.scaling_ticks} ticks at 1 kHz)")
-        print(f"{'n_joints':>9}{'median (us)':>13}{'p99 (us)':>12}{'p99/median':>12}"
+        print(f"{'n_joints':>9}{'step':>11}{'median (us)':>13}{'p99 (us)':>12}{'p99/median':>12}"
               f"{'CPU p99/median':>16}{'QPs/tick':>10}{'rounds/QP':>11}{'max':>6}"
               f"{'tip error (m)':>15}{'/ length':>10}")
-        for n in args.joints:
+        for n, step in ((n, step) for n in args.joints for step in args.step):
             r = bench_estimator(RobotParams(n_joints=n), args.scaling_ticks, rate, reference_every=37,
-                                period=period, step=args.step)
-            print(f"{n:>9}{r['median'] * 1e6:>13.1f}{r['p99'] * 1e6:>12.1f}{r['p99/median']:>12.2f}"
+                                period=period, step=step)
+            print(f"{n:>9}{step or 'default':>11}{r['median'] * 1e6:>13.1f}{r['p99'] * 1e6:>12.1f}"
+                  f"{r['p99/median']:>12.2f}"
                   f"{r['cpu_p99/median']:>16.2f}{r['qps_per_tick']:>10.2f}{r['work_per_qp']:>11.2f}{r['max_work_per_qp']:>6.0f}"
                   f"{r['tip_error']:>15.2e}{r['relative_tip_error']:>10.1e}", flush=True)
     return 0

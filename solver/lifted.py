@@ -50,7 +50,7 @@ _USABLE = (
 #: numeric refactorisation) to a tolerance that finds the active set, then polishing
 OSQP_SETTINGS = dict(
     verbose=False, warm_starting=True, polishing=True, polish_refine_iter=5,
-    eps_abs=1e-9, eps_rel=1e-6, max_iter=400, check_termination=5, adaptive_rho=False,
+    eps_abs=1e-7, eps_rel=1e-5, max_iter=400, check_termination=5, adaptive_rho=False,
     rho=1.0, scaling=0,
 )
 #: the equality rows' weight (`lifted_values`): 1 let ADMM drift off them, 100 slowed
