@@ -47,9 +47,11 @@ _USABLE = (
 
 #: OSQP settings: ADMM (ρ = 1 on the unit-scaled objective, no Ruiz scaling, which
 #: undid the column scaling of `lifted_values`; no adaptive ρ: each change of ρ is a
-#: numeric refactorisation) to a tolerance that finds the active set, then polishing
+#: numeric refactorisation) to a tolerance that finds the active set; polishing (a new
+#: KKT factorisation every time: 5-10x the ADMM iterations of a tick) only when the
+#: direct solve on that active set fails (`active_set_step`)
 OSQP_SETTINGS = dict(
-    verbose=False, warm_starting=True, polishing=True, polish_refine_iter=5,
+    verbose=False, warm_starting=True, polishing=False, polish_refine_iter=5,
     eps_abs=1e-7, eps_rel=1e-5, max_iter=400, check_termination=5, adaptive_rho=False,
     rho=1.0, scaling=0,
 )
@@ -145,12 +147,16 @@ def lifted_values(
     min ½δᵀHδ - Mᵀδ on lo <= δ <= hi, from H's LDLᵀ `factor` (over all joints).
 
     Scaled for ADMM: the objective by the mean pivot (P ≈ I); s_a = c ∘ s̃_a with
-    c_k = Σ_b |Y_bk|, so that |s̃_a| <= max |δ| (the raw suffix sums of a long robot are
-    10³-10⁴ times δ, and OSQP's proximal term σ‖s - s_k‖² then stalls ADMM); the equality
-    rows times `eq_scale` (OSQP weights them by 10³ ρ, this by eq_scale² more)."""
+    c_k = Σ_b |Y_bk| (1 for a zero generator), so that |s̃_a| <= max |δ| (the raw suffix
+    sums of a long robot are 10³-10⁴ times δ, and OSQP's proximal term σ‖s - s_k‖² then
+    stalls ADMM); the equality rows times `eq_scale` (OSQP weights them by 10³ ρ, this by
+    eq_scale² more)."""
     n = pat.n
     scale = max(float(factor.D.mean()), 1e-300)
-    c = np.abs(H.Y).sum(axis=0) + 1e-300
+    c = np.abs(H.Y).sum(axis=0)
+    # a generator that is zero (no tip force yet) keeps c_k = 1: a tiny c_k made W·c
+    # subnormal, and ADMM on subnormal numbers ran 25x slower
+    c[c <= 1e-12 * max(float(c.max(initial=0.0)), 1e-300)] = 1.0
     Ax = pat.a_template.copy()
     Ax[pat.w_slots] = -(factor.W[:-1] * c).ravel()
     Ax[pat.y_slots] = -(H.Y[1:] / c).ravel()
@@ -171,41 +177,80 @@ class LiftedStep(StructuredStep):
 
     def __init__(self, n: int) -> None:
         super().__init__(n)
-        self._solvers: dict[int, tuple[LiftedPattern, object]] = {}
+        self._solvers: dict[int, tuple[LiftedPattern, osqp.OSQP]] = {}
 
-    def solver(self, r: int) -> tuple[LiftedPattern, object]:
-        """The pattern for r generators and OSQP's extension object set up on it: once per
-        r (r is fixed by the robot, its effects and the force's frame)."""
+    def solver(self, r: int) -> tuple[LiftedPattern, osqp.OSQP]:
+        """The pattern for r generators and OSQP set up on it: once per r (r is fixed by the
+        robot, its effects and the force's frame)."""
         if r not in self._solvers:
             pat = lifted_pattern(self.n, r)
             m = pat.rows
             solver = osqp.OSQP()
             solver.setup(pat.P, np.zeros(pat.variables), pat.A, -np.ones(m), np.ones(m),
                          **OSQP_SETTINGS)
-            # the extension object directly (the wrapper rebuilds dictionaries every call)
-            self._solvers[r] = (pat, solver._solver)
+            self._solvers[r] = (pat, solver)
         return self._solvers[r]
 
     def solve(
         self, K: Stiffness, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
     ) -> tuple[np.ndarray, Hessian, float, bool, int] | None:
-        """As `StructuredStep.solve`, the iterations being OSQP's ADMM iterations."""
+        """As `StructuredStep.solve`, the iterations being OSQP's ADMM iterations: ADMM on
+        the lifted QP, then the direct solve on the active set it found
+        (`active_set_step`), or, when that fails the KKT conditions, OSQP's polishing."""
         H, shifted = convexified_hessian(K.hessian(), held)
         # the decoupled H's held rows have X = Y = 0, so its LDLᵀ over all joints is the
         # one over the free joints (D = the decoupled value, W = 0 on the held ones)
         factor = H.factorised()
         if not (np.isfinite(factor.D).all() and np.isfinite(factor.W).all()) or factor.D.min() <= 0:
             return None
-        pat, native = self.solver(H.Y.shape[1])
+        pat, solver = self.solver(H.Y.shape[1])
+        native = solver._solver  # the extension object: the wrapper rebuilds dicts every call
         Px, Ax, q, lower, upper = lifted_values(pat, H, factor, M, lo, hi, EQ_SCALE)
         native.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
         native.update_data_vec(q=q, l=lower, u=upper)
         native.solve()
         if native.info.status_val not in _USABLE:
             return None
-        x = native.solution.x[: self.n]
+        n = self.n
+        iterations = int(native.info.iter)
+        x = native.solution.x[:n]
         if not np.isfinite(x).all():
             return None
+        step = active_set_step(H, factor, M, lo, hi, x, native.solution.y[-n:])
+        if step is None:  # ADMM's active set is not the optimum's yet: OSQP polishes
+            solver.update_settings(polishing=True)
+            native.solve()
+            solver.update_settings(polishing=False)
+            iterations += int(native.info.iter)
+            if native.info.status_val not in _USABLE or not np.isfinite(native.solution.x[:n]).all():
+                return None
+            step = np.minimum(np.maximum(native.solution.x[:n], lo), hi)
         self._factor = Factor(H, ~held, factor.D, factor.W)
-        x = np.minimum(np.maximum(x, lo), hi)
-        return x, H, float(x @ H.matvec(x)), shifted, int(native.info.iter)
+        return step, H, float(step @ H.matvec(step)), shifted, iterations
+
+
+def active_set_step(
+    H: Hessian, factor: Factor, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, x: np.ndarray,
+    y: np.ndarray,
+) -> np.ndarray | None:
+    """The box QP's optimum on the active set of ADMM's iterate x with the box rows' duals y
+    (OSQP's rule: δ_a at lo_a when x_a - lo_a < -y_a, at hi_a when hi_a - x_a < y_a), by a
+    direct solve of H[free, free] δ_free = (M - H δ_fixed)_free, O(n r²) (`factor`, H's
+    LDLᵀ over all joints, when no bound is active); None when it is not the optimum: a
+    free joint off its box, or a bound's multiplier of the wrong sign."""
+    at_lo, at_hi = x - lo < -y, hi - x < y
+    at_lo &= ~at_hi
+    fixed = at_lo | at_hi
+    if fixed.any():
+        step = np.where(at_hi, hi, np.where(at_lo, lo, 0.0))
+        step += H.solve(M - H.matvec(step), ~fixed)
+    else:
+        step = factor.solve(M)
+    slack = 1e-12 * max(float(np.abs(lo).max()), float(np.abs(hi).max()), 1e-300)
+    if (step < lo - slack).any() or (step > hi + slack).any():
+        return None
+    gradient = H.matvec(step) - M  # >= 0 at a lower bound, <= 0 at an upper one
+    tol = 1e-9 * max(float(np.abs(M).max()), 1e-300)
+    if (gradient[at_lo] < -tol).any() or (gradient[at_hi] > tol).any():
+        return None
+    return np.minimum(np.maximum(step, lo), hi)

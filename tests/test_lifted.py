@@ -8,7 +8,7 @@ import pytest
 import scipy.sparse as sp
 
 from solver import Estimator, RobotParams, cable_lengths, kinematic_angles
-from solver.lifted import EQ_SCALE, LiftedStep, lifted_pattern, lifted_values
+from solver.lifted import EQ_SCALE, LiftedStep, active_set_step, lifted_pattern, lifted_values
 from solver.sqp import StructuredStep, convexified_hessian, joints_on_stops
 
 
@@ -133,3 +133,39 @@ def test_lifted_estimator_tracks_a_sweep_and_counts_admm_iterations():
         assert a.qp_iterations >= a.qp_solves
         qps += a.qp_solves
     assert qps > 0
+
+
+def test_active_set_step_is_exact_on_the_right_active_set_and_refuses_a_wrong_one():
+    """The direct solve after ADMM: given duals that mark the optimum's active bounds it
+    returns the optimum to round-off; with one of those bounds released (dual 0, iterate
+    mid-box) or a free joint marked active, it fails the KKT test (None), and the step
+    falls back on OSQP's polishing."""
+    n = 20
+    exact = StructuredStep(n)
+    exact.MAX_ROUNDS = 10 * n
+    tested = 0
+    for K, M, lo, hi, held in step_qps(n, 6):
+        H, _ = convexified_hessian(K.hessian(), held)
+        opt = exact.solve(K, M, lo, hi, held)[0]
+        at_lo, at_hi = opt <= lo, opt >= hi
+        if not (at_lo | at_hi).any() or (at_lo | at_hi).all():
+            continue
+        y = np.where(at_hi, 1.0, np.where(at_lo, -1.0, 0.0))
+        step = active_set_step(H, H.factorised(), M, lo, hi, opt, y)
+        assert np.abs(step - opt).max() <= 1e-10 * np.abs(opt).max()
+        gradient = H.matvec(opt) - M
+        active = np.flatnonzero(at_lo | at_hi)
+        if np.abs(gradient[active]).max() > 1e-6 * np.abs(M).max():  # a bound that matters
+            k = active[np.argmax(np.abs(gradient[active]))]
+            released = y.copy()
+            released[k] = 0.0
+            mid = opt.copy()
+            mid[k] = 0.5 * (lo[k] + hi[k])
+            assert active_set_step(H, H.factorised(), M, lo, hi, mid, released) is None
+        free = np.flatnonzero(~(at_lo | at_hi) & (np.abs(gradient) < 1e-12 * np.abs(M).max()))
+        k = free[0]
+        wrong = y.copy()
+        wrong[k] = 1.0 if opt[k] > 0 else -1.0
+        assert active_set_step(H, H.factorised(), M, lo, hi, opt, wrong) is None
+        tested += 1
+    assert tested >= 3
