@@ -47,12 +47,14 @@ _USABLE = (
 
 #: OSQP settings: ADMM (ρ = 1 on the unit-scaled objective, no Ruiz scaling, which
 #: undid the column scaling of `lifted_values`; no adaptive ρ: each change of ρ is a
-#: numeric refactorisation) to a tolerance that finds the active set; polishing (a new
+#: numeric refactorisation) to a tolerance that finds the active set (1e-5/1e-3, tested
+#: every 2nd iteration: half the iterations of 1e-7/1e-5 and no more fallbacks on the
+#: sweeps of `hrm bench solver`); polishing (a new
 #: KKT factorisation every time: 5-10x the ADMM iterations of a tick) only when the
 #: direct solve on that active set fails (`active_set_step`)
 OSQP_SETTINGS = dict(
     verbose=False, warm_starting=True, polishing=False, polish_refine_iter=5,
-    eps_abs=1e-7, eps_rel=1e-5, max_iter=400, check_termination=5, adaptive_rho=False,
+    eps_abs=1e-5, eps_rel=1e-3, max_iter=400, check_termination=2, adaptive_rho=False,
     rho=1.0, scaling=0,
 )
 #: the equality rows' weight (`lifted_values`): 1 let ADMM drift off them, 100 slowed
