@@ -390,6 +390,52 @@ def cables_crossing_kernel(T_lin, k, step, dg, taut, ends_taut):
     return changed
 
 
+@_kernel(f"float64({_V}, {_V}, {_A}, {_A}, {_A}, {_V}, {_V}, float64, boolean, {_V})")
+def predictor_rhs_kernel(d_now, d_last, dg, J, R, tensions, moments, k, tip_frame, out):
+    """The right-hand side whose H⁻¹ moves the last estimate θ_k onto the equilibrium path
+    at the new inputs (`sqp.Estimator._predicted`), for the inputs u = (L, F/k)'s change
+    d_now since the last tick and d_last in it (zeros: unknown).
+
+    When d_now = s·d_last (up to 10 % off that line, 0 < s <= 2) the path is a parabola
+    through θ_(k-1): out = ∂M/∂u·(d_now + s² d_last) + (1 - s²)·M_k and s² is returned (the
+    caller subtracts s²(θ_k - θ_(k-1))); otherwise out = ∂M/∂u·d_now + M_k, 0 returned.
+    ∂M/∂u·du = k·(Σ_j ∂l_j/∂θ dL_j over the taut cables (T_j = T_pre + k(l_j - L_j),
+    M = -Σ T_j ∂l_j/∂θ) + J·dF), with R·dF for a force in the tip frame: exact for the
+    nominal model (friction's factors on the tension are left out: it feeds a predictor)."""
+    last2, cross, now2 = 0.0, 0.0, 0.0
+    for i in range(7):
+        last2 += d_last[i] * d_last[i]
+        cross += d_now[i] * d_last[i]
+        now2 += d_now[i] * d_now[i]
+    s2 = 0.0
+    if last2 > 0.0:
+        s = cross / last2
+        off2 = 0.0
+        for i in range(7):
+            o = d_now[i] - s * d_last[i]
+            off2 += o * o
+        if 0.0 < s <= 2.0 and off2 <= 0.01 * now2:
+            s2 = s * s
+    dL = np.empty(4)
+    for j in range(4):
+        dL[j] = d_now[j] + s2 * d_last[j] if tensions[j] > 0.0 else 0.0
+    dF, f = np.empty(3), np.empty(3)
+    for a in range(3):
+        dF[a] = d_now[4 + a] + s2 * d_last[4 + a]
+    for a in range(3):
+        f[a] = dF[a]
+        if tip_frame:
+            f[a] = R[a, 0] * dF[0] + R[a, 1] * dF[1] + R[a, 2] * dF[2]
+    for i in range(out.shape[0]):
+        v = 0.0
+        for j in range(4):
+            v += dg[i, j] * dL[j]
+        for a in range(3):
+            v += J[i, a] * f[a]
+        out[i] = k * v + (1.0 - s2) * moments[i]
+    return s2
+
+
 @dataclass(frozen=True)
 class _Prepared(Stiffness):
     """A slot's K whose H = -sym(K) `stiffness_kernel` has built along with it."""

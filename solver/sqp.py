@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,7 +50,7 @@ from .statics import (
     tension_switch,
     with_stiffness_terms,
 )
-from .structured import Factor, Hessian, Stiffness, box_qp, warm_up
+from .structured import Factor, Hessian, NotDefinite, Stiffness, box_qp, warm_up
 
 #: max |M| (N·m) below which `solve_equilibrium` stops.
 EQUILIBRIUM_TOLERANCE = 1e-9
@@ -85,6 +86,9 @@ class Estimate:
     #: their iterations in all: active-set rounds (one O(n) factorisation each) of the
     #: structured step, ADMM iterations of the dense reference
     qp_iterations: int = 0
+    #: factorisations of H in this update in all (the step's `factorisations`): the QPs'
+    #: rounds and any test, shift or saddle check beyond them
+    factorisations: int = 0
 
     @property
     def tip_quaternion(self) -> np.ndarray:
@@ -156,27 +160,35 @@ def decoupled_hessian(H: Hessian, held: np.ndarray) -> tuple[Hessian, float]:
     return H, floor
 
 
-def shifted_to_floor(H: Hessian, floor: float) -> Hessian:
+def shifted_to_floor(H: Hessian, floor: float, count: np.ndarray | None = None) -> Hessian:
     """H plus the multiple of I that lifts its smallest eigenvalue (bracketed by the LDLᵀ
-    inertia, `Hessian.lowest_eigenvalue_below`) to at least `floor`."""
-    return H.shifted(floor - H.lowest_eigenvalue_below())
+    inertia, `Hessian.lowest_eigenvalue_below`, its factorisations added to count[0]) to at
+    least `floor`."""
+    return H.shifted(floor - H.lowest_eigenvalue_below(count=count))
 
 
-def convexified_hessian(H: Hessian, held: np.ndarray) -> tuple[Hessian, bool]:
+def convexified_hessian(
+    H: Hessian, held: np.ndarray, count: np.ndarray | None = None
+) -> tuple[Hessian, bool]:
     """The QP Hessian from H = -sym(K): `decoupled_hessian`, then `shifted_to_floor` unless
     it is safely positive definite already; also whether that shift was needed."""
     H, floor = decoupled_hessian(H, held)
+    if count is not None:
+        count[0] += 1
     if H.is_positive_definite(floor):
         return H, False
-    return shifted_to_floor(H, floor), True
+    return shifted_to_floor(H, floor, count), True
 
 
-def unstable_direction(K: Stiffness, theta: np.ndarray, limit: float) -> np.ndarray | None:
+def unstable_direction(
+    K: Stiffness, theta: np.ndarray, limit: float, count: np.ndarray | None = None
+) -> np.ndarray | None:
     """The direction of steepest energy descent at an equilibrium that is not a minimum of U
     (eigenvector of -sym(K)'s most negative eigenvalue over the joints off their stops, by
-    `structured.Hessian.lowest_eigenpair`), or None when the equilibrium is stable."""
+    `structured.Hessian.lowest_eigenpair`, its factorisations added to count[0]), or None
+    when the equilibrium is stable."""
     free = np.abs(theta) < limit - LIMIT_SLACK
-    pair = K.hessian().lowest_eigenpair(free)
+    pair = K.hessian().lowest_eigenpair(free, count)
     return None if pair is None else _continuing(pair[1], theta)
 
 
@@ -192,32 +204,47 @@ class StructuredStep:
     def __init__(self, n: int) -> None:
         self.n = n
         self._factor: Factor | None = None  # the last QP's last factorisation
+        #: LDLᵀ factorisations of H so far, count[0]: the QPs' active-set rounds, the tests
+        #: of H that failed, the inertia bisections of a shift or a saddle test
+        self.factorisations = np.zeros(1, dtype=np.int64)
         warm_up()
 
-    @staticmethod
-    def hessian(K: Stiffness, held: np.ndarray) -> tuple[Hessian, bool]:
+    def hessian(self, K: Stiffness, held: np.ndarray) -> tuple[Hessian, bool]:
         """The convexified QP Hessian of K (`convexified_hessian`) and whether it was shifted."""
-        return convexified_hessian(K.hessian(), held)
+        return convexified_hessian(K.hessian(), held, self.factorisations)
 
     def solve(
         self, K: Stiffness, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
     ) -> tuple[np.ndarray, Hessian, float, bool, int] | None:
         """(δ, the convexified H, δᵀHδ, whether H needed a shift, rounds) for the QP of K, M
         on [lo, hi] with the joints `held` by their stops fixed; None on a numerical
-        failure.  H is tested against its floor by an LDLᵀ of H - floor·I (exactly
-        λ_min >= floor, as the dense reference tests it) and shifted only when that fails."""
-        H, shifted = convexified_hessian(K.hessian(), held)
+        failure.  The QP's first factorisation is the test of H (`box_qp`'s floor: every
+        LDLᵀ pivot above 1e-6 of the mean diagonal); only when it fails is H shifted
+        (`shifted_to_floor`) and the QP solved again."""
+        H, floor = decoupled_hessian(K.hessian(), held)
         side = np.zeros(held.shape[0], dtype=np.int8)
         if held.any():
             side[held] = np.where(hi[held] <= 0.0, 1, -1)
+        shifted = False
         try:
-            step, rounds, _, factor = box_qp(H, M, lo, hi, side, self.MAX_ROUNDS)
+            try:
+                step, rounds, _, factor = box_qp(H, M, lo, hi, side, self.MAX_ROUNDS, floor)
+            except NotDefinite:  # side is as it was: the test is the first round's start
+                self.factorisations[0] += 1
+                H, shifted = shifted_to_floor(H, floor, self.factorisations), True
+                step, rounds, _, factor = box_qp(H, M, lo, hi, side, self.MAX_ROUNDS)
         except np.linalg.LinAlgError:
             return None
+        self.factorisations[0] += rounds
         if not np.isfinite(step).all():
             return None
         self._factor = factor
         return step, H, float(step @ H.matvec(step)), shifted, rounds
+
+    def last_factor(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """b ↦ H⁻¹b by the last QP's last factorisation (on the joints free there), detached
+        from the workspace its H came from: what the next tick's predictor solves with."""
+        return None if self._factor is None else self._factor.detached().solve
 
     def newton_step(self, H: Hessian, M: np.ndarray, held: np.ndarray) -> np.ndarray:
         """H⁻¹M on the joints off their stops (zero on the `held` ones): the next step's
@@ -225,9 +252,12 @@ class StructuredStep:
         free there)."""
         if self._factor is not None and self._factor.H is H:
             return self._factor.solve(M)
+        self.factorisations[0] += 1
         return H.solve(M, ~held)
 
-    unstable_direction = staticmethod(unstable_direction)
+    def unstable_direction(self, K: Stiffness, theta: np.ndarray, limit: float) -> np.ndarray | None:
+        """`unstable_direction`, its factorisations counted."""
+        return unstable_direction(K, theta, limit, self.factorisations)
 
 
 #: OSQP outcomes whose iterate is a usable step: ADMM stopped at its iteration cap still
@@ -257,6 +287,10 @@ class DenseStep:
         # Calls go to the OSQP 1.x extension object directly: the Python wrapper's `update`
         # and `solve` rebuild dictionaries on every call and cost 3x the solve itself here.
         self._native = self.solver._solver
+        #: dense factorisations so far, count[0]: the Cholesky test of H, OSQP's KKT
+        #: factorisation per QP, a shift's eigendecomposition, the Newton solves
+        self.factorisations = np.zeros(1, dtype=np.int64)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # the last QP's H and held joints
 
     @staticmethod
     def hessian(K: Stiffness, held: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -275,19 +309,28 @@ class DenseStep:
             diagonal(H)[:] += floor - np.linalg.eigvalsh(H)[0]
         return H, shifted
 
-    @staticmethod
-    def newton_step(H: np.ndarray, M: np.ndarray, held: np.ndarray) -> np.ndarray:
+    def newton_step(self, H: np.ndarray, M: np.ndarray, held: np.ndarray) -> np.ndarray:
         """As `StructuredStep.newton_step`, dense."""
+        self.factorisations[0] += 1
         free = ~held
         out = np.zeros_like(M)
         out[free] = np.linalg.solve(H[np.ix_(free, free)], M[free])
         return out
+
+    def last_factor(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """As `StructuredStep.last_factor`, dense (a solve per call)."""
+        if self._last is None:
+            return None
+        H, held = self._last
+        return lambda b: self.newton_step(H, b, held)
 
     def solve(
         self, K: Stiffness, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, float, bool, int] | None:
         """As `StructuredStep.solve`, the iterations being OSQP's ADMM iterations."""
         H, shifted = self.hessian(K, held)
+        self.factorisations[0] += 3 if shifted else 2
+        self._last = (H, held.copy())
         scale = max(float(H.trace()) / H.shape[0], 1e-12)
         native = self._native
         native.update_data_mat(P_x=H.take(self._entries) / scale, P_i=None, A_x=None, A_i=None)
@@ -329,6 +372,10 @@ def _lifted_step(n: int) -> StructuredStep:
 #: the step QP solvers by name: "structured" (O(n), the default), "dense" (the reference)
 #: and "lifted" (O(n) on OSQP, `lifted.py`)
 STEPS = {"structured": StructuredStep, "dense": DenseStep, "lifted": _lifted_step}
+
+
+#: the predictor's last change of the inputs when there is none to extrapolate
+_NO_MOTION = np.zeros(7)
 
 
 class Estimator:
@@ -384,6 +431,10 @@ class Estimator:
         self.predict = bool(predict)
         self._qp = STEPS[step](params.n_joints)
         self._qp_solves = self._qp_iterations = 0
+        #: b ↦ H⁻¹b at the last estimate (the last QP's factorisation), for the predictor
+        self._tangent: Callable[[np.ndarray], np.ndarray] | None = None
+        self._last_terms: StaticsTerms | None = None  # the statics of the last estimate
+        self._frame = "base"  # the force frame of the last tick
         #: the compiled kernels' data, or None: the numpy reference tick
         self._workspace = kernels.TickWorkspace(params, effects) if compiled else None
         self._theta: np.ndarray | None = None
@@ -419,6 +470,8 @@ class Estimator:
         self._geometry = None
         self._inputs: np.ndarray | None = None  # (L, F/k) of the last tick
         self._motion: tuple[np.ndarray, np.ndarray] | None = None  # its change of θ and of the inputs
+        self._tangent = None
+        self._last_terms = None
         self._radius = self.trust_radius
         self.state = State(self.model)
 
@@ -537,8 +590,9 @@ class Estimator:
         if last is None:
             theta = kinematic_guess(p, L)
         else:
-            theta = self._predicted(last, inputs) if self.predict else last
+            theta = self._predicted(last, inputs, frame) if self.predict else last
         self._qp_solves = self._qp_iterations = 0
+        factorisations = int(self._qp.factorisations[0])
         try:
             theta, terms, res, it, degraded = self._iterate(theta, L, F, frame, budget, tol)
         except ValueError:
@@ -549,7 +603,10 @@ class Estimator:
             self._motion = (theta - last, inputs - self._inputs)
         else:  # no motion to extrapolate after a first or failed tick
             self._motion = None
-        self._theta, self._inputs = theta, inputs
+        self._theta, self._inputs, self._frame = theta, inputs, frame
+        self._last_terms = terms
+        self._tangent = (self._qp.last_factor() if self.predict and self._qp_solves and not degraded
+                         else None)
         self.state.settle(self._geometry, terms.tensions)
         converged = res <= self.ok_tolerance and not self.unstable
         status = "degraded" if degraded else ("ok" if converged else "not_converged")
@@ -557,26 +614,36 @@ class Estimator:
         return Estimate(
             theta.copy(), fk.tip.copy(), fk.tip_rotation.copy(), fk.markers.copy(),
             terms.tensions.copy(), terms.moments.copy(), res, it, status, time.perf_counter() - t0,
-            self._qp_solves, self._qp_iterations,
+            self._qp_solves, self._qp_iterations, int(self._qp.factorisations[0]) - factorisations,
         )
 
-    def _predicted(self, theta: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """The tick's start: the last estimate, moved on by the last tick's change of θ when
-        the inputs (L, F/k) change along the same line as then (a secant predictor of the
-        equilibrium path: it starts a fast sweep O(Δt²) from its equilibrium, not O(Δt))."""
-        if self._motion is None or self._inputs is None:
+    def _predicted(self, theta: np.ndarray, inputs: np.ndarray, frame: str) -> np.ndarray:
+        """The tick's start: the last estimate θ_k moved along the equilibrium path to the new
+        inputs u (L, F/k) by its tangent, dθ = H⁻¹ ∂M/∂u du, plus the last estimate's own
+        residual H⁻¹M_k, solved with the last tick's factorisation (no new one).  When u
+        moves along the same line as in the last tick (du = s·du_k), the path is taken as a
+        parabola through θ_(k-1) with that tangent at θ_k (`kernels.predictor_rhs_kernel`):
+
+            θ = θ_k + H⁻¹(M_k (1 - s²) + ∂M/∂u (du + s² du_k)) - s² (θ_k - θ_(k-1)),
+
+        O(du³) from the equilibrium where the path is smooth (a secant, O(du²), left a
+        200-joint robot on a 0.2 s sweep 2e-6 of its length off after two iterations)."""
+        if self._tangent is None or self._inputs is None or frame != self._frame:
             return theta
-        d_theta, d_last = self._motion
-        d_now = inputs - self._inputs
-        norm = float(d_last @ d_last)
-        if norm <= 0.0:
-            return theta
-        scale = float(d_now @ d_last) / norm
-        off = d_now - scale * d_last  # |off| > 0.1 |d_now|, squared (np.linalg.norm's values)
-        if not 0.0 < scale <= 2.0 or float(off @ off) > 0.01 * float(d_now @ d_now):
+        geo, terms = self._geometry, self._last_terms
+        d_theta, d_last = (None, _NO_MOTION) if self._motion is None else self._motion
+        rhs = np.empty(theta.shape[0])
+        s2 = kernels.predictor_rhs_kernel(
+            inputs - self._inputs, d_last, np.ascontiguousarray(geo.dg),
+            np.ascontiguousarray(geo.tip_jacobian), np.ascontiguousarray(geo.frames.tip_rotation),
+            terms.tensions, terms.moments, self.params.k, frame == "tip", rhs)
+        predicted = theta + self._tangent(rhs)
+        if s2:
+            predicted -= s2 * d_theta
+        if not np.isfinite(predicted).all():
             return theta
         lim = self.params.joint_limit
-        return np.minimum(np.maximum(theta + scale * d_theta, -lim), lim)  # np.clip, cheaper
+        return np.minimum(np.maximum(predicted, -lim), lim)  # np.clip, cheaper
 
     def _iterate(
         self, theta: np.ndarray, L: np.ndarray, F: np.ndarray, frame: str, budget: int, tol: float
@@ -596,13 +663,19 @@ class Estimator:
         radius = self._radius
         loaded = bool(F.any() or p.has_gravity)
         it, degraded, shifted = 0, False, False
-        last_H = None  # the Hessian of the last accepted step
+        last_H = None  # the Hessian of the last QP (at θ, or where its accepted step began)
+        # every tick takes a Newton step first (the same work every tick, and the predicted
+        # start is never the estimate); only without a tip test can the start be one
+        settle_at_start = math.isinf(self.tip_tolerance)
         self.unstable = False
+        settled = False
         while it < budget:
-            if res <= tol and self._tip_settled(geo, terms, F, frame, theta, res, tol, last_H):
+            if (res <= tol and (it > 0 or settle_at_start)
+                    and self._tip_settled(geo, terms, F, frame, theta, last_H)):
+                settled = True
                 # converged: a load can make this a saddle of U (buckling); the last QP's
                 # Hessian vouches for stability unless it needed a shift or there was none
-                if not loaded or (it > 0 and not shifted):
+                if not loaded or (last_H is not None and not shifted):
                     break
                 terms = self._stiffened(geo, terms, F, frame)
                 v = self._qp.unstable_direction(terms.jacobian, theta, lim)
@@ -615,6 +688,8 @@ class Estimator:
                 terms = self._terms(geo, L, F, frame, with_stiffness=False)
                 res = self._residual(terms.moments, theta)
                 energy = None
+                last_H = None  # its factorisation was of the slot the escape refilled
+                settled = False
                 continue
             it += 1
             terms = self._stiffened(geo, terms, F, frame)
@@ -623,6 +698,7 @@ class Estimator:
                 degraded = True
                 break
             step, model_moments, H, curvature, shifted = found
+            last_H = H
             trial_geo = self._configuration(theta + step, keep=geo)
             trial = trial_geo.theta
             trial_terms = self._terms(trial_geo, L, F, frame, with_stiffness=False)
@@ -630,7 +706,10 @@ class Estimator:
             if not np.isfinite(trial_res):
                 degraded = True
                 break
-            if conservative and trial_res > 0.5 * res:
+            # a step from a start within the tolerance to a point within it needs no energy
+            # test (round-off can keep it from halving the residual)
+            polish = res <= tol and trial_res <= tol
+            if conservative and trial_res > 0.5 * res and not polish:
                 # a step that did not halve the residual faces a trust-region test on the
                 # energy: keep it if it achieved a fair share of the decrease the quadratic
                 # model promised, shrink the region otherwise
@@ -644,28 +723,43 @@ class Estimator:
                     continue
                 energy = trial_energy
             theta, geo, terms, res = trial, trial_geo, trial_terms, trial_res
-            last_H = H
             radius = min(2 * radius, self.trust_radius)
             self.unstable = False
+        if not (settled or degraded or shifted or last_H is None):
+            # the budget is spent: the check's Newton correction, by the last factorisation
+            # (a chord step: no new K, no factorisation), taken when it lowers the residual
+            held = self._held(terms.moments, theta)
+            correction = self._qp.newton_step(last_H, terms.moments, held)
+            if not (res <= tol and self._tip_moved(geo, correction) <= self.tip_tolerance):
+                chord_geo = self._configuration(np.clip(theta + correction, -lim, lim), keep=geo)
+                chord_terms = self._terms(chord_geo, L, F, frame, with_stiffness=False)
+                chord_res = self._residual(chord_terms.moments, chord_geo.theta)
+                if chord_res <= res:
+                    theta, geo, terms, res = chord_geo.theta, chord_geo, chord_terms, chord_res
         self._geometry = geo
         self._radius = radius
         return theta, terms, res, it, degraded
 
+    @staticmethod
+    def _tip_moved(geo: Geometry, step: np.ndarray) -> float:
+        """|Jᵀδ| (m): how far step δ moves the tip, to first order."""
+        moved = geo.tip_jacobian.T @ step
+        return math.sqrt(float(moved @ moved))  # = np.linalg.norm, faster
+
     def _tip_settled(
         self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str, theta: np.ndarray,
-        res: float, tol: float, H: Hessian | np.ndarray | None,
+        H: Hessian | np.ndarray | None,
     ) -> bool:
         """Whether the tip the next Newton step would move, |Jᵀ H⁻¹ M|, is within
-        `tip_tolerance`: a residual within `tol` leaves a long, compliant robot's tip further
-        from its equilibrium than a short one's.  H is the last step's Hessian, or (none yet
-        this tick) the current one; a residual 1000x below `tol` needs no test."""
-        if res <= 1e-3 * tol:
+        `tip_tolerance`: a residual within the tolerance leaves a long, compliant robot's tip
+        further from its equilibrium than a short one's.  H is the last QP's Hessian (solved
+        with its factorisation, no new one), or (none this tick) the current one."""
+        if math.isinf(self.tip_tolerance):
             return True
         held = self._held(terms.moments, theta)
         if H is None:
             H = self._qp.hessian(self._stiffened(geo, terms, F, frame).jacobian, held)[0]
-        correction = geo.tip_jacobian.T @ self._qp.newton_step(H, terms.moments, held)
-        return math.sqrt(float(correction @ correction)) <= self.tip_tolerance  # = np.linalg.norm, faster
+        return self._tip_moved(geo, self._qp.newton_step(H, terms.moments, held)) <= self.tip_tolerance
 
     def _step(
         self, geo: Geometry, terms: StaticsTerms, L: np.ndarray, theta: np.ndarray, radius: float

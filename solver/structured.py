@@ -211,22 +211,31 @@ class Hessian:
             cross_terms = np.linalg.norm(self.X) * np.linalg.norm(self.Y)
             return float(np.linalg.norm(self.d) + np.sqrt(2.0) * cross_terms)
 
-    def lowest_eigenvalue_below(self, free: np.ndarray | None = None, rel: float = 1e-3) -> float:
+    def lowest_eigenvalue_below(
+        self, free: np.ndarray | None = None, rel: float = 1e-3, count: np.ndarray | None = None
+    ) -> float:
         """λ_lo < λ_min(H[free, free]) within a relative `rel` of it (by bisection on the
-        LDLᵀ inertia), for an H that is not positive definite there."""
+        LDLᵀ inertia), for an H that is not positive definite there; the factorisations it
+        took are added to count[0] when a `count` array is given."""
         free = _all_free(self.n) if free is None else np.ascontiguousarray(free)
-        return _lowest_eigenvalue_below(self.d, self.X, self.Y, free, self.norm_bound(), rel)
+        tally = np.zeros(1, dtype=np.int64) if count is None else count
+        return _lowest_eigenvalue_below(self.d, self.X, self.Y, free, self.norm_bound(), rel, tally)
 
-
-
-    def lowest_eigenpair(self, free: np.ndarray | None = None) -> tuple[float, np.ndarray] | None:
+    def lowest_eigenpair(
+        self, free: np.ndarray | None = None, count: np.ndarray | None = None
+    ) -> tuple[float, np.ndarray] | None:
         """(λ_min, unit eigenvector) of H[free, free] (zero off `free`), or None when it is
         positive definite: the eigenvalue bracketed by inertia bisection, the vector by
-        inverse iteration shifted just below it."""
+        inverse iteration shifted just below it (the factorisations added to count[0])."""
         free = _all_free(self.n) if free is None else np.ascontiguousarray(free)
-        if not free.any() or _negative_pivots(self.d, self.X, self.Y, free, 0.0) == 0:
+        tally = np.zeros(1, dtype=np.int64) if count is None else count
+        if not free.any():
             return None
-        below = _lowest_eigenvalue_below(self.d, self.X, self.Y, free, self.norm_bound(), 1e-9)
+        tally[0] += 1
+        if _negative_pivots(self.d, self.X, self.Y, free, 0.0) == 0:
+            return None
+        below = _lowest_eigenvalue_below(self.d, self.X, self.Y, free, self.norm_bound(), 1e-9, tally)
+        tally[0] += 1
         v = _inverse_iteration(self.d, self.X, self.Y, free, -below, 30)
         return float(v @ self.matvec(v)), v
 
@@ -267,6 +276,11 @@ class Factor:
         x = np.empty(self.H.n)
         _solve(self.D, self.W, self.H.Y, self.free, np.ascontiguousarray(b, dtype=float), x)
         return x
+
+    def detached(self) -> Factor:
+        """This factorisation with its own copy of the generators it solves with (H's Y may
+        be a view on a workspace that is refilled), valid for as long as it is kept."""
+        return Factor(Hessian(self.H.d, self.H.X, self.H.Y.copy()), self.free, self.D, self.W)
 
 
 def box_qp(
@@ -400,22 +414,26 @@ def _negative_pivots(d, X, Y, free, shift):  # pragma: no cover - compiled
 
 
 @_compiled
-def _lowest_eigenvalue_below(d, X, Y, free, norm, rel):  # pragma: no cover - compiled
+def _lowest_eigenvalue_below(d, X, Y, free, norm, rel, count):  # pragma: no cover - compiled
     """λ_lo <= λ_min(H[free, free]) with H - λ_lo·I positive definite there, within the
     relative `rel`; 0 when H is positive semidefinite (the caller asks only when it is not
-    safely definite).  Bisection in log|λ| on the count of negative pivots."""
+    safely definite).  Bisection in log|λ| on the count of negative pivots; count[0] gets
+    the factorisations it took added."""
     n, r = X.shape
     D, W = np.empty(n), np.empty((n, r))
+    count[0] += 1
     if _factor(d, X, Y, free, 0.0, D, W) == 0:
         return 0.0
     if not np.isfinite(norm):
         return -np.inf
     top = norm * (1.0 + 1e-9) + 1e-300  # H + top·I is positive definite
     bottom = top * 1e-15
+    count[0] += 1
     if _factor(d, X, Y, free, bottom, D, W) == 0:
         return -bottom
     while top > bottom * (1.0 + rel):
         mid = np.sqrt(top * bottom)
+        count[0] += 1
         if _factor(d, X, Y, free, mid, D, W) == 0:
             top = mid
         else:

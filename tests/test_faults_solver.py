@@ -79,10 +79,13 @@ def test_fault_is_flagged_honestly_and_recovers(name: str) -> None:
                                atol=1e-5)
 
 
-def test_a_90_degree_jump_is_not_reported_ok_on_its_first_tick() -> None:
-    """The first tick after a jump has not converged and says so; a few ticks later it has."""
+def test_a_jump_across_the_range_is_not_reported_ok_on_its_first_tick() -> None:
+    """The first tick after a -90° → 90° jump has not converged and says so; a few ticks
+    later it has.  (From straight to 90° the predictor's tangent already lands within two
+    iterations of the equilibrium.)"""
     est = Estimator(P, max_iterations=2)
-    est.update(command(0.0), NONE)
+    for _ in range(3):
+        est.update(command(-90.0), NONE)
     first = est.update(command(90.0), NONE)
     assert first.status == "not_converged" and first.moment_residual > TICK_TOLERANCE
     later = [est.update(command(90.0), NONE).status for _ in range(RECOVERY_TICKS)]

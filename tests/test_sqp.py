@@ -4,18 +4,21 @@ limits, stability, tracking at 1 kHz, bad input."""
 import numpy as np
 import pytest
 
+from clients.trajectories import command_at, sweep_and_load
 from solver import (
     Effects,
     Estimator,
     RobotParams,
     cable_lengths,
     forward_kinematics,
+    kernels,
     kinematic_angles,
     moments_and_stiffness,
     potential_energy,
     solve_equilibrium,
 )
 from solver.baselines import kinematic_shape, slsqp_equilibrium
+from solver.statics import configuration_terms, joint_moments, spring_tensions
 
 P = RobotParams()
 STRAIGHT = cable_lengths(P, np.zeros(10))
@@ -86,7 +89,7 @@ def test_axial_compression_buckles_to_a_stable_shape(compression):
     free = np.abs(e.joint_angles) < P.joint_limit - 1e-9
     assert np.linalg.eigvalsh(-(K + K.T)[np.ix_(free, free)] / 2).min() > 0
     bent = np.abs(e.joint_angles).max()
-    assert (bent == 0.0) if compression == 2.0 else (bent > 0.1)
+    assert (bent < 1e-12) if compression == 2.0 else (bent > 0.1)  # below it: straight to round-off
 
 
 def test_estimator_tracks_a_1khz_sweep():
@@ -275,3 +278,100 @@ def test_long_robot_tracks_a_sweep_with_bounded_qp_work(n):
             worst = max(worst, np.linalg.norm(ref.tip - e.tip))
     assert worst < 1e-6 * p.straight_tip_z
     assert max(rounds) <= 6
+
+
+@pytest.mark.parametrize("frame", ["base", "tip"])
+@pytest.mark.parametrize("slack", [False, True])
+def test_predictor_input_derivative_matches_finite_differences(frame, slack):
+    """The predictor's ∂M/∂u·du (`kernels.predictor_rhs_kernel` with no last motion and no
+    residual) against central differences of M in each input u = (L, F/k), a slack cable's
+    command included (it moves no moment)."""
+    p = RobotParams(n_joints=20)
+    rng = np.random.default_rng(3)
+    theta = rng.uniform(-0.3, 0.3, p.n_joints)
+    L = cable_lengths(p, theta) + rng.normal(0, 2e-5, 4)
+    if slack:
+        L[1] += 1e-3
+    F = rng.normal(0, 0.5, 3)
+    geo = configuration_terms(p, theta)
+    M0 = joint_moments(p, theta, L, F, frame)
+    tensions = spring_tensions(p, geo, L).clip(min=0.0)
+    assert (tensions[1] == 0.0) == slack
+    u = np.concatenate([L, F / p.k])
+    for i in range(7):
+        du = np.zeros(7)
+        du[i] = 1.0
+        rhs = np.empty(p.n_joints)
+        s2 = kernels.predictor_rhs_kernel(
+            du, np.zeros(7), np.ascontiguousarray(geo.dg), np.ascontiguousarray(geo.tip_jacobian),
+            np.ascontiguousarray(geo.frames.tip_rotation), tensions, np.zeros(p.n_joints), p.k,
+            frame == "tip", rhs)
+        assert s2 == 0.0
+        h = 1e-7 if i < 4 else 1e-7 / p.k * 1e3
+        up, down = u.copy(), u.copy()
+        up[i] += h
+        down[i] -= h
+        fd = (joint_moments(p, theta, up[:4], up[4:] * p.k, frame)
+              - joint_moments(p, theta, down[:4], down[4:] * p.k, frame)) / (2 * h)
+        assert np.abs(rhs - fd).max() <= 1e-6 * max(np.abs(fd).max(), np.abs(M0).max())
+
+
+def test_predictor_follows_a_parabola_along_a_line_of_inputs():
+    """Inputs moving along one line: the parabola through the last two estimates with the
+    tangent at the last (weight s² returned) is the start, s = |du| / |du_k|; off that line
+    (by more than 10 %) or backwards, the tangent alone (0 returned)."""
+    p = RobotParams()
+    geo = configuration_terms(p, np.full(p.n_joints, 0.1))
+    args = (np.ascontiguousarray(geo.dg), np.ascontiguousarray(geo.tip_jacobian),
+            np.ascontiguousarray(geo.frames.tip_rotation), np.ones(4), np.zeros(p.n_joints), p.k, False)
+    rng = np.random.default_rng(4)
+    d_last = rng.normal(size=7)
+    side = rng.normal(size=7)
+    side -= (side @ d_last) / (d_last @ d_last) * d_last
+    side *= 0.5 * np.linalg.norm(d_last) / np.linalg.norm(side)
+    for d_now, expected in ((1.5 * d_last, 2.25), (d_last + 0.05 * side, 1.0), (2.5 * d_last, 0.0),
+                            (-d_last, 0.0), (d_last + side, 0.0)):
+        rhs = np.empty(p.n_joints)
+        assert kernels.predictor_rhs_kernel(d_now, d_last, *args, rhs) == pytest.approx(expected)
+
+
+def fast_sweep(p, ticks, period=0.2):
+    """Commands and forces of the benchmark's sweep (`hrm bench solver`): 0 → 90° → 0 with a
+    30° tilt while 0 → 100 g ramps in, at 1 kHz."""
+    bx, by, F = sweep_and_load(np.arange(ticks) / 1000.0, period=period)
+    return [command_at(p, a, b) for a, b in zip(bx, by, strict=True)], F
+
+
+def test_two_iteration_tick_within_1e_6_of_the_length_on_the_fast_sweep():
+    """The benchmark's 0.2 s sweep of a 200-joint robot (0.88 m): after every tick (at most 2
+    iterations) the tip is within 1e-6 of the robot's length of the converged equilibrium,
+    the return to straight (the most compliant shape) included."""
+    p = RobotParams(n_joints=200)
+    Ls, F = fast_sweep(p, 200)
+    est = Estimator(p)
+    worst = 0.0
+    for L, f in zip(Ls, F, strict=True):
+        e = est.update(L, f)
+        assert e.iterations <= 2
+        ref = solve_equilibrium(p, L, f, theta0=e.joint_angles)
+        worst = max(worst, float(np.linalg.norm(ref.tip - e.tip)))
+    assert worst < 1e-6 * p.straight_tip_z
+
+
+@pytest.mark.parametrize(("n", "period", "second_steps"), [(10, 0.2, 0.1), (200, 0.2, 0.2), (50, 2.0, 0.0)])
+def test_tick_work_is_one_newton_step_and_rarely_two(n, period, second_steps):
+    """Counted, not timed: every tick takes one Newton step, and each of its QPs' active-set
+    rounds is one LDLᵀ factorisation, the only one (it is also the test of H's definiteness;
+    the tip test, the budget's last check and the next tick's predictor solve with it); a
+    second step on at most the given share of the ticks (none on the slow sweep)."""
+    p = RobotParams(n_joints=n)
+    Ls, F = fast_sweep(p, 400 if period == 2.0 else 200, period)
+    est = Estimator(p)
+    steps = []
+    for L, f in zip(Ls, F, strict=True):
+        e = est.update(L, f)
+        assert 1 <= e.iterations <= 2 and e.qp_solves >= e.iterations
+        assert e.factorisations == e.qp_iterations
+        assert e.qp_iterations <= 2 * e.qp_solves
+        steps.append(e.iterations)
+    assert np.mean(np.array(steps) == 2) <= second_steps
