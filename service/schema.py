@@ -8,7 +8,10 @@ msgpack cannot serialise numpy arrays).  All quantities are SI.
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
+import struct
 from dataclasses import dataclass
 from typing import Any
 
@@ -144,23 +147,37 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
-def _header(obj: dict[str, Any], required: set[str], optional: set[str]) -> tuple[float, int]:
+#: the types msgpack decodes a number to (a bool is not a number here)
+_NUMBERS = frozenset((int, float))
+
+
+@dataclass(frozen=True)
+class _Fields:
+    """The field names of one message type: those it must have and all it may have."""
+
+    required: frozenset[str]
+    allowed: frozenset[str]
+
+    @classmethod
+    def of(cls, required: set[str], optional: set[str]) -> _Fields:
+        return cls(frozenset(required | {"t", "seq"}), frozenset(required | optional | {"t", "seq"}))
+
+
+def _header(obj: dict[str, Any], fields: _Fields) -> tuple[float, int]:
     """Check the field names, then `t` (s since the epoch) and `seq` (int >= 0)."""
+    names = obj.keys()
     seq = obj.get("seq")
-    seq = seq if isinstance(seq, int) and not isinstance(seq, bool) else None
-    names = set(obj)
-    allowed = required | optional | {"t", "seq"}
-    unknown = sorted(str(k) for k in names - allowed)
-    if unknown:
-        raise SchemaError(f"unknown field(s) {', '.join(unknown)}; allowed fields are "
-                          f"{', '.join(sorted(allowed))}", seq)
-    missing = sorted((required | {"t", "seq"}) - names)
-    if missing:
-        raise SchemaError(f"missing field(s) {', '.join(missing)}", seq)
-    if seq is None or seq < 0:
-        raise SchemaError(f"seq must be a non-negative integer, got {obj['seq']!r}")
+    if names - fields.allowed or fields.required - names:
+        seq = seq if isinstance(seq, int) and not isinstance(seq, bool) else None
+        unknown = sorted(str(k) for k in names - fields.allowed)
+        if unknown:
+            raise SchemaError(f"unknown field(s) {', '.join(unknown)}; allowed fields are "
+                              f"{', '.join(sorted(fields.allowed))}", seq)
+        raise SchemaError(f"missing field(s) {', '.join(sorted(fields.required - names))}", seq)
+    if type(seq) is not int or seq < 0:  # a bool's type is bool
+        raise SchemaError(f"seq must be a non-negative integer, got {seq!r}")
     t = obj["t"]
-    if not _is_number(t) or not math.isfinite(t):
+    if type(t) not in _NUMBERS or not math.isfinite(t):
         raise SchemaError(f"t must be a finite number of seconds since the UNIX epoch, "
                           f"got {t!r}", seq)
     return float(t), seq
@@ -168,6 +185,11 @@ def _header(obj: dict[str, Any], required: set[str], optional: set[str]) -> tupl
 
 def _vector(obj: dict[str, Any], name: str, size: int, unit: str, seq: int) -> np.ndarray:
     v = obj[name]
+    # the common case in one pass of C: a list of `size` numbers whose sum is finite (a NaN
+    # or an inf makes the sum NaN or inf); anything else is looked at entry by entry
+    if type(v) is list and len(v) == size and set(map(type, v)) <= _NUMBERS \
+            and math.isfinite(sum(v)):
+        return np.array(v, dtype=float)
     if not isinstance(v, list | tuple):
         raise SchemaError(f"{name} must be an array of {size} numbers ({unit}), "
                           f"got {type(v).__name__}", seq)
@@ -182,8 +204,19 @@ def _vector(obj: dict[str, Any], name: str, size: int, unit: str, seq: int) -> n
 
 
 def _matrix(obj: dict[str, Any], name: str, rows: int, seq: int) -> np.ndarray:
-    """(rows, 3) points (m); a point of nan is a missing one (a marker out of view)."""
+    """(rows, 3) points (m); a point of nan is a missing one (a marker out of view).
+
+    Vectorised for the common case, a list of `rows` lists of three numbers: one C pass
+    over the types, one array, and each point finite or all nan; anything else is checked
+    point by point for the error's text."""
     v = obj[name]
+    if type(v) is list and len(v) == rows and set(map(type, v)) <= _LIST \
+            and set(map(len, v)) <= _THREE \
+            and set(map(type, itertools.chain.from_iterable(v))) <= _NUMBERS:
+        pts = np.fromiter(itertools.chain.from_iterable(v), float, 3 * rows).reshape(rows, 3)
+        finite = np.isfinite(pts).all(axis=1)
+        if finite.all() or (finite | np.isnan(pts).all(axis=1)).all():
+            return pts
     if not isinstance(v, list | tuple) or len(v) != rows:
         raise SchemaError(f"{name} must be an array of {rows} [x, y, z] points (m)", seq)
     pts = []
@@ -196,11 +229,19 @@ def _matrix(obj: dict[str, Any], name: str, rows: int, seq: int) -> np.ndarray:
     return np.stack(pts)
 
 
+_LIST, _THREE = frozenset((list,)), frozenset((3,))
+
+
 # -- decoders ---------------------------------------------------------------------------
+_CABLE_FIELDS = _Fields.of({"lengths"}, {"tensions"})
+_FORCE_FIELDS = _Fields.of({"force"}, {"frame"})
+_MARKER_FIELDS = _Fields.of(set(), {"tip", "markers"})
+
+
 def decode_cable_lengths(payload: bytes) -> CableCommand:
     """Decode and validate a `cmd/cable_lengths` payload."""
     obj = _unpack(payload)
-    t, seq = _header(obj, {"lengths"}, {"tensions"})
+    t, seq = _header(obj, _CABLE_FIELDS)
     lengths = _vector(obj, "lengths", 4, "m", seq)
     tensions = _vector(obj, "tensions", 4, "N", seq) if "tensions" in obj else None
     return CableCommand(t, seq, lengths, tensions)
@@ -209,7 +250,7 @@ def decode_cable_lengths(payload: bytes) -> CableCommand:
 def decode_tip_force(payload: bytes) -> TipForce:
     """Decode and validate a `sensor/tip_force` payload."""
     obj = _unpack(payload)
-    t, seq = _header(obj, {"force"}, {"frame"})
+    t, seq = _header(obj, _FORCE_FIELDS)
     force = _vector(obj, "force", 3, "N", seq)
     frame = obj.get("frame", "base")
     if frame not in FRAMES:
@@ -220,7 +261,7 @@ def decode_tip_force(payload: bytes) -> TipForce:
 def decode_markers(payload: bytes, n_joints: int) -> MarkerObservation:
     """Decode and validate a `sensor/markers` payload (`tip` [3], `markers` [n][3], m)."""
     obj = _unpack(payload)
-    t, seq = _header(obj, set(), {"tip", "markers"})
+    t, seq = _header(obj, _MARKER_FIELDS)
     tip = _vector(obj, "tip", 3, "m", seq) if "tip" in obj else None
     markers = _matrix(obj, "markers", n_joints, seq) if "markers" in obj else None
     return MarkerObservation(t, seq, tip, markers)
@@ -284,6 +325,48 @@ def encode_markers(
     return _pack(obj)
 
 
+def _array_header(n: int) -> bytes:
+    """msgpack array header for n entries."""
+    if n < 16:
+        return bytes((0x90 | n,))
+    return (b"\xdc" + n.to_bytes(2, "big")) if n < 1 << 16 else (b"\xdd" + n.to_bytes(4, "big"))
+
+
+#: the packed field names of estimate/shape, and its map header
+_SHAPE_KEYS = {name: _pack(name) for name in SHAPE_FIELDS}
+_SHAPE_MAP = bytes((0x80 | len(SHAPE_FIELDS),))
+#: the shape's arrays, in order, and how many floats each has for n joints
+_SHAPE_ARRAYS = (("joint_angles", 1), ("tip_position", 0), ("tip_quaternion", 0), ("markers", 3),
+                 ("tensions", 0))
+_FLOAT64 = struct.Struct(">Bd")
+
+
+@functools.lru_cache(maxsize=8)
+def _shape_layout(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The msgpack bytes of the shape's array fields for n joints with every float zero
+    (each a float 64: 0xcb and 8 bytes), and the index of each float's 8 bytes in them."""
+    parts: list[bytes] = []
+    where: list[int] = []
+    size = 0
+
+    def put(raw: bytes, floats: int = 0) -> None:
+        nonlocal size
+        parts.append(raw)
+        size += len(raw)
+        for _ in range(floats):
+            parts.append(b"\xcb" + bytes(8))
+            where.append(size + 1)
+            size += 9
+
+    for name, per in _SHAPE_ARRAYS:
+        count = {"tip_position": 3, "tip_quaternion": 4, "tensions": 4}.get(name, n)
+        put(_SHAPE_KEYS[name] + _array_header(count), 0 if per == 3 else count)
+        for _ in range(count if per == 3 else 0):
+            put(b"\x93", 3)  # a point [x, y, z]
+    template = np.frombuffer(b"".join(parts), np.uint8).copy()
+    return template, (np.array(where)[:, None] + np.arange(8)).ravel()
+
+
 def encode_shape(
     t: float,
     seq: int,
@@ -295,24 +378,30 @@ def encode_shape(
     """An `estimate/shape` payload from a `solver.sqp.Estimate`.
 
     input_seq = (cable_lengths seq, tip_force seq or -1 when no force has arrived);
-    input_t is the t of the newest input used (s).
+    input_t is the t of the newest input used (s).  The same bytes as `msgpack.packb` of
+    the map of SHAPE_FIELDS in order; the arrays are packed by numpy into a template
+    (`_shape_layout`), no Python float per entry.
     """
-    return _pack({
-        "t": float(t),
-        "seq": int(seq),
-        "input_seq": {"cable_lengths": int(input_seq[0]), "tip_force": int(input_seq[1])},
-        "input_t": float(input_t),
-        "joint_angles": estimate.joint_angles.tolist(),
-        "tip_position": estimate.tip.tolist(),
-        "tip_quaternion": estimate.tip_quaternion.tolist(),
-        "markers": estimate.markers.tolist(),
-        "tensions": np.asarray(estimate.tensions, dtype=float).tolist(),
-        "moment_residual": float(estimate.moment_residual),
-        "iterations": int(estimate.iterations),
-        "solve_time": float(estimate.solve_time),
-        "status": estimate.status,
-        "model": model,
-    })
+    k, f = _SHAPE_KEYS, _FLOAT64.pack
+    template, where = _shape_layout(len(estimate.joint_angles))
+    arrays = template.copy()
+    arrays[where] = np.concatenate((
+        estimate.joint_angles, estimate.tip, estimate.tip_quaternion, estimate.markers.ravel(),
+        np.asarray(estimate.tensions, dtype=float))).astype(">f8").view(np.uint8)
+    return b"".join((
+        _SHAPE_MAP,
+        k["t"], f(0xCB, t),
+        k["seq"], _pack(int(seq)),
+        k["input_seq"], _pack({"cable_lengths": int(input_seq[0]),
+                               "tip_force": int(input_seq[1])}),
+        k["input_t"], f(0xCB, input_t),
+        arrays.tobytes(),
+        k["moment_residual"], f(0xCB, estimate.moment_residual),
+        k["iterations"], _pack(int(estimate.iterations)),
+        k["solve_time"], f(0xCB, estimate.solve_time),
+        k["status"], _pack(estimate.status),
+        k["model"], _pack(model),
+    ))
 
 
 def encode_error(t: float, error: str, key: str, seq: int | None) -> bytes:

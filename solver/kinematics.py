@@ -13,6 +13,7 @@ joint i is ω_i × (p - c_i) per unit θ̇_i.  Everything here is vectorised ove
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -146,24 +147,24 @@ def point_jacobian(fk: Frames, point: np.ndarray, segment: int) -> np.ndarray:
 
 
 def tip_quaternion(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix, w >= 0."""
-    m = R
-    t = np.trace(m)
+    """Unit quaternion (x, y, z, w) of a rotation matrix, w >= 0 (in Python floats: a
+    dozen scalar operations, cheaper than numpy's per-element overhead)."""
+    m = np.asarray(R, dtype=float).tolist()
+    t = m[0][0] + m[1][1] + m[2][2]
     if t > 0:
-        s = 2.0 * np.sqrt(1.0 + t)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+        s = 2.0 * math.sqrt(1.0 + t)
+        q = [(m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s, s / 4]
     else:
-        i = int(np.argmax(np.diag(m)))
+        diag = [m[0][0], m[1][1], m[2][2]]
+        i = diag.index(max(diag))
         j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
+        s = 2.0 * math.sqrt(1.0 + m[i][i] - m[j][j] - m[k][k])
+        q = [0.0, 0.0, 0.0, (m[k][j] - m[j][k]) / s]
         q[i] = s / 4
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-    quat = np.asarray(q)
-    if quat[3] < 0:
-        quat = -quat
-    return quat / np.linalg.norm(quat)
+        q[j] = (m[j][i] + m[i][j]) / s
+        q[k] = (m[k][i] + m[i][k]) / s
+    norm = math.hypot(*q) if q[3] >= 0 else -math.hypot(*q)
+    return np.array([x / norm for x in q])
 
 
 def kinematic_angles(p: RobotParams, bend_x: float, bend_y: float) -> np.ndarray:

@@ -124,3 +124,54 @@ def test_seq_guard_rejects_backwards_and_repeats_but_forgets_after_quiet() -> No
     g.check("other", 0, now=0.2)  # per key
     g.check("k", 6, now=0.3)
     g.check("k", 0, now=2.0)  # a restarted publisher after a quiet second
+
+
+@pytest.mark.parametrize("n", [10, 20, 200])
+def test_shape_bytes_equal_msgpack_of_the_plain_map(n: int) -> None:
+    """The numpy-packed shape is byte for byte msgpack's packing of the same plain map
+    (so any msgpack reader sees float64 arrays), at n < 16 (fixarray) and n ≥ 16 (array 16)."""
+    p = RobotParams(n_joints=n)
+    rng = np.random.default_rng(n)
+    est = Estimator(p).update(cable_lengths(p, rng.uniform(-0.2, 0.2, n)), np.array([0.0, 0.1, 0.0]))
+    plain = {
+        "t": 1.7e9 + 0.125, "seq": 70_000, "input_seq": {"cable_lengths": 69_999, "tip_force": -1},
+        "input_t": 1.7e9, "joint_angles": est.joint_angles.tolist(), "tip_position": est.tip.tolist(),
+        "tip_quaternion": est.tip_quaternion.tolist(), "markers": est.markers.tolist(),
+        "tensions": np.asarray(est.tensions, dtype=float).tolist(),
+        "moment_residual": float(est.moment_residual), "iterations": int(est.iterations),
+        "solve_time": float(est.solve_time), "status": est.status, "model": "nominal+x",
+    }
+    packed = schema.encode_shape(plain["t"], plain["seq"], est, (69_999, -1), plain["input_t"],
+                                 "nominal+x")
+    assert packed == msgpack.packb(plain, use_bin_type=True)
+    assert schema.decode_shape(packed)["markers"] == plain["markers"]
+
+
+def test_vectorised_marker_decode_agrees_with_the_point_by_point_rules() -> None:
+    """Good points, missing (all-nan) points, ints, and every kind of bad point: the fast
+    path returns what the point-by-point check returns, or the same error."""
+    n = 10
+    base = np.arange(3 * n, dtype=float).reshape(n, 3) * 1e-3
+    good = base.tolist()
+    missing = [*good[:3], [math.nan] * 3, *good[4:]]
+    ints = [[round(x * 1e3) for x in row] for row in good]
+    obs = schema.decode_markers(pack({"t": 1.0, "seq": 1, "markers": missing}), n)
+    assert np.isnan(obs.markers[3]).all() and np.array_equal(obs.markers[:3], base[:3])
+    np.testing.assert_array_equal(
+        schema.decode_markers(pack({"t": 1.0, "seq": 1, "markers": ints}), n).markers,
+        np.arange(3 * n).reshape(n, 3))
+    bad = {
+        "partly nan": [*good[:3], [math.nan, 0.0, math.nan], *good[4:]],
+        "inf": [*good[:3], [math.inf, 0.0, 0.0], *good[4:]],
+        "bool": [*good[:3], [True, 0.0, 0.0], *good[4:]],
+        "text": [*good[:3], [0.0, "x", 0.0], *good[4:]],
+        "short row": [*good[:3], [0.0, 0.0], *good[4:]],
+        "scalar row": [*good[:3], 0.0, *good[4:]],
+        "too few": good[:-1],
+    }
+    for name, rows in bad.items():
+        with pytest.raises(SchemaError) as info:
+            schema.decode_markers(pack({"t": 1.0, "seq": 1, "markers": rows}), n)
+        assert info.value.seq == 1 and ("finite" in str(info.value) or "numbers" in str(info.value)
+                                        or "entries" in str(info.value) or "points" in str(info.value)
+                                        or "array" in str(info.value)), name
