@@ -1,13 +1,20 @@
 """The live health monitor's thread: measurements paired with estimates, fed to the
 detector (`service.health`), the health published, captures written.
 
-Off the estimator's hot path: the estimator thread only appends a reference to each
-estimate to a bounded deque (`estimated`), the markers callback only appends the decoded
-measurement to another (`measured`); this thread wakes every `PERIOD` s, takes the
-measurements whose estimates exist (an estimate of inputs at least as new), or for which
-none will come (the estimator found no input waiting after the measurement arrived, or
-it waited `PAIR_WAIT` s), pairs, updates the detector and the capture ring, and publishes through the
-callbacks it was given.  Every buffer is fixed in size.
+Off the estimator's hot path, and never in its way for the GIL: the estimator thread
+appends a reference to each estimate to a bounded deque (`estimated`).  Measurements
+arrive in a Zenoh ring (no Python on arrival); between ticks, when no command is waiting,
+the estimator thread itself takes one at a time (`Service._monitor_step`: decoded,
+validated, `measured`) and pairs it (`pair(1)`), so that a command never waits for the
+monitor to give up the GIL, and waits at most one measurement's work (~0.1 ms) when it
+arrives mid-step.  This thread wakes every `PERIOD` s: it drains what the estimator left
+(while it is blocked waiting for commands, or under a flood that never lets it wait, via
+`drain`), pairs the measurements whose estimates exist (an estimate of inputs at least as
+new), or for which none will come (the estimator found no input waiting after the
+measurement arrived, or it waited `PAIR_WAIT` s), and sends the health through the
+callbacks it was given (the state changes the pairing found, the periodic report,
+timeouts, captures).  Every measurement is judged (the CUSUM's false-alarm rate assumes
+every sample); every buffer is fixed in size.
 """
 
 from __future__ import annotations
@@ -41,6 +48,24 @@ PAIR_WAIT = 0.5
 HEALTH_RATE = 5.0
 #: share of an automatic capture's window before the drift began
 PRE_DRIFT = 0.25
+#: new estimates after which the typical interval between them (for `max_gap`) is measured again
+GAP_EVERY = 64
+
+
+class _Times:
+    """The `input_t` column of a history snapshot, as a sequence (for `bracket`'s bisection)
+    without building a list of it."""
+
+    __slots__ = ("_snap",)
+
+    def __init__(self, snap: tuple) -> None:
+        self._snap = snap
+
+    def __len__(self) -> int:
+        return len(self._snap)
+
+    def __getitem__(self, i: int) -> float:
+        return self._snap[i][0]
 
 
 class LiveHealth:
@@ -48,15 +73,20 @@ class LiveHealth:
 
     `publish(report)` sends the health message, `error(text)` one message on `errors`,
     `show(seq, t, report)` (optional) draws it at the newest judged estimate's seq and
-    measurement time t.
+    measurement time t; `drain()` (optional), called by the thread every period, feeds
+    `measured` with what arrived and nobody took yet.
     """
 
     def __init__(self, n_joints: int, measurement: Measurement, time_delay: float,
                  publish: Callable[[dict[str, Any]], None], error: Callable[[str], None],
                  capture_dir: Path, capture_seconds: float, capture_on_drift: bool,
-                 show: Callable[[int, float, dict[str, Any]], None] | None = None) -> None:
+                 show: Callable[[int, float, dict[str, Any]], None] | None = None,
+                 drain: Callable[[], object] | None = None) -> None:
         self.n = n_joints
-        self._publish, self._error, self._show = publish, error, show
+        self._publish, self._error, self._show, self._drain = publish, error, show, drain
+        self._events: deque[dict[str, Any]] = deque(maxlen=1024)  # judged, not yet sent
+        self._count = 0  # estimates appended
+        self._gap: tuple[int, float] = (-GAP_EVERY, np.inf)  # (at _count, max_gap)
         self._shown: tuple[int, float] | None = None  # (estimate seq, t) last judged
         self.capture_dir, self.capture_seconds = Path(capture_dir), capture_seconds
         self.capture_on_drift = capture_on_drift
@@ -96,9 +126,15 @@ class LiveHealth:
         """The estimator thread's one call per tick: a reference appended, nothing computed
         (`seq`: the estimate's seq on estimate/shape)."""
         self._history.append((input_t, est, L, F, frame, T, seq))
+        self._count += 1
+
+    @property
+    def waiting(self) -> bool:
+        """True while measurements wait to be paired."""
+        return bool(self._inbox)
 
     def measured(self, obs: MarkerObservation) -> None:
-        """A validated measurement (markers callback)."""
+        """A validated measurement."""
         if len(self._inbox) == INBOX:
             self.inbox_dropped += 1
         self._inbox.append((time.monotonic(), obs))
@@ -118,49 +154,20 @@ class LiveHealth:
     # -- the thread -------------------------------------------------------------------------
     def _run(self) -> None:
         while not self._stop.wait(PERIOD):
+            if self._drain is not None:
+                self._drain()
             self.process()
 
     def process(self) -> None:
         """Pair and judge every measurement that can be paired now; publish; capture."""
-        # idle first, then the history: an estimate appended before the estimator went idle
-        # is then in the snapshot (the other order could pair with a stale estimate)
-        idle_at = self.idle_at
-        snap = tuple(self._history)  # one C-level copy: the estimator may append meanwhile
-        times = [h[0] for h in snap]
-        # estimates further apart than this bracket conflated commands: too coarse to judge
-        max_gap = 1.5 * float(np.median(np.diff(times))) if len(times) > 2 else np.inf
+        self.pair()
         now = time.monotonic()
-        events = []
         with self._lock:
-            while self._inbox:
-                arrived, obs = self._inbox[0]
-                t = obs.t - self.time_delay
-                if (not times or t > times[-1]) and idle_at <= arrived \
-                        and now - arrived < PAIR_WAIT:
-                    break  # the estimate of its inputs may still come
-                self._inbox.popleft()
-                idx = bracket(times, t)
-                if idx is None:
-                    continue  # before every estimate kept: too old to judge
-                a, b = idx
-                est = interpolate(self._entry(snap[a]), self._entry(snap[b]), t,
-                                  self._entry(snap[a - 1]) if a == b and a > 0 else None)
-                self.ring.add(obs.t, est.L, est.F, obs.tip, obs.markers, est.T)
-                if snap[a][1].status != "ok" or snap[b][1].status != "ok":
-                    self.unconverged += 1  # the solver's lag behind a step, not the model's
-                    continue
-                if times[b] - times[a] > max_gap:
-                    self.gaps += 1  # between estimates of conflated commands: interpolation
-                    continue  # error, not the model's
-                r = residuals(obs.tip, obs.markers, est, self.registration)
-                event = self.detector.update(obs.t, r, est)
-                self._shown = (snap[b][6], obs.t)
-                if event is not None:
-                    events.append(event)
             timeout = self.detector.check_timeout(time.time())
-            if timeout is not None:
-                events.append(timeout)
             report = self.detector.report()
+        events = [self._events.popleft() for _ in range(len(self._events))]
+        if timeout is not None:
+            events.append(timeout)
         for event in events:
             self._send(event)
             if event["state"] == "drift":
@@ -171,6 +178,64 @@ class LiveHealth:
                 and self.detector.last_t >= self._auto_capture_at:
             self._auto_capture_at = None
             self.capture(self.capture_seconds, reason="drift")
+
+    def pair(self, budget: int | None = None, wait: bool = True) -> int:
+        """Pair and judge up to `budget` (None: all) of the measurements that can be paired
+        now, oldest first; the state changes found are queued for the thread to send.  With
+        `wait` False (the estimator thread) it gives up at once if the thread holds the
+        detector.  Returns how many measurements it took off the inbox."""
+        if not self._inbox or not self._lock.acquire(blocking=wait):
+            return 0
+        try:
+            return self._pair(budget)
+        finally:
+            self._lock.release()
+
+    def _max_gap(self, snap: tuple) -> float:
+        """1.5 × the median interval between the estimates (measured again every GAP_EVERY
+        estimates): estimates further apart bracket conflated commands, too coarse to judge."""
+        at, gap = self._gap
+        if self._count - at >= GAP_EVERY or len(snap) <= GAP_EVERY:
+            times = np.fromiter((h[0] for h in snap), float, len(snap))
+            gap = 1.5 * float(np.median(np.diff(times))) if len(times) > 2 else np.inf
+            self._gap = (self._count, gap)
+        return gap
+
+    def _pair(self, budget: int | None) -> int:
+        # idle first, then the history: an estimate appended before the estimator went idle
+        # is then in the snapshot (the other order could pair with a stale estimate)
+        idle_at = self.idle_at
+        snap = tuple(self._history)  # one C-level copy: the estimator may append meanwhile
+        times = _Times(snap)
+        max_gap = self._max_gap(snap)
+        now = time.monotonic()
+        taken = 0
+        while self._inbox and (budget is None or taken < budget):
+            arrived, obs = self._inbox[0]
+            t = obs.t - self.time_delay
+            if (not snap or t > times[-1]) and idle_at <= arrived and now - arrived < PAIR_WAIT:
+                break  # the estimate of its inputs may still come
+            self._inbox.popleft()
+            taken += 1
+            idx = bracket(times, t)  # type: ignore[arg-type]  # any sequence bisects
+            if idx is None:
+                continue  # before every estimate kept: too old to judge
+            a, b = idx
+            est = interpolate(self._entry(snap[a]), self._entry(snap[b]), t,
+                              self._entry(snap[a - 1]) if a == b and a > 0 else None)
+            self.ring.add(obs.t, est.L, est.F, obs.tip, obs.markers, est.T)
+            if snap[a][1].status != "ok" or snap[b][1].status != "ok":
+                self.unconverged += 1  # the solver's lag behind a step, not the model's
+                continue
+            if times[b] - times[a] > max_gap:
+                self.gaps += 1  # between estimates of conflated commands: interpolation
+                continue  # error, not the model's
+            r = residuals(obs.tip, obs.markers, est, self.registration)
+            event = self.detector.update(obs.t, r, est)
+            self._shown = (snap[b][6], obs.t)
+            if event is not None:
+                self._events.append(event)
+        return taken
 
     @staticmethod
     def _entry(h: tuple) -> Estimated:

@@ -15,9 +15,13 @@ Data flow per cable-length message:
                     ├─► estimate/shape  (express, REAL_TIME, DROP)
                     ├─► Rerun logger process, via a shared-memory ring (never blocks;
                     │   see `service.viz_process`)
-                    └─► a reference to the estimate, for the health monitor's own thread
+                    └─► a reference to the estimate, for the health monitor
                         (`service.monitor`): sensor/markers paired with it, the residual
                         judged (`service.health`), estimator/health, captures
+
+    sensor/markers: a Zenoh ring too; between ticks, while no command waits, the estimator
+    thread takes one measurement at a time and pairs it (no GIL hand-over to another
+    thread on the hot path); the monitor's thread takes what is left
 
 A new model (`reload`: SIGHUP, or the `estimator/reload` queryable) is swapped in
 between ticks, from the last estimate's angles (the warm start kept).
@@ -55,7 +59,7 @@ from .conflation import LatestWins
 from .election import Election
 from .health import RESIDUAL_THRESHOLD
 from .monitor import LiveHealth
-from .schema import CableCommand, Keys, SchemaError, TipForce
+from .schema import CableCommand, Keys, MarkerObservation, SchemaError, TipForce
 
 if TYPE_CHECKING:
     from .ros2 import Ros2Options  # imported (with rosbags) only when --ros2 is given
@@ -145,9 +149,12 @@ class Service:
         self.health = LiveHealth(
             config.params.n_joints, config.measurement, config.effects.time_delay,
             self._publish_health, self._health_error, Path(config.capture_dir),
-            config.capture_seconds, config.capture_on_drift, self._show_health)
+            config.capture_seconds, config.capture_on_drift, self._show_health,
+            lambda: self._take_markers(None, wait=True))
         self._lock = threading.Lock()  # guards the force, the seq guard and the counters
         self._force_lock = threading.Lock()  # one drainer of the force ring at a time, in order
+        self._marker_lock = threading.Lock()  # the same for the markers ring
+        self._markers_missed = 0  # seq gaps on sensor/markers: lost, or overwritten in the ring
         self._force: TipForce | None = None
         self._force_used = True
         self._seq = schema.SeqGuard(config.seq_timeout)  # markers (the rings have their own)
@@ -195,6 +202,7 @@ class Service:
         self._health_pub = s.declare_publisher(k.health)
         self._command_ring = s.declare_subscriber(k.cable_lengths, zenoh.handlers.RingChannel(INPUT_RING))
         self._force_ring = s.declare_subscriber(k.tip_force, zenoh.handlers.RingChannel(INPUT_RING))
+        self._marker_ring = s.declare_subscriber(k.markers, zenoh.handlers.RingChannel(INPUT_RING))
         self._commands = LatestWins(
             self._command_ring.handler, k.cable_lengths, schema.decode_cable_lengths,
             lambda exc: self._reject("cable_lengths", k.cable_lengths, exc), self.config.seq_timeout)
@@ -212,8 +220,7 @@ class Service:
             s.declare_queryable(k.capture, self._on_capture),
             s.declare_queryable(k.reload, self._on_reload),
             s.declare_subscriber(k.ping, self._on_ping),
-            self._command_ring, self._force_ring,
-            s.declare_subscriber(k.markers, self._on_markers),
+            self._command_ring, self._force_ring, self._marker_ring,
             s.declare_queryable(k.status, self._on_status),
         ]
         if self.config.ros2 is not None:
@@ -288,19 +295,20 @@ class Service:
         if self.active:
             self._error_pub.put(schema.encode_error(time.time(), str(exc), key, seq))
 
-    def _admit(self, name: str, key: str, sample: zenoh.Sample, decode: Any) -> Any:
-        """Count, decode, validate and seq-check one input that does not come through a
-        ring (markers); None (and an error) if bad."""
-        with self._lock:
-            self._received[name] += 1
+    def _admit_marker(self, payload: bytes) -> MarkerObservation | None:
+        """Decode, validate and seq-check one measurement; None (and an error) if bad."""
+        key = self.keys.markers
+        self._received["markers"] += 1
         try:
-            msg = decode(sample.payload.to_bytes())
+            obs = schema.decode_markers(payload, self.params.n_joints)
             with self._lock:
-                self._seq.check(key, msg.seq, time.monotonic())
+                prev = self._seq.check(key, obs.seq, time.monotonic())
         except SchemaError as exc:
-            self._reject(name, key, exc)
+            self._reject("markers", key, exc)
             return None
-        return msg
+        if prev is not None and obs.seq > prev + 1:
+            self._markers_missed += obs.seq - prev - 1
+        return obs
 
     def _take_force(self, validate: int = 0) -> None:
         """Keep the newest good tip force waiting in its ring (a good force replaced before an
@@ -344,15 +352,33 @@ class Service:
         """Bare Zenoh round trip for `hrm bench latency`: echo the payload on `pong`."""
         self._pong_pub.put(sample.payload)
 
-    def _on_markers(self, sample: zenoh.Sample) -> None:
-        n = self.params.n_joints
-        obs = self._admit("markers", self.keys.markers, sample,
-                          lambda b: schema.decode_markers(b, n))
-        if obs is None:
-            return
-        self.health.measured(obs)
-        if self.viz is not None:
-            self.viz.submit_measurement(obs)
+    def _take_markers(self, budget: int | None, wait: bool) -> int:
+        """Take up to `budget` (None: all) measurements out of their ring, validated, to the
+        health monitor and Rerun; how many were taken (0 if another thread is at it and not
+        `wait`)."""
+        if not self._marker_lock.acquire(blocking=wait):
+            return 0
+        ring = self._marker_ring.handler
+        taken = 0
+        try:
+            while budget is None or taken < budget:
+                sample = ring.try_recv()
+                if sample is None:
+                    break
+                taken += 1
+                obs = self._admit_marker(sample.payload.to_bytes())
+                if obs is not None:
+                    self.health.measured(obs)
+                    if self.viz is not None:
+                        self.viz.submit_measurement(obs)
+        finally:
+            self._marker_lock.release()
+        return taken
+
+    def _monitor_step(self) -> bool:
+        """Between ticks: one measurement taken and one paired, if any; True if it did work."""
+        took = self._take_markers(1, wait=False)
+        return self.health.pair(1, wait=False) > 0 or took > 0
 
     # -- estimation (its own thread) ----------------------------------------------------------
     def _run(self) -> None:
@@ -372,7 +398,8 @@ class Service:
             sample = ring.try_recv()
             if sample is None:
                 self.health.idle_at = time.monotonic()  # every input so far is estimated
-                if self._validate_conflated(1):  # waiting: one conflated input, then look again
+                # waiting: one conflated input or one measurement, then look again
+                if self._validate_conflated(1) or self._monitor_step():
                     continue
                 if time.perf_counter() < hot_until:
                     os.sched_yield()  # hot, yet any runnable thread on this core goes first
@@ -512,6 +539,7 @@ class Service:
                 "received_by_key": received, "dropped_by_key": dropped,
                 "rejected_by_key": rejected, "statuses": dict(self._statuses),
                 "unvalidated_by_key": {n: c["unvalidated"] for n, c in ring.items()},
+                "markers_missed": self._markers_missed,
                 "pending_by_key": {n: c["pending"] for n, c in ring.items()},
             },
             "latency": self.latency.summary(),
