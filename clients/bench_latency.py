@@ -43,6 +43,7 @@ import zenoh
 from clients.sim import Pacer, RobotPublisher, trajectory
 from service import schema
 from service.config import ZenohOptions
+from solver.model_file import load_model
 from solver.params import RobotParams
 
 PING_PAYLOAD = bytes(64)
@@ -228,6 +229,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="also publish a measured tip and markers (the nominal equilibrium) with "
                         "every command, so that the live health monitor runs at the command "
                         "rate: what it costs the estimator")
+    p.add_argument("--robot-toml", "--model", dest="robot_toml", default=None, metavar="FILE",
+                   help="the robot to run (`hrm serve --robot-toml`, e.g. examples/long.toml, "
+                        "200 joints); the commands are that robot's kinematic pan sweep "
+                        "(default: the paper's prototype)")
     p.add_argument("--robot", default="bench", help="robot id (default: %(default)s)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
     p.set_defaults(func=run)
@@ -298,8 +303,9 @@ def measure(args: argparse.Namespace, endpoint: str, service_args: list[str], ro
             probe = Probe(session, keys)
             counter = RosCounter(session) if ros else None
             pub = RobotPublisher(session, args.robot)
-            L = trajectory("pan", 1000.0, 2.0).commands(RobotParams())
-            measured = measured_shapes(RobotParams(), L) if args.measure else None
+            params = robot_params(args)
+            L = trajectory("pan", 1000.0, 2.0).commands(params)
+            measured = measured_shapes(params, L) if args.measure else None
             run_rate(session, pub, probe, L, 200.0, 0.5, measured)  # warm-up
             ping = percentiles(ping_pong(session, keys, probe, args.pings))
             rows = []
@@ -341,6 +347,11 @@ def format_ros_cost(off: list[dict[str, Any]], on: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def robot_params(args: argparse.Namespace) -> RobotParams:
+    """The robot of --robot-toml (the service runs the same file), else the prototype."""
+    return load_model(args.robot_toml)[0] if args.robot_toml else RobotParams()
+
+
 def run(args: argparse.Namespace) -> int:
     if args.ros2 and args.connect:
         raise SystemExit("hrm bench latency: --ros2 starts the service twice; it cannot go with --connect")
@@ -348,6 +359,8 @@ def run(args: argparse.Namespace) -> int:
     service_args = ["--iterations", str(args.iterations)]
     if args.spin is not None:
         service_args += ["--spin", str(args.spin)]
+    if args.robot_toml is not None:
+        service_args += ["--robot-toml", os.path.abspath(args.robot_toml)]
     service_args += shlex.split(args.serve_args)
     if args.rerun is not None:
         service_args += ["--rerun", os.path.abspath(args.rerun) if args.rerun.endswith(".rrd")
@@ -356,7 +369,9 @@ def run(args: argparse.Namespace) -> int:
     spin = "" if args.spin is None else f", --spin {args.spin:g} s"
     spin += "" if args.rerun is None else f", Rerun to {args.rerun}"
     spin += "" if not args.measure else ", a measured tip + markers with every command"
-    print(f"hrm bench latency: service in its own process at {endpoint}, "
+    robot = "" if args.robot_toml is None else f"{args.robot_toml}: "
+    print(f"hrm bench latency: service in its own process at {endpoint}, {robot}"
+          f"{robot_params(args).n_joints} joints, "
           f"{args.iterations} SQP iterations per tick{spin}, {os.cpu_count()} cores")
     print(format_table(ping, rows))
     if args.measure:

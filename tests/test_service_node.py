@@ -239,3 +239,60 @@ def test_sigterm_shuts_down_cleanly(service_factory, client_factory) -> None:
     assert svc.stop() == 0
     assert not c.alive()
     assert "stopped after" in svc.output()
+
+
+def test_serve_runs_the_long_robot_example(service_factory, client_factory) -> None:
+    """`hrm serve --robot-toml examples/long.toml`: 200 joints over Zenoh, estimates of n = 200
+    in every shape message that match the converged model, and its 200-point measurements
+    taken by the live health (not timed; `hrm bench latency --robot-toml` times it)."""
+    from pathlib import Path
+
+    from service import schema
+    from solver.model_file import load_model
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "long.toml"
+    p = load_model(path)[0]
+    assert p.n_joints == 200
+    service_factory("--robot-toml", str(path))
+    c = client_factory()
+    assert c.wait_ready()["params"]["n_joints"] == 200
+    L = cable_lengths(p, kinematic_angles(p, math.radians(60.0), math.radians(20.0)))
+    for _ in range(25):  # the warm-started tracker converges on a held command
+        seq = c.send_lengths(L)
+        shape = c.next_shape()
+        assert shape["input_seq"]["cable_lengths"] == seq
+    assert len(shape["joint_angles"]) == 200 and np.shape(shape["markers"]) == (200, 3)
+    assert shape["status"] == "ok"
+    ref = solve_equilibrium(p, L, np.zeros(3))
+    np.testing.assert_allclose(shape["joint_angles"], ref.joint_angles, atol=1e-5)
+    np.testing.assert_allclose(shape["tip_position"], ref.tip, atol=1e-5)
+    for k in range(5):  # what a tracker sees: the tip and the 200 markers
+        c.put_raw(c.keys.markers, schema.encode_markers(time.time(), k, ref.tip, ref.markers))
+    deadline = time.monotonic() + 5.0
+    while (st := c.status())["counters"]["received_by_key"]["markers"] < 5:
+        assert time.monotonic() < deadline, st["counters"]
+        time.sleep(0.05)
+    assert st["counters"]["rejected_by_key"]["markers"] == 0 and drain(c.errors) == []
+
+
+def test_bad_and_missing_measurements_are_reported(service_factory, client_factory) -> None:
+    """sensor/markers comes through a ring: a bad measurement still gets its error (and
+    changes nothing), and a gap in its seq is counted as missed."""
+    from service import schema
+
+    service_factory()
+    c = client_factory()
+    c.wait_ready()
+    tip = command_tip_straight()
+    c.put_raw(c.keys.markers, schema.encode_markers(time.time(), 0, tip))
+    c.put_raw(c.keys.markers, msgpack.packb({"t": time.time(), "seq": 1, "tip": [0.0, 0.0]}))
+    c.put_raw(c.keys.markers, schema.encode_markers(time.time(), 5, tip))
+    err = c.next_error()
+    assert err["key"] == c.keys.markers and err["seq"] == 1 and "3 entries" in err["error"]
+    deadline = time.monotonic() + 5.0
+    while (st := c.status())["counters"]["received_by_key"]["markers"] < 3:
+        assert time.monotonic() < deadline, st["counters"]
+        time.sleep(0.05)
+    counters = st["counters"]
+    assert counters["rejected_by_key"]["markers"] == 1
+    assert counters["markers_missed"] == 4  # seqs 1 (rejected) to 4 never accepted
