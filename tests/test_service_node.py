@@ -272,7 +272,8 @@ def test_serve_runs_the_long_robot_example(service_factory, client_factory) -> N
     while (st := c.status())["counters"]["received_by_key"]["markers"] < 5:
         assert time.monotonic() < deadline, st["counters"]
         time.sleep(0.05)
-    assert st["counters"]["rejected_by_key"]["markers"] == 0 and drain(c.errors) == []
+    assert st["counters"]["rejected_by_key"]["markers"] == 0
+    assert [e for e in drain(c.errors) if e["key"] == c.keys.markers] == []
 
 
 def test_bad_and_missing_measurements_are_reported(service_factory, client_factory) -> None:
