@@ -18,12 +18,15 @@ only with its neighbour:
 
 P and A have O(n r) nonzeros, and the KKT matrix of OSQP's linear system is banded in the
 joint order (every row and column of joint a touches joints a and a + 1 only), so its
-sparse LDLᵀ stays O(n r²) whatever ordering OSQP picks that does not undo the band (AMD
-keeps it).  The sparsity pattern depends only on n and r, so OSQP is set up once per
-pattern (the symbolic factorisation), afterwards only updated (P's D, A's W and Y, q, l, u)
-and warm-started from the last QP; ADMM finds the active set of the box and OSQP's
-polishing then solves the reduced KKT system directly (with iterative refinement), so the
-step is exact to round-off once the active set is right, not to ADMM's tolerance.
+banded LDLᵀ has O(n r²) entries (OSQP orders it by AMD; its cost per ADMM iteration grows
+linearly in n, `hrm bench solver --step lifted`).  The sparsity pattern depends only on n
+and r, so OSQP is set up once per pattern (the symbolic factorisation), afterwards only
+updated (P's D, A's W and Y, q, l, u) and warm-started from the last QP.  ADMM finds the
+active set of the box; the step is then the direct solve on that active set,
+H[free, free] δ_free = (M - H δ_fixed)_free, by an O(n r²) LDLᵀ of H[free, free] (the
+lifting's own when no bound is active): exact to round-off, not to ADMM's tolerance, and
+checked against the KKT conditions; only when the check fails does OSQP polish (its own
+direct solve of the reduced KKT system, which factorises it anew each time).
 """
 
 from __future__ import annotations

@@ -385,7 +385,8 @@ class Estimator:
     warm start), the trust radius (shrunk by a rejected step, doubled by an accepted one up
     to `trust_radius`, and carried to the next tick, so that a budget of one step per tick
     still converges), the step QP solver's workspace (`step`: "structured", O(n), the
-    default with numba; "dense", the OSQP reference, the default without) and the effects'
+    default with numba; "dense", the OSQP reference, the default without; "lifted", O(n)
+    on OSQP, `lifted.py`) and the effects'
     `State` (friction's slide history), which the statics read and the effect units update.
     A tick stops when max |M| <= `tolerance` and the next step would move the tip by at
     most `tip_tolerance` (default 2e-7 of the robot's length), or when its budget is spent.
