@@ -37,7 +37,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .sqp import StructuredStep, convexified_hessian
+from .sqp import StructuredStep, decoupled_hessian, shifted_to_floor
 from .structured import Factor, Hessian, Stiffness
 
 #: OSQP outcomes whose iterate is a usable step (ADMM at its iteration cap still holds a
@@ -201,12 +201,22 @@ class LiftedStep(StructuredStep):
     ) -> tuple[np.ndarray, Hessian, float, bool, int] | None:
         """As `StructuredStep.solve`, the iterations being OSQP's ADMM iterations: ADMM on
         the lifted QP, then the direct solve on the active set it found
-        (`active_set_step`), or, when that fails the KKT conditions, OSQP's polishing."""
-        H, shifted = convexified_hessian(K.hessian(), held)
+        (`active_set_step`), or, when that fails the KKT conditions, OSQP's polishing.
+        The lifting's LDLᵀ is the test of H (every pivot above the floor, as the structured
+        step's first factorisation); only when it fails is H shifted and factorised again.
+        Counted factorisations: those of H, OSQP's KKT refactorisation on the update, the
+        direct solve's when a bound is active, and a polish's."""
+        H, floor = decoupled_hessian(K.hessian(), held)
         # the decoupled H's held rows have X = Y = 0, so its LDLᵀ over all joints is the
         # one over the free joints (D = the decoupled value, W = 0 on the held ones)
         factor = H.factorised()
-        if not (np.isfinite(factor.D).all() and np.isfinite(factor.W).all()) or factor.D.min() <= 0:
+        shifted = not factor.D.min() > floor
+        if shifted:
+            H = shifted_to_floor(H, floor, self.factorisations)
+            factor = H.factorised()
+            self.factorisations[0] += 1
+        self.factorisations[0] += 2  # H's LDLᵀ, OSQP's KKT
+        if not (np.isfinite(factor.D).all() and np.isfinite(factor.W).all()) or not factor.D.min() > 0:
             return None
         pat, solver = self.solver(H.Y.shape[1])
         native = solver._solver  # the extension object: the wrapper rebuilds dicts every call
@@ -221,12 +231,13 @@ class LiftedStep(StructuredStep):
         x = native.solution.x[:n]
         if not np.isfinite(x).all():
             return None
-        step = active_set_step(H, factor, M, lo, hi, x, native.solution.y[-n:])
+        step = active_set_step(H, factor, M, lo, hi, x, native.solution.y[-n:], self.factorisations)
         if step is None:  # ADMM's active set is not the optimum's yet: OSQP polishes
             solver.update_settings(polishing=True)
             native.solve()
             solver.update_settings(polishing=False)
             iterations += int(native.info.iter)
+            self.factorisations[0] += 1
             if native.info.status_val not in _USABLE or not np.isfinite(native.solution.x[:n]).all():
                 return None
             step = np.minimum(np.maximum(native.solution.x[:n], lo), hi)
@@ -236,19 +247,22 @@ class LiftedStep(StructuredStep):
 
 def active_set_step(
     H: Hessian, factor: Factor, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, x: np.ndarray,
-    y: np.ndarray,
+    y: np.ndarray, count: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """The box QP's optimum on the active set of ADMM's iterate x with the box rows' duals y
     (OSQP's rule: δ_a at lo_a when x_a - lo_a < -y_a, at hi_a when hi_a - x_a < y_a), by a
     direct solve of H[free, free] δ_free = (M - H δ_fixed)_free, O(n r²) (`factor`, H's
     LDLᵀ over all joints, when no bound is active); None when it is not the optimum: a
-    free joint off its box, or a bound's multiplier of the wrong sign."""
+    free joint off its box, or a bound's multiplier of the wrong sign.  A factorisation of
+    H[free, free] is added to count[0]."""
     at_lo, at_hi = x - lo < -y, hi - x < y
     at_lo &= ~at_hi
     fixed = at_lo | at_hi
     if fixed.any():
         step = np.where(at_hi, hi, np.where(at_lo, lo, 0.0))
         step += H.solve(M - H.matvec(step), ~fixed)
+        if count is not None:
+            count[0] += 1
     else:
         step = factor.solve(M)
     slack = 1e-12 * max(float(np.abs(lo).max()), float(np.abs(hi).max()), 1e-300)
