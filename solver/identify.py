@@ -25,19 +25,31 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .cables import span_lengths
 from .effects import Candidate, Change, Effects, candidates, hole_paths, hole_slides, slide_after
 from .kinematics import cross
 from .model import Model, State
 from .params import RobotParams
 from .recording import Recording
-from .sqp import Estimator, joints_on_stops
-from .statics import combine_terms, configuration_terms, shares_geometry
+from .sqp import Estimator, joints_on_stops, moment_residual
+from .statics import (
+    Geometry,
+    StaticsTerms,
+    combine_terms,
+    configuration_terms,
+    shares_geometry,
+    with_stiffness_terms,
+)
 
 #: moment tolerance of the continuation solves (N·m).
 MOMENT_TOLERANCE = 1e-10
 #: SQP iterations allowed per sample of a replay
 REPLAY_ITERATIONS = 40
+#: Newton steps allowed per sample of a non-conservative model's replay, and the largest
+#: joint step (rad) one may take (the SQP's trust radius), before the SQP takes over
+NEWTON_STEPS = 8
+NEWTON_RADIUS = 0.15
 
 
 def slide_directions(
@@ -147,6 +159,63 @@ def report_parameters(
 # ---------------------------------------------------------------------------------------
 # one replay of the recording
 # ---------------------------------------------------------------------------------------
+def configurations(p: RobotParams) -> Callable[[np.ndarray], Geometry]:
+    """`statics.configuration_terms` of robot `p` at θ, compiled where the kernels run (the
+    result is then valid until the next call)."""
+    if kernels.available():
+        return kernels.TickWorkspace(p).configuration
+    return lambda theta: configuration_terms(p, theta)
+
+
+def newton_equilibrium(
+    model: Model, state: State, L: np.ndarray, F: np.ndarray, theta: np.ndarray,
+    configuration: Callable[[np.ndarray], Geometry], tolerance: float = MOMENT_TOLERANCE,
+) -> tuple[Geometry, StaticsTerms] | None:
+    """The equilibrium M(θ*) = 0 (max |M| <= `tolerance` N·m, joints pushed into a stop held
+    there) by Newton's method on the full K = ∂M/∂θ from a warm start θ (rad), for the
+    inputs the robot gets L (m), F (N, base frame) in `state`; its configuration terms
+    (`configuration`, from `configurations`) and statics with K.  None when a step does not
+    lower the residual, is longer than `NEWTON_RADIUS`, or ends on a loaded equilibrium that
+    is not a minimum of the energy's symmetric part (the SQP decides those).
+
+    Why: the SQP's step minimises a quadratic with H = -sym(K), which is Newton's step only
+    for a conservative model.  With friction K is not symmetric and the SQP converges
+    linearly (about 30× per step, 5-7 steps to 1e-10 N·m); Newton converges quadratically
+    to the same equilibrium from the nearby start a replay has.
+    """
+    p = model.params
+    lim = p.joint_limit
+    last = np.inf
+    for _ in range(NEWTON_STEPS + 1):
+        geo = configuration(theta)
+        terms = combine_terms(model, geo, L, F, "base", state, with_stiffness=False)
+        res = moment_residual(terms.moments, theta, lim)
+        if not res < last:
+            return None
+        terms = with_stiffness_terms(model, geo, terms, F, "base", state)
+        free = ~joints_on_stops(terms.moments, theta, lim)
+        Kf = terms.stiffness[np.ix_(free, free)]
+        if res <= tolerance:
+            if F.any() or p.has_gravity:  # a load can make it a saddle (buckling)
+                H = -0.5 * (Kf + Kf.T)
+                floor = 1e-6 * max(float(np.trace(H)) / max(H.shape[0], 1), 1e-9)
+                try:
+                    np.linalg.cholesky(H - floor * np.eye(H.shape[0]))
+                except np.linalg.LinAlgError:
+                    return None
+            return geo, terms
+        last = res
+        step = np.zeros_like(theta)
+        try:
+            step[free] = -np.linalg.solve(Kf, terms.moments[free])
+        except np.linalg.LinAlgError:
+            return None
+        if not np.abs(step).max() <= NEWTON_RADIUS:
+            return None
+        theta = np.clip(theta + step, -lim, lim)
+    return None
+
+
 @dataclass
 class Channels:
     """What the model predicts per sample: tip (N,3), markers (N,n,3), tensions (N,4), θ (N,n)."""
@@ -223,16 +292,31 @@ def replay(
     # on the dense reference step from the last estimate, as the diagnosis was validated (with the
     # structured step, the predictor and the tip test the friction-from-tips fit of
     # tests/test_diagnose.py moved from mu 0.15 to 0.11: open)
-    est = Estimator(q, var.effects, max_iterations=REPLAY_ITERATIONS, tolerance=MOMENT_TOLERANCE,
-                    ok_tolerance=MOMENT_TOLERANCE, step="dense", tip_tolerance=np.inf, predict=False)
+    est: Estimator | None = None  # made when first needed
+    # a non-conservative model (friction) is solved by Newton from the warm start, and by the
+    # SQP where Newton gives up (`newton_equilibrium`)
+    newton_state = None if var.conservative else State(var)
+    configuration = None if var.conservative else configurations(q)
+    theta = None  # the last sample's equilibrium
     lower_tri = np.tril(np.ones((n, n), dtype=bool))  # [s, b]: marker s moves with joint b <= s
     for k in range(N):
         L, F, s = L_all[k], F_all[k], slide[idx[k]]
-        if theta_start is not None:
-            est.reset(theta_start[k])
-        est.update(L, F, slide=s)
-        geo, terms = est.linearisation(L, F)
-        theta = geo.theta
+        start = theta_start[k] if theta_start is not None else theta
+        found = None
+        if newton_state is not None and start is not None:
+            newton_state.set(slide=s)
+            found = newton_equilibrium(var, newton_state, *var.inputs(L, F), start, configuration)
+        if found is None:
+            if est is None:
+                est = Estimator(q, var.effects, max_iterations=REPLAY_ITERATIONS,
+                                tolerance=MOMENT_TOLERANCE, ok_tolerance=MOMENT_TOLERANCE, step="dense",
+                                tip_tolerance=np.inf, predict=False)
+            if start is not None and (theta_start is not None or newton_state is not None):
+                est.reset(start)
+            est.update(L, F, slide=s)
+            found = est.linearisation(L, F)
+        geo, terms = found
+        theta = geo.theta.copy()
         free = ~joints_on_stops(terms.moments, theta, q.joint_limit)
         fk = geo.frames
         thetas[k], tip[k], tens[k] = theta, fk.tip, terms.tensions
@@ -244,7 +328,8 @@ def replay(
             for a, (var2, state2, L2, F2, h, same) in enumerate(bumped):
                 geo2 = geo if same else configuration_terms(var2.params, theta)
                 state2.set(slide=s)
-                t2 = combine_terms(var2, geo2, *var2.inputs(L2[k], F2[k]), "base", state2)
+                t2 = combine_terms(var2, geo2, *var2.inputs(L2[k], F2[k]), "base", state2,
+                                   with_stiffness=False)
                 dM[:, a] = (t2.moments - terms.moments) / h
                 dT[:, a] = (t2.tensions - terms.tensions) / h
             dth = np.zeros((n, P))

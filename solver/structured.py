@@ -67,6 +67,15 @@ def _join(a: Pair, b: Pair) -> Pair:
     return np.hstack([a[0], b[0]]), np.hstack([a[1], b[1]])
 
 
+@lru_cache(maxsize=8)
+def _triangles(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Masks of the strictly upper and strictly lower triangle of an (n,n) matrix (read-only)."""
+    up = np.triu(np.ones((n, n), dtype=bool), 1)
+    low = np.ascontiguousarray(up.T)
+    up.flags.writeable = low.flags.writeable = False
+    return up, low
+
+
 @dataclass(frozen=True)
 class Stiffness:
     """K (n,n) N·m/rad as a diagonal and generators, see the module docstring.
@@ -126,9 +135,8 @@ class Stiffness:
 
     def dense(self) -> np.ndarray:
         """K as an (n,n) array: O(n²), for callers that need the matrix itself."""
-        n = self.n
         K = np.diag(self.d)
-        up, low = np.triu(np.ones((n, n), dtype=bool), 1), np.tril(np.ones((n, n), dtype=bool), -1)
+        up, low = _triangles(self.n)
         S, T = self.sym
         if S.shape[1]:
             A = S @ T.T

@@ -186,8 +186,10 @@ def fit(
         for _ in range(6):
             dx = np.linalg.solve(A + lam * D, -g)
             xn = np.maximum(x + dx, lower)
-            rep_n = (replay(p, names, xn[:P], data, idx, slide, True, want_m, progress,
-                            rep.channels.theta) if P else rep)
+            # a step that moves only the registration (the physics at a bound) keeps the replay
+            same = not P or np.array_equal(xn[:P], x[:P])
+            rep_n = rep if same else replay(p, names, xn[:P], data, idx, slide, True, want_m,
+                                            progress, rep.channels.theta)
             rn, Jn, vn = residual_vector(data, idx, rep_n, noise, xn[P:])
             cn = float(np.sum(rn[train] ** 2))
             if cn < cost:
