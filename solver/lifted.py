@@ -48,18 +48,28 @@ _USABLE = (
     osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
 )
 
-#: OSQP settings: ADMM (ρ = 1 on the unit-scaled objective, no Ruiz scaling, which
-#: undid the column scaling of `lifted_values`; no adaptive ρ: each change of ρ is a
-#: numeric refactorisation) to a tolerance that finds the active set (1e-5/1e-3, tested
-#: every 2nd iteration: half the iterations of 1e-7/1e-5 and no more fallbacks on the
-#: sweeps of `hrm bench solver`); polishing (a new
-#: KKT factorisation every time: 5-10x the ADMM iterations of a tick) only when the
+#: OSQP settings: ADMM (ρ = `admm_rho` on the unit-scaled objective; no Ruiz scaling,
+#: which undid the column scaling of `lifted_values`; no adaptive ρ: each change of ρ is
+#: a numeric refactorisation, and it tripled the iterations at n = 500) to a tolerance
+#: that finds the active set (1e-5/1e-3, tested every 2nd iteration: half the iterations
+#: of 1e-7/1e-5 and no more fallbacks on the sweeps of `hrm bench solver`); polishing (a
+#: new KKT factorisation every time: 5-10x the ADMM iterations of a tick) only when the
 #: direct solve on that active set fails (`active_set_step`)
 OSQP_SETTINGS = dict(
     verbose=False, warm_starting=True, polishing=False, polish_refine_iter=5,
     eps_abs=1e-5, eps_rel=1e-3, max_iter=400, check_termination=2, adaptive_rho=False,
-    rho=1.0, scaling=0,
+    scaling=0,
 )
+
+
+def admm_rho(n: int) -> float:
+    """ADMM's ρ for n joints: 1 up to n = 50, then n/50.  H's stiffest modes (the cables'
+    stretch) grow with n; measured ADMM iterations per tick on the 0.2 s sweep of `hrm bench
+    solver`: n = 500, ρ = 1/3/10: 16/10/8; n = 1000, ρ = 1/3/10/30: 98/55/28/21; n <= 200
+    the same for ρ = 1 and 3, and on the QPs of `tests/test_lifted.py` ρ = 1 was best."""
+    return max(1.0, n / 50.0)
+
+
 #: the equality rows' weight (`lifted_values`): 1 let ADMM drift off them, 100 slowed
 #: the box's convergence
 EQ_SCALE = 10.0
@@ -192,7 +202,7 @@ class LiftedStep(StructuredStep):
             m = pat.rows
             solver = osqp.OSQP()
             solver.setup(pat.P, np.zeros(pat.variables), pat.A, -np.ones(m), np.ones(m),
-                         **OSQP_SETTINGS)
+                         **{**OSQP_SETTINGS, "rho": admm_rho(self.n)})
             self._solvers[r] = (pat, solver)
         return self._solvers[r]
 
