@@ -7,9 +7,12 @@ stand-in); their ratio; and how one update scales with the number of joints, for
 and a fast sweep: median, p99 and p99/median, the step QPs per tick and the work per QP
 (active-set rounds of the structured step, each one O(n) factorisation; ADMM iterations
 of the dense reference, --step dense, and of the lifted O(n) QP on OSQP, --step lifted),
-and the tip error in metres and relative to the robot's length.  "CPU p99/median" is the
-same ratio of the thread's CPU time per update: the solver's own spread, without the time
-the thread waited for a core on a loaded machine.
+the factorisations of H per tick and the share of ticks that took a second iteration, and
+the tip error in metres and relative to the robot's length (on every tick by default, after
+the timed run).  "CPU p99/median" is the same ratio of the thread's CPU time per update:
+the solver's own spread, without the time the thread waited for a core on a loaded
+machine; "floor" is that ratio for ticks of the same work (the estimator held at the last
+input), the spread the machine itself adds.
 """
 
 from __future__ import annotations
@@ -51,29 +54,46 @@ SWEEPS = (("2 s sweep", 2.0), ("0.2 s sweep", 0.2))
 
 def bench_estimator(
     p: RobotParams, ticks: int, rate: float, reference_every: int, period: float | None = None,
-    step: str | None = None,
+    step: str | None = None, floor_ticks: int = 0,
 ) -> dict[str, float]:
-    """Median/p99 update time (s), QPs per tick, work per QP, and max tip error (m, and
-    relative to the robot's length) against converged equilibria."""
+    """Median/p99 update time (s), wall and the thread's CPU time, QPs, factorisations of H
+    and iterations per tick, work per QP, and max tip error (m, and relative to the robot's
+    length) against converged equilibria (on every `reference_every`-th tick, solved after
+    the timed run).  With `floor_ticks`, the CPU p99/median of that many more ticks at the
+    trajectory's last input (the same work every tick: the machine's own spread)."""
     Ls, F = _trajectory(p, ticks, rate, period)
     est = Estimator(p, step=step)
-    times, cpu, solves, work, errors = (np.empty(ticks), np.empty(ticks), np.empty(ticks),
-                                        np.empty(ticks), [])
+    times, cpu = np.empty(ticks), np.empty(ticks)
+    solves, work, factorisations, iterations = (np.empty(ticks, dtype=int) for _ in range(4))
+    estimates = []
     for k in _progress(range(ticks), f"estimator n={p.n_joints}", ticks):
-        t0, c0 = time.perf_counter(), time.thread_time()
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         e = est.update(Ls[k], F[k])
-        times[k], cpu[k] = time.perf_counter() - t0, time.thread_time() - c0
-        solves[k], work[k] = e.qp_solves, e.qp_iterations
-        if k % reference_every == 0:
-            ref = solve_equilibrium(p, Ls[k], F[k], theta0=e.joint_angles, step=step)
-            errors.append(np.linalg.norm(ref.tip - e.tip))
+        times[k], cpu[k] = (time.perf_counter_ns() - t0) * 1e-9, (time.thread_time_ns() - c0) * 1e-9
+        solves[k], work[k], factorisations[k], iterations[k] = (
+            e.qp_solves, e.qp_iterations, e.factorisations, e.iterations)
+        estimates.append(e)
+    floor = np.empty(floor_ticks)
+    for k in range(floor_ticks):
+        c0 = time.thread_time_ns()
+        est.update(Ls[-1], F[-1])
+        floor[k] = (time.thread_time_ns() - c0) * 1e-9
+    errors = [np.linalg.norm(solve_equilibrium(p, Ls[k], F[k], theta0=estimates[k].joint_angles,
+                                               step=step).tip - estimates[k].tip)
+              for k in _progress(range(0, ticks, reference_every), "reference",
+                                 len(range(0, ticks, reference_every)))]
     per_qp = work[solves > 0] / solves[solves > 0]
     tip_error = float(max(errors)) if errors else float("nan")
     median, p99 = float(np.median(times)), float(np.percentile(times, 99))
     cpu_median, cpu_p99 = float(np.median(cpu)), float(np.percentile(cpu, 99))
+    floor_ratio = float(np.percentile(floor, 99) / np.median(floor)) if floor_ticks else float("nan")
     return {"median": median, "p99": p99, "p99/median": p99 / median,
             "cpu_median": cpu_median, "cpu_p99": cpu_p99, "cpu_p99/median": cpu_p99 / cpu_median,
+            "floor_cpu_p99/median": floor_ratio,
             "qps_per_tick": float(solves.mean()), "max_qps_per_tick": float(solves.max()),
+            "factorisations_per_tick": float(factorisations.mean()),
+            "max_factorisations_per_tick": float(factorisations.max()),
+            "second_iterations": float(np.mean(iterations >= 2)),
             "work_per_qp": float(per_qp.mean()) if per_qp.size else 0.0,
             "max_work_per_qp": float(per_qp.max()) if per_qp.size else 0.0,
             "tip_error": tip_error, "relative_tip_error": tip_error / p.straight_tip_z}
@@ -108,6 +128,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     help="joint counts for the scaling table")
     ap.add_argument("--scaling-ticks", type=int, default=2000,
                     help="ticks per joint count and sweep (default 2000)")
+    ap.add_argument("--reference-every", type=int, default=1,
+                    help="the scaling table's tip error against the converged equilibrium on every "
+                         "k-th tick (default 1: every tick, the worst one near straight included)")
     ap.add_argument("--step", choices=sorted(STEPS), nargs="+", default=[None],
                     help="the step QP solver (default: structured, O(n); dense: the OSQP reference; "
                          "lifted: O(n) on OSQP); with several, the scaling table runs each in turn "
@@ -127,15 +150,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"{name:<22}{r['median'] * 1e6:>12.1f}{r['p99'] * 1e6:>12.1f}{r['tip_error']:>20.2e}")
     print(f"speed-up (median SLSQP / median update): {base['median'] / est['median']:.0f}x")
     for sweep, period in SWEEPS:
-        print(f"\nScaling of one update with n_joints, {sweep} ({args.scaling_ticks} ticks at 1 kHz)")
-        print(f"{'n_joints':>9}{'step':>11}{'median (us)':>13}{'p99 (us)':>12}{'p99/median':>12}"
-              f"{'CPU p99/median':>16}{'QPs/tick':>10}{'rounds/QP':>11}{'max':>6}"
-              f"{'tip error (m)':>15}{'/ length':>10}")
+        print(f"\nScaling of one update with n_joints, {sweep} ({args.scaling_ticks} ticks at 1 kHz; "
+              f"CPU: the thread's time; floor: CPU p99/median of {args.scaling_ticks // 4} ticks "
+              "of the same work; LDLT: factorisations of H; 2nd: ticks with a second iteration)")
+        print(f"{'n_joints':>9}{'step':>11}{'median (us)':>13}{'p99 (us)':>10}{'p99/med':>9}"
+              f"{'CPU med':>9}{'CPU p99/med':>12}{'floor':>7}{'QPs/tick':>9}{'max':>4}"
+              f"{'LDLT/tick':>10}{'max':>4}{'2nd':>6}{'rounds/QP':>10}{'max':>5}"
+              f"{'tip error (m)':>14}{'/ length':>10}")
         for n, step in ((n, step) for n in args.joints for step in args.step):
-            r = bench_estimator(RobotParams(n_joints=n), args.scaling_ticks, rate, reference_every=37,
-                                period=period, step=step)
-            print(f"{n:>9}{step or 'default':>11}{r['median'] * 1e6:>13.1f}{r['p99'] * 1e6:>12.1f}"
-                  f"{r['p99/median']:>12.2f}"
-                  f"{r['cpu_p99/median']:>16.2f}{r['qps_per_tick']:>10.2f}{r['work_per_qp']:>11.2f}{r['max_work_per_qp']:>6.0f}"
-                  f"{r['tip_error']:>15.2e}{r['relative_tip_error']:>10.1e}", flush=True)
+            r = bench_estimator(RobotParams(n_joints=n), args.scaling_ticks, rate,
+                                reference_every=args.reference_every, period=period, step=step,
+                                floor_ticks=args.scaling_ticks // 4)
+            print(f"{n:>9}{step or 'default':>11}{r['median'] * 1e6:>13.1f}{r['p99'] * 1e6:>10.1f}"
+                  f"{r['p99/median']:>9.2f}{r['cpu_median'] * 1e6:>9.1f}{r['cpu_p99/median']:>12.2f}"
+                  f"{r['floor_cpu_p99/median']:>7.2f}{r['qps_per_tick']:>9.2f}{r['max_qps_per_tick']:>4.0f}"
+                  f"{r['factorisations_per_tick']:>10.2f}{r['max_factorisations_per_tick']:>4.0f}"
+                  f"{r['second_iterations']:>6.1%}{r['work_per_qp']:>10.2f}{r['max_work_per_qp']:>5.0f}"
+                  f"{r['tip_error']:>14.2e}{r['relative_tip_error']:>10.1e}", flush=True)
     return 0
