@@ -192,6 +192,14 @@ def unstable_direction(
     return None if pair is None else _continuing(pair[1], theta)
 
 
+def _held_sides(held: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """`box_qp`'s start: -1 / +1 for the joints `held` at their lower / upper stop, 0 free."""
+    side = np.zeros(held.shape[0], dtype=np.int8)
+    if held.any():
+        side[held] = np.where(hi[held] <= 0.0, 1, -1)
+    return side
+
+
 class StructuredStep:
     """The step QP in O(n): H = -sym(K) in generator form (`structured.Hessian`), its
     convexification by LDLᵀ inertia, and `structured.box_qp`'s active-set solve, every
@@ -222,17 +230,15 @@ class StructuredStep:
         LDLᵀ pivot above 1e-6 of the mean diagonal); only when it fails is H shifted
         (`shifted_to_floor`) and the QP solved again."""
         H, floor = decoupled_hessian(K.hessian(), held)
-        side = np.zeros(held.shape[0], dtype=np.int8)
-        if held.any():
-            side[held] = np.where(hi[held] <= 0.0, 1, -1)
         shifted = False
         try:
             try:
-                step, rounds, _, factor = box_qp(H, M, lo, hi, side, self.MAX_ROUNDS, floor)
-            except NotDefinite:  # side is as it was: the test is the first round's start
+                step, rounds, _, factor = box_qp(H, M, lo, hi, _held_sides(held, hi), self.MAX_ROUNDS,
+                                                 floor)
+            except NotDefinite:
                 self.factorisations[0] += 1
                 H, shifted = shifted_to_floor(H, floor, self.factorisations), True
-                step, rounds, _, factor = box_qp(H, M, lo, hi, side, self.MAX_ROUNDS)
+                step, rounds, _, factor = box_qp(H, M, lo, hi, _held_sides(held, hi), self.MAX_ROUNDS)
         except np.linalg.LinAlgError:
             return None
         self.factorisations[0] += rounds
@@ -388,8 +394,11 @@ class Estimator:
     default with numba; "dense", the OSQP reference, the default without; "lifted", O(n)
     on OSQP, `lifted.py`) and the effects'
     `State` (friction's slide history), which the statics read and the effect units update.
-    A tick stops when max |M| <= `tolerance` and the next step would move the tip by at
-    most `tip_tolerance` (default 2e-7 of the robot's length), or when its budget is spent.
+    A tick starts from the predictor (`_predicted`), always takes one Newton step, and stops
+    when max |M| <= `tolerance` and the next step would move the tip by at most
+    `tip_tolerance` (default 2e-7 of the robot's length), or when its budget is spent (then
+    with that next step as a chord step, when it lowers the residual).  With an infinite
+    `tip_tolerance` the start itself can be the estimate (no step when it meets `tolerance`).
     """
 
     def __init__(
