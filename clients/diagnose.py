@@ -80,28 +80,33 @@ def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
     held = diag.heldout
     sel = diag.selection
     chain = diag.chain_heldout
-    findings = []
+    findings: list[dict[str, object]] = []
     prev = sel.baseline
     for k, (step, alternatives) in enumerate(zip(sel.steps, sel.alternatives, strict=True)):
         name = step.names[-1]
+        effect = SPECS[name].effect
         alternatives = [*alternatives, *(["registration"] if name in step.confounded else [])]
         rival = f" {', '.join(alternatives)} explain(s) the data equally well." if alternatives else ""
-        findings.append({
-            "effect": SPECS[name].effect,
-            "parameters": effect_parameters(step, name) | (
-                {"slide": diag.effects.cable_friction_slide}
-                if SPECS[name].effect == "cable_friction" else {}),
-            "evidence": (
-                f"Adding {SPECS[name].meaning} lowers the held-out residual from {prev.held_rms:.2f} "
-                f"to {step.held_rms:.2f} times the noise (fit samples) and the held-out mean tip "
-                f"error from {chain[k] * 1e3:.3f} to {chain[k + 1] * 1e3:.3f} mm (all samples; "
-                f"ΔBIC {step.bic - prev.bic:.0f}).{rival}"
-            ),
-            "location": diag.location,
-            "improvement": float((chain[k] - chain[k + 1]) / max(chain[0], 1e-12)),
-            "alternatives": alternatives,
-        })
+        evidence = (
+            f"Adding {SPECS[name].meaning} lowers the held-out residual from {prev.held_rms:.2f} "
+            f"to {step.held_rms:.2f} times the noise (fit samples) and the held-out mean tip "
+            f"error from {chain[k] * 1e3:.3f} to {chain[k + 1] * 1e3:.3f} mm (all samples; "
+            f"ΔBIC {step.bic - prev.bic:.0f}).{rival}")
+        improvement = float((chain[k] - chain[k + 1]) / max(chain[0], 1e-12))
         prev = step
+        # the final model's values; two candidates of one unit (both friction laws) are one finding
+        parameters = effect_parameters(sel.final, name) | (
+            {"slide": diag.effects.cable_friction_slide} if effect == "cable_friction" else {})
+        same = next((f for f in findings if f["effect"] == effect), None)
+        if same is not None:
+            same["parameters"] |= parameters | ({"law": "both"} if "law" in parameters else {})
+            same["evidence"] += " " + evidence
+            same["improvement"] += improvement
+            same["alternatives"] = sorted({*same["alternatives"], *alternatives})
+            continue
+        findings.append({"effect": effect, "parameters": parameters, "evidence": evidence,
+                         "location": diag.location, "improvement": improvement,
+                         "alternatives": alternatives})
     unexplained = bool(diag.unexplained)
     verdict = findings[0]["effect"] if findings else ("unexplained" if unexplained else "none")
     n_held = int((held & np.isfinite(e1)).sum())

@@ -94,6 +94,21 @@ def locate(p: RobotParams, data: Recording, pred: Channels) -> dict[str, object]
     return out
 
 
+def offset_cable(tension_error_mean: np.ndarray, sigma_T: float) -> int | None:
+    """The cable (from 0) whose mean tension error (4,) N is the largest in size, when it
+    exceeds twice the tension noise σ_T; None otherwise."""
+    j = int(np.argmax(np.abs(tension_error_mean)))
+    return j if abs(tension_error_mean[j]) > 2 * sigma_T else None
+
+
+def diverging_joint(marker_error: np.ndarray, sigma_m: float) -> int | None:
+    """The joint (from 1) after which the mean marker error (n,) m grows most, when it grows
+    there by more than twice the marker noise floor 2σ√(2/π); None otherwise."""
+    growth = np.diff(marker_error, prepend=0.0)
+    i = int(np.argmax(growth))
+    return i + 1 if growth[i] > 2 * sigma_m * 2 * np.sqrt(2 / np.pi) else None
+
+
 def _worst(bins: dict[str, float]) -> tuple[str, float] | None:
     return max(bins.items(), key=lambda kv: kv[1]) if bins else None
 
@@ -111,9 +126,9 @@ def unexplained_location(
              + "".join(f", the {k} {v:.1f}× theirs" for k, v in excess.items() if k != "tip") + "."]
     if "tension_error_mean_by_cable" in loc and noise.tensions is not None:
         dT = np.asarray(loc["tension_error_mean_by_cable"])
-        j = int(np.argmax(np.abs(dT)))
+        j = offset_cable(dT, noise.tensions)
         out["tension_error_mean_by_cable"] = dT.tolist()
-        if abs(dT[j]) > 2 * noise.tensions:
+        if j is not None:
             out["cable"] = j
             words.append(f"Cable {j} carries {abs(dT[j]):.2f} N {'more' if dT[j] > 0 else 'less'} "
                          f"than the model on average (the other cables within "
@@ -121,10 +136,11 @@ def unexplained_location(
     if "marker_error_by_segment" in loc and noise.markers is not None:
         seg = np.asarray(loc["marker_error_by_segment"])
         growth = np.diff(seg, prepend=0.0)
-        i = int(np.argmax(growth))
+        joint = diverging_joint(seg, noise.markers)
         out["marker_error_by_segment"] = seg.tolist()
-        if growth[i] > 2 * noise.markers * 2 * np.sqrt(2 / np.pi):
-            out["joint"] = i + 1
+        if joint is not None:
+            i = joint - 1
+            out["joint"] = joint
             words.append(f"The markers diverge after joint {i + 1}: the mean marker error grows by "
                          f"{growth[i] * 1e3:.3f} mm from marker {i} to marker {i + 1} "
                          f"(to {seg[i] * 1e3:.3f} mm; {seg[-1] * 1e3:.3f} mm at the last).")

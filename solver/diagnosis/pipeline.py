@@ -13,7 +13,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from .inverse_statics import explain_residual
 from .locate import locate, unexplained_location
 from .noise import Noise, estimate_noise, robust_sigma
 from .outliers import point_outliers
-from .select import BIC_TIE, Selection, chain, per_joint_stiffness, refit, select_effects
+from .select import Selection, friction_law, select_effects
 from .stages import Stages
 
 #: smallest position noise (m) the outlier test assumes: no tracker resolves better
@@ -129,22 +129,6 @@ def heldout_excess(data: Recording, pred: Channels, held: np.ndarray, noise: Noi
     return out
 
 
-def _friction_slide_rule(
-    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, noise: Noise,
-    sel: Selection, holes: np.ndarray, command: np.ndarray,
-    progress: Callable[[int], None] | None,
-) -> tuple[Selection, np.ndarray, str]:
-    """Which slide rule the friction follows: the chosen model refitted with the cables'
-    slides from the command alone replaces the per-hole fit when it explains the
-    training data better by more than `BIC_TIE` (same parameters, so the BIC compares SSE)."""
-    final = sel.final
-    other = refit(p, final.names, data, idx, train, command, noise, final, progress)
-    if other.bic < final.bic - BIC_TIE:
-        return replace(sel, steps=chain(p, data, idx, train, command, noise, other, progress)), \
-            command, SLIDE_RULES[1]
-    return sel, holes, SLIDE_RULES[0]
-
-
 def _samples(data: Recording, outliers: np.ndarray) -> dict[str, object]:
     """SPEC §7 `samples`."""
     rows = data.rows[outliers]
@@ -186,13 +170,11 @@ def diagnose(
     sel = select_effects(p, clean, idx, train, slide, noise, progress=progress,
                          theta_start=nominal.theta[idx])
     stages.done("search")
-    rule = SLIDE_RULES[0]
+    slides = dict(zip(SLIDE_RULES, (slide, slide0), strict=True))
+    sel, rule = friction_law(p, clean, idx, train, noise, sel, slides, progress)
+    slide = slides[rule]
     if uses_friction(sel.final.names):
-        sel, slide, rule = _friction_slide_rule(p, clean, idx, train, noise, sel, slide, slide0,
-                                                progress)
-        stages.done("friction slide rule")
-    sel = per_joint_stiffness(p, clean, idx, train, slide, noise, sel, progress)
-    stages.done("stiffness per joint")
+        stages.done("friction law and slide rule")
     final = sel.final
     robot, effects = physical_model(p, final.names, final.values)
     if uses_friction(final.names):

@@ -73,7 +73,10 @@ class Candidate:
     `physical(π, p, change)` the same for the model that is served (default `realise`);
     `report(π, std)` gives the SPEC §7 parameters; `dof` counts the physical degrees of
     freedom for the BIC (default: the parameters).  `per_joint`: labels, steps and bounds
-    are one joint's, repeated n times.  `searched`: tried by default by `hrm diagnose`."""
+    are one joint's, repeated n times.  `searched`: tried by default by `hrm diagnose`;
+    `located`: tried only where the current model's residual points at one part, "cable"
+    (one cable's tension off, the common mode removed) or "joint" (the markers diverging
+    after one joint), see `solver.diagnosis.select.located`."""
 
     name: str
     effect: str
@@ -88,6 +91,7 @@ class Candidate:
     dof: int | None = None
     per_joint: bool = False
     searched: bool = True
+    located: str | None = None
 
     @property
     def size(self) -> int:

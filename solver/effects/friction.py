@@ -247,8 +247,7 @@ class CableFriction(Effect):
                       "a constant (Coulomb) friction force per cable at the holes (hauling and "
                       "paying out differ by a fixed force)", force,
                       report=lambda v, s: {"friction_force": float(v[0]),
-                                           "friction_force_std": float(s[0]), "law": "constant"},
-                      searched=False),
+                                           "friction_force_std": float(s[0]), "law": "constant"}),
         )
 
 

@@ -54,7 +54,7 @@ class CableOffset(Effect):
         return (Candidate("cable_offset", self.name, ("offset_a", "offset_b", "offset_c"),
                           (1e-7,) * 3, (-np.inf,) * 3,
                           "actuator zeroing errors that differ between the cables", realise,
-                          report=report, searched=False),)
+                          report=report, located="cable"),)
 
 
 class ForceBias(Effect):

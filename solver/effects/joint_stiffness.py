@@ -71,7 +71,7 @@ class JointStiffness(Effect):
                       "a restoring moment at every joint", realise),
             Candidate("joint_stiffness_per_joint", self.name, ("joint_stiffness",), (1e-6,), (0.0,),
                       "a restoring moment at every joint, its own at each", realise,
-                      report=per_joint, per_joint=True, searched=False),
+                      report=per_joint, per_joint=True, located="joint"),
         )
 
 
