@@ -24,6 +24,9 @@ its own code rather than the fit's:
   grows faster than linearly once stretched beyond its pretension state,
   T_j = T_pre + k·u·(1 + max(u, 0)/u_0), u = l_j - L_j: a braided cable whose strands
   settle, or a cable whose stiffness rises with load;
+- a kinked joint (outside the fitted library, for "unexplained"): joint i alone is pushed
+  by a constant moment m_i, whatever its angle (a bent flexure, or a cable snagged at that
+  joint): no unit has a moment that does not vanish on the straight robot at one joint;
 - force bias, joint stiffness, cable stiffness, pretension and hole radius are
   values of the true robot that the nominal robot file does not know.
 
@@ -105,7 +108,8 @@ class Truth:
     hole_radius (m), None = robot file's; joint_stiffness κ (N·m/rad) for every joint;
     stiff_joints {joint (from 1): κ} extra restoring moments of single joints;
     force_bias (3,) N (recorded minus true); time_delay τ (s); cable_offset (4,) m (what
-    cable j really gets minus its command); stiffening {cable (from 0): u_0 (m)}.
+    cable j really gets minus its command); stiffening {cable (from 0): u_0 (m)};
+    joint_moments {joint (from 1): m (N·m)} constant moments of single joints.
     """
 
     mu: float = 0.0
@@ -124,6 +128,7 @@ class Truth:
     time_delay: float = 0.0
     cable_offset: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     stiffening: dict[int, float] = field(default_factory=dict)
+    joint_moments: dict[int, float] = field(default_factory=dict)
 
     @property
     def has_friction(self) -> bool:
@@ -147,6 +152,15 @@ class Truth:
                 raise ValueError(f"stiff joint {joint} is not one of joints 1..{n}")
             kappa[joint - 1] += value
         return kappa
+
+    def constant_moments(self, n: int) -> np.ndarray:
+        """The constant moments m_i of the kinked joints (n,), N·m."""
+        m = np.zeros(n)
+        for joint, value in self.joint_moments.items():
+            if not 1 <= joint <= n:
+                raise ValueError(f"kinked joint {joint} is not one of joints 1..{n}")
+            m[joint - 1] += value
+        return m
 
 
 @dataclass(frozen=True)
@@ -231,6 +245,7 @@ class TrueRobot:
         self.state = np.zeros((self.holes, 4))
         kappa = truth.joint_stiffnesses(n)
         self._springs = Model(self.p, Effects(joint_stiffness=kappa.tolist() if kappa.any() else 0.0))
+        self._kinks = truth.constant_moments(n)
         for j in truth.stiffening:
             if not 0 <= j < 4:
                 raise ValueError(f"stiffening cable {j} is not one of cables 0..3")
@@ -288,7 +303,7 @@ class TrueRobot:
         p = self.p
         geo = configuration_terms(p, theta)
         terms = combine_terms(self._springs, geo, L, F)
-        M, K = terms.moments.copy(), terms.stiffness.copy()
+        M, K = terms.moments + self._kinks, terms.stiffness.copy()
         T = terms.tensions
         G = geo.dg
         if self.truth.stiffening:
@@ -454,6 +469,9 @@ OPTIONS: dict[str, Option] = {
     "stiffening_cable": Option("not in the fitted library: cable j (from 0) stiffens once stretched, "
                                "T = T_pre + k·u·(1 + u/u0) for u > 0 (stiffening_cable=1,1e-4)",
                                _keyed("stiffening")),
+    "kinked_joint": Option("not in the fitted library: joint i (from 1) pushed by a constant moment "
+                           "m N·m at every angle, a bent flexure (kinked_joint=5,2e-3)",
+                           _keyed("joint_moments")),
 }
 
 

@@ -105,3 +105,42 @@ def test_a_delay_is_judged_on_the_holds():
     assert _delay_contradicted(fit_with(1.0), data, idx) is None
     why = _delay_contradicted(fit_with(5.0), data, idx)
     assert why and "held" in why
+
+
+def _fit_with_residual(r: np.ndarray) -> Fit:
+    return Fit(("pretension",), np.array([5.0]), np.zeros(1), np.zeros(6), np.zeros(6),
+               0.0, 1, float(np.sum(r**2)), r.size, 0.0, 1, None, r)
+
+
+def test_no_channel_is_bought_with_another():
+    """Tip (3), markers (3 per marker) and tensions (4) are judged apart on held-out samples:
+    a fit that halves the tension residual while the tip residual doubles is refused; one
+    that lowers every channel is admissible."""
+    from solver.diagnosis.noise import Noise
+    from solver.diagnosis.select import _channel_worsened, channel_sse
+    noise = Noise(1e-4, 1e-4, 0.1)
+    train = np.r_[np.ones(6, dtype=bool), np.zeros(4, dtype=bool)]
+    before = np.ones((10, 3 + 6 + 4))
+    before[:, 9:] = 10.0  # one load cell off: the tensions far from the model
+    sse = channel_sse(_fit_with_residual(before), train, noise)
+    assert sse == {"tip": 12.0, "markers": 24.0, "tensions": 1600.0}
+    bought = before.copy()
+    bought[:, :3], bought[:, 9:] = 2.0, 5.0
+    why = _channel_worsened(_fit_with_residual(bought), _fit_with_residual(before), train, noise)
+    assert why and "tip" in why
+    better = before * 0.9
+    assert _channel_worsened(_fit_with_residual(better), _fit_with_residual(before), train, noise) is None
+
+
+def test_the_location_takes_the_joint_the_inverse_statics_name():
+    from solver.diagnosis.locate import unexplained_location
+    from solver.diagnosis.noise import Noise
+    noise = Noise(1e-4, 1e-4, None)
+    seg = np.r_[4e-4, np.full(9, 4.2e-4)]  # a rigid offset reads as growth after joint 1
+    loc = {"marker_error_by_segment": seg.tolist()}
+    term = {"term": "joint_5_moment", "meaning": "a constant moment at joint 5", "value": 0.01,
+            "unit": "N·m", "cable": None, "joint": 5, "explained": 0.3}
+    alone = unexplained_location(loc, noise, 5e-4, {"tip": 3.0})
+    assert alone["joint"] == 1
+    where = unexplained_location(loc, noise, 5e-4, {"tip": 3.0}, [term])
+    assert where["joint"] == 5 and "Joint 5" in where["text"] and "constant moment" in where["text"]

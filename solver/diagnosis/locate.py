@@ -10,6 +10,7 @@ diverge, and where the error is largest.  Gaps are skipped everywhere.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -115,11 +116,15 @@ def _worst(bins: dict[str, float]) -> tuple[str, float] | None:
 
 def unexplained_location(
     loc: dict[str, object], noise: Noise, heldout_error: float, excess: dict[str, float],
+    candidates: Sequence[dict[str, object]] = (),
 ) -> dict[str, object]:
-    """SPEC §7 `unexplained_location` from `locate` of the final model: the cable whose
-    mean tension error exceeds twice the tension noise (the largest), the joint after
-    which the marker error grows most (when it grows by more than twice the marker
-    noise floor), and the bend, direction, load and motion where the tip error is largest."""
+    """SPEC §7 `unexplained_location` from `locate` of the final model and the dictionary
+    terms that would explain the rest (`inverse_statics.explain_residual`): the cable whose
+    mean tension error exceeds twice the tension noise (the largest), else the cable of
+    the first term that names one; the joint of the first term that names one (the
+    inverse statics of the measured shapes put the missing moment there), else the joint
+    after which the marker error grows most (when it grows by more than twice the marker
+    noise floor); and the bend, direction, load and motion where the tip error is largest."""
     out: dict[str, object] = {"cable": None, "joint": None, "heldout_over_noise": excess}
     words = [f"The final model leaves a held-out tip error of {heldout_error * 1e3:.3f} mm, "
              f"{heldout_error / noise.tip_floor:.1f}× the noise floor ({noise.tip_floor * 1e3:.3f} mm)"
@@ -144,6 +149,13 @@ def unexplained_location(
             words.append(f"The markers diverge after joint {i + 1}: the mean marker error grows by "
                          f"{growth[i] * 1e3:.3f} mm from marker {i} to marker {i + 1} "
                          f"(to {seg[i] * 1e3:.3f} mm; {seg[-1] * 1e3:.3f} mm at the last).")
+    for key, label in (("cable", "Cable"), ("joint", "Joint")):
+        term = next((c for c in candidates if c[key] is not None), None)
+        if term is None or (key == "cable" and out["cable"] is not None) or out[key] == term[key]:
+            continue
+        out[key] = term[key]
+        words.append(f"{label} {term[key]}: the inverse statics of the measured shapes point there "
+                     f"({term['meaning']}).")
     where = []
     for key, label, unit in (("by_bend_deg", "bend", "deg"), ("by_direction_deg", "direction", "deg"),
                              ("by_load_N", "tip load", "N")):

@@ -193,13 +193,10 @@ def diagnose(
     diag.excess = heldout_excess(clean, diag.fitted_tracker, held, noise)
     if max(diag.excess.values()) > EXPLAINED:
         diag.unexplained = True
-        where = unexplained_location(locate(p, clean, diag.fitted_tracker), noise, chain_held[-1],
-                                     diag.excess)
         diag.candidates = explain_residual(p, clean, idx, final, slide, noise)
+        where = unexplained_location(locate(p, clean, diag.fitted_tracker), noise, chain_held[-1],
+                                     diag.excess, diag.candidates)
         where["candidates"] = diag.candidates
-        for key in ("cable", "joint"):
-            if where[key] is None:
-                where[key] = next((c[key] for c in diag.candidates if c[key] is not None), None)
         if diag.candidates:
             where["text"] += " Terms that would explain the rest: " + "; ".join(
                 f"{c['meaning']} ({c['value']:.3g} {c['unit']}, {100 * c['explained']:.0f} % of "

@@ -100,12 +100,12 @@ def channel_sse(f: Fit, train: np.ndarray, noise: Noise) -> dict[str, float]:
     """Held-out SSE of the normalised residuals of fit `f` per measured channel (the
     residual's columns: tip 3, markers 3 per marker, tensions 4)."""
     r = f.residual[~train]
-    out, start = {"tip": 3}, 3
+    out = {"tip": 3}
     if noise.markers is not None:
-        out["markers"] = r.shape[1] - start - (4 if noise.tensions is not None else 0)
+        out["markers"] = r.shape[1] - 3 - (4 if noise.tensions is not None else 0)
     if noise.tensions is not None:
         out["tensions"] = 4
-    sse = {}
+    sse, start = {}, 0
     for name, width in out.items():
         sse[name] = float(np.sum(r[:, start:start + width] ** 2))
         start += width
