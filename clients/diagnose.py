@@ -18,6 +18,7 @@ import numpy as np
 from clients.bag_options import add_bag_arguments, is_bag
 from clients.recording import read_recording
 from solver.diagnosis.fit import Fit
+from solver.diagnosis.noise import served_accuracy
 from solver.diagnosis.pipeline import Diagnosis, diagnose
 from solver.diagnosis.registration import as_registration
 from solver.identify import SPECS, report_parameters
@@ -139,10 +140,13 @@ def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
 
 
 def fitted_model_text(diag: Diagnosis, report: dict[str, object], source: str) -> str:
-    """The fitted model file: robot, effects, the tracker registration and noise levels."""
+    """The fitted model file: robot, effects, the tracker registration and the noise levels
+    the live health should judge by: what the fitted model, run as the service runs it,
+    leaves of the recording (`served_accuracy`, at least the tracker's noise)."""
     names = [f["effect"] for f in report["findings"]] or [report["verdict"]]
     n = diag.noise
-    levels = NoiseLevels(n.tip, n.markers, n.tensions)
+    tip, markers = served_accuracy(diag.measured, diag.robot, diag.effects, diag.registration, n)
+    levels = NoiseLevels(tip, markers, n.tensions)
     return model_toml(diag.robot, diag.effects, f"fitted by hrm diagnose {source}: {', '.join(names)}",
                       Measurement(as_registration(diag.registration), levels))
 

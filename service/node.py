@@ -617,6 +617,8 @@ class Service:
             self.estimator, self.params, self.effects = est, params, effects
             self.model, self.model_path = model_name(effects), str(path)
             self.reloads += 1
+            if self.ros is not None:
+                self.ros.set_model(params, self.model)
         self.health.new_model(measurement, effects.time_delay)
         print(f"hrm serve: reloaded {path}: model {self.model}", flush=True)
         return {"model": self.model, "model_path": str(path), "reloads": self.reloads}

@@ -222,8 +222,8 @@ class RosBridge:
                  keys: Keys, model: str, seq_timeout: float,
                  reject: Callable[[str, str, SchemaError], None]) -> None:
         self.options = options
-        self.params = params
-        self.model = model
+        #: the robot (the messages' geometry) and model name of the estimates, swapped whole on a reload
+        self.model: tuple[RobotParams, str] = (params, model)
         self.topics = rt.RosTopics(options.namespace)
         self._session = session
         self._keys = keys
@@ -313,6 +313,10 @@ class RosBridge:
                            for name, i in self.inputs.items()}}
 
     # -- outputs ------------------------------------------------------------------------------
+    def set_model(self, params: RobotParams, model: str) -> None:
+        """A reloaded model: its robot and name label the estimates from now on."""
+        self.model = (params, model)
+
     def submit(self, seq: int, est: Any, input_seq: tuple[int, int], input_t: float) -> None:
         """Hand over an estimate just published on msgpack: nothing when no output is due,
         else the ROS thread is woken to convert it (the newest one wins)."""
@@ -339,9 +343,10 @@ class RosBridge:
         due = frozenset(name for name, o in self.outputs.items() if now >= o.next_t)
         if not due:
             return
-        shape = rt.ShapeFields.from_estimate(input_t, seq, est, input_seq, self.model)
+        params, model = self.model
+        shape = rt.ShapeFields.from_estimate(input_t, seq, est, input_seq, model)
         t_ns = time.time_ns()
-        for name, msg in rt.estimate_messages(self.params, shape, due).items():
+        for name, msg in rt.estimate_messages(params, shape, due).items():
             out = self.outputs[name]
             out.seq += 1
             out.next_t = out.next_t + out.period if out.next_t + out.period >= now else now + out.period

@@ -26,8 +26,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels
-from .cables import span_lengths
-from .effects import Candidate, Change, Effects, candidates, hole_paths, hole_slides, slide_after
+from .effects import (
+    SLIDE_RULES,
+    SLIP_LENGTH,
+    Candidate,
+    Change,
+    Effects,
+    advance_slide,
+    candidates,
+    new_slide_state,
+)
 from .kinematics import cross
 from .model import Model, State
 from .params import RobotParams
@@ -54,27 +62,23 @@ NEWTON_RADIUS = 0.15
 
 def slide_directions(
     L: np.ndarray, p: RobotParams | None = None, theta: np.ndarray | None = None,
-    tensions: np.ndarray | None = None, threshold: float = 1e-9,
+    tensions: np.ndarray | None = None, slip: float = SLIP_LENGTH,
 ) -> np.ndarray:
-    """Sliding directions at every sample, +1 hauled in, -1 paid out, the last direction held
-    while a cable stands still, 0 before it first moves (`effects.SLIDE_RULES`):
+    """Sliding directions at every sample of commands L (N,4) m, +1 hauled in, -1 paid
+    out, 0 before a cable first moves, by the rule the live estimator follows
+    (`effects.advance_slide`, slip length `slip` m):
 
     - "command" rule, without `theta`: one per cable from the command change, (N,4);
-    - "holes" rule, with the model's equilibria θ (N,n) and tensions (N,4) of robot `p`:
-      one per hole and cable from `effects.hole_slides`, (N,2n-1,4).
+    - "holes" rule, with the friction-free equilibria θ (N,n) and tensions (N,4) of robot
+      `p` (the nominal model's replay): one per hole and cable, (N,2n-1,4).
     """
-    dL = np.diff(L, axis=0, prepend=L[:1])
-    if theta is None:
-        haul = -dL
-    else:
-        x = np.array([hole_paths(span_lengths(p, th)) for th in theta])
-        dx = np.diff(x, axis=0, prepend=x[:1])
-        dT = np.diff(tensions, axis=0, prepend=tensions[:1])
-        haul = hole_slides(p, dL, x, dx, dT)
-    out = np.empty_like(haul)
-    last = np.zeros(haul.shape[1:])
-    for k in range(haul.shape[0]):
-        last = out[k] = slide_after(last, haul[k], threshold)
+    rule = SLIDE_RULES[1] if theta is None else SLIDE_RULES[0]
+    state = new_slide_state(0 if p is None else p.n_joints, rule)
+    out = np.empty((L.shape[0], *state.slide.shape))
+    for k in range(L.shape[0]):
+        free = None if theta is None else (theta[k], tensions[k])
+        advance_slide(p, state, L[k], rule, slip, free)
+        out[k] = state.slide
     return out
 
 

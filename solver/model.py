@@ -19,8 +19,8 @@ from .params import RobotParams
 class Model:
     """Robot parameters and the effects they run with, sorted by what each unit changes."""
 
-    __slots__ = ("conservative", "effects", "input_units", "joint_units", "params", "span_units",
-                 "stateful")
+    __slots__ = ("conservative", "effects", "free_effects", "input_units", "joint_units", "params",
+                 "span_units", "stateful")
 
     def __init__(self, params: RobotParams, effects: Effects = NOMINAL) -> None:
         active = effects.units
@@ -34,6 +34,11 @@ class Model:
         #: stateful units switched on (their state is tracked tick by tick)
         self.stateful: tuple[Effect, ...] = tuple(u for u in active if u.stateful)
         self.conservative = all(u.conservative for u in active)
+        #: the effects without the units whose state follows the equilibrium without them
+        #: (None: no such unit); `State.advance` is given that equilibrium
+        following = [u for u in self.stateful if u.follows_free_equilibrium(effects)]
+        self.free_effects = effects.replace(**{k: v for u in following for k, v in u.keys.items()}) \
+            if following else None
 
     def __repr__(self) -> str:
         return f"Model({self.params!r}, {self.effects!r})"
@@ -103,10 +108,11 @@ class State:
                 return getattr(part, key)
         raise KeyError(key)
 
-    def advance(self, L: np.ndarray) -> None:
-        """Follow a new command L (m) before the tick's solve."""
+    def advance(self, L: np.ndarray, free: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Follow a new command L (m) before the tick's solve; `free`: (θ, tensions) of the
+        equilibrium of `Model.free_effects` for it, when the model has such units."""
         for unit in self.model.stateful:
-            unit.advance(self.model, self.parts[unit.name], L)
+            unit.advance(self.model, self.parts[unit.name], L, free)
 
     def settle(self, geo: Any, tensions: np.ndarray) -> None:
         """Take in the tick's equilibrium (its configuration terms and tensions)."""

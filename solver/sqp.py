@@ -447,6 +447,11 @@ class Estimator:
         self._frame = "base"  # the force frame of the last tick
         #: the compiled kernels' data, or None: the numpy reference tick
         self._workspace = kernels.TickWorkspace(params, effects) if compiled else None
+        #: the model's equilibrium without the units that follow it (friction's per-hole slides
+        #: follow the friction-free path), tracked tick by tick beside this one
+        self._free = None if self.model.free_effects is None else Estimator(
+            params, self.model.free_effects, theta0, max_iterations, tolerance, ok_tolerance,
+            trust_radius, compiled=None, step=step, tip_tolerance=tip_tolerance, predict=predict)
         self._theta: np.ndarray | None = None
         self._geometry: Geometry | None = None
         #: True when the last tick ended on an equilibrium that is not a minimum of U
@@ -484,6 +489,8 @@ class Estimator:
         self._last_terms = None
         self._radius = self.trust_radius
         self.state = State(self.model)
+        if self._free is not None:
+            self._free.reset(theta0)
 
     def linearisation(
         self, L: np.ndarray, F: np.ndarray | None = None, frame: str = "base"
@@ -591,8 +598,11 @@ class Estimator:
         saved = self.state.copy() if (self.model.stateful or slide is not None) else None
         if slide is not None:
             self.state.set(slide=slide)
-        else:
+        elif self._free is None:
             self.state.advance(L)
+        else:
+            free = self._free.update(L, F, frame)
+            self.state.advance(L, (free.joint_angles, free.tensions))
         L, F = self.model.inputs(L, F)
         inputs = np.concatenate([L, F / p.k])  # a force F acts like a cable length change F/k
         # a copy: on the compiled path θ is a view on a workspace slot that this tick refills

@@ -1,7 +1,8 @@
 """The closed loop against the live service over real Zenoh: a simulated robot whose
 physics changes mid-run (cable friction switching on; the force sensor's zero
 drifting); drift raised (health and once on errors), captures, a diagnosis, the fitted
-model reloaded without a restart, the residual back at the noise.
+model (as `hrm diagnose --model-out` writes it) reloaded without a restart, the
+residual back at the noise and no drift again.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from clients.diagnose import build_report, fitted_model_text
 from clients.health import query
 from clients.recording import read_recording
 from clients.sim import Pacer, RobotPublisher, trajectory
@@ -21,12 +23,10 @@ from service import schema
 from service.health import RESIDUAL_THRESHOLD
 from service.viz import HEALTH_RESIDUAL, HEALTH_STATE, HEALTH_THRESHOLD
 from solver.diagnosis.pipeline import diagnose
-from solver.diagnosis.registration import as_registration
 from solver.effects import NOMINAL
 from solver.measurement import Measurement, NoiseLevels
 from solver.model_file import model_toml
 from solver.params import RobotParams
-from solver.sqp import Estimator
 from tests.rrd import column, read_entities
 
 NOISE = 5e-5  # m, the simulated tracker's, and the model files'
@@ -50,40 +50,20 @@ def publish(pub: RobotPublisher, L: np.ndarray, F: np.ndarray, tip: np.ndarray,
         pacer.wait()
 
 
-def fitted_accuracy(rec, params: RobotParams, effects, window: int = 25,
-                    margin: float = 1.2) -> NoiseLevels:
-    """The noise levels a fitted model file should state: what the fitted model, ticking
-    as the service runs it, leaves of the capture, as the worst RMS per coordinate over
-    windows of `window` samples (never below the tracker's noise), times `margin`.  The
-    effect library models friction more simply than the simulated robot has it (a capstan
-    law against per-hole stick-slip), so that is a few times the tracker noise, and the
-    misfit is not white: it comes back in the same phase of every sweep.  With the worst
-    window as the level, the health watches for a change from the fitted model's accuracy."""
-    est = Estimator(params, effects)
-    for _ in range(2):  # the second pass from the first's state, as the live robot runs on
-        ticks = [est.update(rec.L[k], rec.F[k]) for k in range(len(rec))]
-
-    def worst(r: np.ndarray) -> float:  # r (N, ..., 3): worst windowed RMS per coordinate
-        ms = np.nanmean(r.reshape(len(r), -1) ** 2, axis=1)
-        means = np.convolve(ms, np.ones(window) / window, mode="valid")
-        return max(NOISE, float(np.sqrt(means.max())))
-    tip = worst(rec.tip - np.array([e.tip for e in ticks]))
-    markers = worst(rec.markers - np.array([e.markers for e in ticks]))
-    return NoiseLevels(tip=margin * tip, markers=margin * markers)
-
-
 class Health:
-    """The published health messages, in a queue."""
+    """The published health messages, in a queue, each with the time it arrived."""
 
     def __init__(self, session, keys: schema.Keys) -> None:
         self.q: queue.Queue = queue.Queue()
         self._sub = session.declare_subscriber(
-            keys.health, lambda s: self.q.put(schema.decode_map(s.payload.to_bytes())))
+            keys.health, lambda s: self.q.put((time.time(), schema.decode_map(s.payload.to_bytes()))))
 
     def drain(self) -> list[dict]:
+        """The messages since the last drain, each with its arrival time as `arrived`."""
         out = []
         while not self.q.empty():
-            out.append(self.q.get())
+            arrived, msg = self.q.get()
+            out.append({**msg, "arrived": arrived})
         return out
 
 
@@ -130,32 +110,76 @@ def drift_after_change(c, health: Health, pub: RobotPublisher, L, F, clean, chan
     return before, drift, during, t_switch
 
 
+def reload_and_run(c, health: Health, pub: RobotPublisher, fitted: Path, L, F, robot):
+    """Reload `fitted` by query, run one more cycle of the robot: the health after it and
+    the states it went through."""
+    rel = query(c.session, c.keys.reload, {"model": str(fitted)}, 10.0)
+    assert rel["ok"] and rel["reloads"] == 1, rel
+    health.drain()
+    judged = query(c.session, c.keys.health, None, 2.0)["samples"]
+    publish(pub, L, F, robot.tip, robot.markers)
+    after = query(c.session, c.keys.health, None, 2.0)
+    states = [h["state"] for h in health.drain()]
+    assert after["samples"] - judged >= 0.5 * len(L)
+    return after, states
+
+
+def diagnosed_model(path: str, p: RobotParams, out: Path):
+    """`hrm diagnose CAPTURE --model-out out` (60 fit samples): the diagnosis; the file written."""
+    rec = read_recording(path)
+    diag = diagnose(p, rec, max_fit_samples=60)
+    out.write_text(fitted_model_text(diag, build_report(rec, diag), path))
+    return rec, diag
+
+
+def transitions(states: list[str]) -> list[str]:
+    return [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
+
+
 @pytest.mark.slow
-def test_friction_switching_on_is_caught_and_captured(
+def test_friction_switching_on_caught_captured_diagnosed_reloaded(
     service_factory, client_factory, tmp_path: Path
 ) -> None:
-    """Friction (μ = 0.15) appears mid-run: drift raised, once on errors, located; the
-    service writes a capture by itself (3 s, 3/4 after the change point) and one on
-    request, each a SPEC §6 recording of the changed part."""
+    """Friction (μ = 0.15, the simulated robot's per-hole stick-slip) appears mid-run:
+    drift raised, once on errors, located; the service writes a capture by itself (4 s,
+    3/4 after the change point) and one on request, each a SPEC §6 recording of the
+    changed part; the diagnosis of the requested one finds the friction; its model,
+    reloaded by query, brings the residual back to the tracker's noise, with no drift."""
+    t_start = time.monotonic()
     p, svc, c, health, pub = start(service_factory, client_factory, tmp_path,
-                                   "--capture-seconds", "3")
+                                   "--capture-seconds", "4")
     L, F = cycle(p)
     clean, theta = measured_run(p, L, F, {}, noise=NOISE, seed=1)
-    rubbing, _ = measured_run(p, L, F, {"cable_friction": 0.15}, noise=NOISE, seed=2, theta0=theta)
+    rubbing, theta = measured_run(p, L, F, {"cable_friction": 0.15}, noise=NOISE, seed=2,
+                                  theta0=theta)
     before, drift, during, t_switch = drift_after_change(c, health, pub, L, F, clean, rubbing)
     ch = drift["channel"]
-    print(f"\nfriction on: drift on {ch} since {drift['since'] - t_switch:+.2f} s, residual "
-          f"{during['residual']:.1f} x noise ({during['channels'][ch] * NOISE * 1e6:.0f} µm, "
-          f"before {before['channels'][ch] * NOISE * 1e6:.0f} µm); {drift['location']['text']}")
-    cap = query(c.session, c.keys.capture, {"seconds": 3.0}, 10.0)
+    cap = query(c.session, c.keys.capture, {"seconds": 4.0}, 10.0)
     assert cap["ok"], cap
     captures = c.status()["health"]["captures"]
     auto = [x for x in captures if x["reason"] == "drift"]
-    assert len(auto) == 1 and auto[0]["t0"] >= drift["since"] - 0.25 * 3.0 - 0.05, captures
+    assert len(auto) == 1 and auto[0]["t0"] >= drift["since"] - 0.25 * 4.0 - 0.05, captures
     for path in (cap["path"], auto[0]["path"]):
         rec = read_recording(path)
-        assert len(rec) >= 0.8 * 3 * RATE and rec.markers is not None
+        assert len(rec) >= 0.8 * 4 * RATE and rec.markers is not None
         assert rec.t[0] >= t_switch - 1.0 and np.isfinite(rec.tip).all()
+
+    fitted = tmp_path / "fitted.toml"
+    rec, diag = diagnosed_model(cap["path"], p, fitted)
+    mu = diag.effects.cable_friction
+    assert abs(mu - 0.15) <= 0.2 * 0.15 and not diag.unexplained, (diag.effects, diag.excess)
+    still, _ = measured_run(p, L, F, {"cable_friction": 0.15}, noise=NOISE, seed=3, theta0=theta)
+    after, states = reload_and_run(c, health, pub, fitted, L, F, still)
+    metres = [h["channels"][ch] * h["noise"][ch] for h in (before, during, after)]
+    print(f"\nfriction on: drift on {ch} said {drift['arrived'] - t_switch:.2f} s after the switch "
+          f"(change point {drift['since'] - t_switch:+.2f} s), {during['residual']:.1f} x noise "
+          f"({metres[1] * 1e6:.0f} µm, before "
+          f"{metres[0] * 1e6:.0f} µm); {drift['location']['text']}; diagnosed mu = {mu:.4f}; "
+          f"after the reload {metres[2] * 1e6:.0f} µm (file noise {after['noise'][ch] * 1e6:.0f} µm), "
+          f"health {transitions(states)}; loop in {time.monotonic() - t_start:.0f} s")
+    assert "settling" in states and "drift" not in states
+    assert after["state"] == "ok"
+    assert metres[2] < 1.5 * NOISE < 0.5 * metres[1]  # back at the tracker's noise
     assert svc.proc.poll() is None
     pub.undeclare()
 
@@ -185,31 +209,20 @@ def test_force_sensor_offset_caught_captured_diagnosed_reloaded(
     assert len(rec) >= 0.8 * 4 * RATE and rec.markers is not None
     assert rec.t[0] >= t_switch - 0.1  # the changed part only
 
-    diag = diagnose(p, rec, max_fit_samples=60)
-    np.testing.assert_allclose(diag.effects.force_bias, BIAS, atol=0.01)
     fitted = tmp_path / "fitted.toml"
-    # as `hrm diagnose --model-out` writes it (robot, effects, the tracker registration),
-    # with the fitted model's accuracy as the noise level (see fitted_accuracy)
-    accuracy = fitted_accuracy(rec, diag.robot, diag.effects)
-    fitted.write_text(model_toml(diag.robot, diag.effects, "fitted",
-                                 Measurement(as_registration(diag.registration), accuracy)))
-    rel = query(c.session, c.keys.reload, {"model": str(fitted)}, 10.0)
-    assert rel["ok"] and rel["reloads"] == 1, rel
-    health.drain()
-    judged = query(c.session, c.keys.health, None, 2.0)["samples"]
-    publish(pub, L, read, same.tip, same.markers)
-    after = query(c.session, c.keys.health, None, 2.0)
-    states = [h["state"] for h in health.drain()]
+    rec, diag = diagnosed_model(cap["path"], p, fitted)
+    np.testing.assert_allclose(diag.effects.force_bias, BIAS, atol=0.01)
+    after, states = reload_and_run(c, health, pub, fitted, L, read, same)
     ch = drift["channel"]
     metres = [h["channels"][ch] * h["noise"][ch] for h in (before, during, after)]
-    changes = [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
+    changes = transitions(states)
     print(f"\nforce sensor offset {BIAS} N: {ch} residual {metres[0] * 1e6:.0f} µm before, "
           f"{metres[1] * 1e6:.0f} µm after the change ({drift['location']['text']}), "
           f"{metres[2] * 1e6:.0f} µm after reloading the fit (force_bias "
           f"{np.round(diag.effects.force_bias, 4)} N); health after the reload {changes}; "
           f"loop in {time.monotonic() - t_start:.0f} s")
     assert "settling" in states and "drift" not in states
-    assert after["state"] == "ok" and after["samples"] - judged >= 0.5 * len(L)
+    assert after["state"] == "ok"
     assert metres[2] < 1.5 * NOISE < 0.5 * metres[1]  # back at the tracker's noise
     st = c.status()
     assert st["model_path"] == str(fitted) and st["health"]["state"] == "ok"

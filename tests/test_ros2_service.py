@@ -336,3 +336,49 @@ def test_serve_options(monkeypatch):
     for bad in (["--ros-domain", "300"], ["--ros-namespace", "9lives"], ["--ros-rate", "0"]):
         with pytest.raises(ValueError):
             options("--ros2", *bad)
+
+
+def test_ros_estimates_carry_the_reloaded_model(service_factory, client_factory, tmp_path):
+    """After a reload (`estimator/reload`) the ROS estimates say the new model's name, as the
+    msgpack ones do, and their geometry is the new robot's (the backbone ends at the
+    msgpack tip of the longer robot)."""
+    from clients.health import query
+    from solver.effects import NOMINAL, Effects
+    from solver.model_file import model_toml
+
+    nominal, fitted = tmp_path / "nominal.toml", tmp_path / "fitted.toml"
+    nominal.write_text(model_toml(P, NOMINAL, "nominal"))
+    longer = P.replace(segment_height=1.1 * P.segment_height)
+    fitted.write_text(model_toml(longer, Effects(cable_friction=0.1), "fitted"))
+    service_factory("--ros2", "--ros-domain", str(DOMAIN), "--ros-namespace", NS,
+                    "--stale-timeout", "60", "--model", str(nominal))
+    client = client_factory()
+    client.wait_ready()
+    peer = RosPeer(client)
+    wait_tokens(client.session, 9)
+    outputs = rt.RosTopics(NS).outputs()
+    diag, backbone = peer.subscribe(*outputs["diagnostics"]), peer.subscribe(*outputs["backbone"])
+    time.sleep(0.5)  # the subscriptions reach the service
+
+    def shown(bend: float) -> tuple[dict, dict, list[float]]:
+        client.send_lengths(command(bend))
+        shape = client.next_shape()
+
+        def of_this(item):
+            return abs(rt.stamp_seconds(item[0].header.stamp) - shape["input_t"]) < 1e-6
+
+        end = next_matching(backbone, of_this)[0].poses[-1].pose.position
+        return shape, rt.diagnostic_values(next_matching(diag, of_this)[0]), [end.x, end.y, end.z]
+    try:
+        shape, values, end = shown(0.4)
+        assert shape["model"] == values["model"] == "nominal"
+        np.testing.assert_allclose(end, shape["tip_position"], atol=1e-12)
+        rel = query(client.session, client.keys.reload, {"model": str(fitted)}, 10.0)
+        assert rel["ok"], rel
+        time.sleep(0.3)  # past the outputs' period
+        shape, values, end = shown(0.6)
+        assert shape["model"] == values["model"] == "nominal+cable_friction"
+        assert shape["tip_position"][2] > 1.05 * P.straight_tip_z * np.cos(0.6)  # the longer robot
+        np.testing.assert_allclose(end, shape["tip_position"], atol=1e-12)
+    finally:
+        peer.close()

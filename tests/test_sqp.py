@@ -118,22 +118,44 @@ def test_estimator_reports_not_converged_within_a_tight_budget():
 
 
 def test_friction_slide_rules_of_the_live_estimator():
-    """With the command still and the tip load rising, the per-hole rule sees the loaded cable
-    slide at the base hole (its stretch grows), the command rule holds the last direction;
-    near the tip anchor the cable barely moves, so there the hauled cable's slide is small."""
-    L = kinematic_command(P, 40)
-    seen = {}
+    """The live estimator's slides follow the replay's rule (`identify.slide_directions` on
+    the converged friction-free equilibria) along a sweep and back; hauling a cable in
+    turns its slide to +1 over a few slip lengths (a reversal is gradual, not a flip); the
+    holes near the tip anchor barely slide; with the command still, a rising load makes
+    the stretched cable slide at the base hole under the per-hole rule, while the command
+    rule holds its direction."""
+    from solver import identify
+
+    sweep = np.concatenate([np.linspace(30, 60, 11), np.linspace(58, 50, 5)])
+    L = np.array([kinematic_command(P, b) for b in sweep])
+    exact = Estimator(P, max_iterations=40, tolerance=1e-10, ok_tolerance=1e-10)
+    free = [exact.update(x) for x in L]
+    replayed = {"holes": identify.slide_directions(L, P, np.array([e.joint_angles for e in free]),
+                                                   np.array([e.tensions for e in free])),
+                "command": identify.slide_directions(L)}
+    loaded = {}
     for rule in ("holes", "command"):
-        est = Estimator(P, Effects(cable_friction=0.1, cable_friction_slide=rule))
-        est.update(kinematic_command(P, 39.9))
-        est.update(L)  # hauled in: cable 3 shortens
+        eff = Effects(cable_friction=0.1, cable_friction_slide=rule)
+        est = Estimator(P, eff)
+        live = []
+        for x in L:
+            est.update(x)
+            live.append(est.slide)
+        s = np.array(live)
+        np.testing.assert_allclose(s, replayed[rule], atol=0.02)
+        assert -np.diff(L[:, 3])[0] > 3 * eff.cable_friction_slip  # ~75 µm a tick
+        base = s[:, 0, 3] if rule == "holes" else s[:, 3]
+        assert base[10] > 0.99 and base[-1] < -0.99  # cable 3 hauled in, then paid out
+        assert -0.99 < base[11] < 0.99  # the reversal passes through the values between
+        for b in np.linspace(52, 60, 5):  # hauled in again
+            est.update(kinematic_command(P, b))
         before = est.slide
         for f in np.linspace(0.0, -1.0, 20):  # a load towards +y straightens: cable 3 stretches
-            est.update(L, np.array([0.0, -f, 0.0]))
-        seen[rule] = (before, est.slide)
-    assert seen["command"][1][3] == seen["command"][0][3] == 1.0
-    assert seen["holes"][0].shape == (2 * P.n_joints - 1, 4)
-    assert seen["holes"][0][0, 3] == 1.0 and seen["holes"][1][0, 3] == -1.0
+            est.update(kinematic_command(P, 60), np.array([0.0, -f, 0.0]))
+        loaded[rule] = (before, est.slide)
+    assert np.abs(replayed["holes"][10, -1, 3]) < 0.5  # the anchor cancels the haul
+    assert loaded["command"][1][3] == loaded["command"][0][3] > 0.99
+    assert loaded["holes"][0][0, 3] > 0.99 and loaded["holes"][1][0, 3] < -0.99
 
 
 def test_model_file_round_trip_with_friction_rule(tmp_path):

@@ -12,7 +12,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..effects import Effects
+from ..identify import inputs_at
+from ..params import RobotParams
 from ..recording import Recording
+from ..sqp import Estimator
+from .registration import map_points
 
 if TYPE_CHECKING:
     from ..identify import Channels
@@ -59,3 +64,49 @@ def estimate_noise(data: Recording, pred: Channels, use_markers: bool, use_tensi
         mk = max(robust_sigma((data.markers - pred.markers).reshape(len(data), -1)), POSITION_FLOOR)
     tn = max(robust_sigma(data.T - pred.tensions), TENSION_MODEL_FLOOR) if use_tensions else None
     return Noise(tip, mk, tn)
+
+
+#: samples per window of `served_accuracy` (the live detector reacts to tens of samples)
+ACCURACY_WINDOW = 25
+#: margin of `served_accuracy` over the worst window
+ACCURACY_MARGIN = 1.2
+
+
+def served_accuracy(
+    data: Recording, params: RobotParams, effects: Effects, nu: np.ndarray, noise: Noise,
+    window: int = ACCURACY_WINDOW, margin: float = ACCURACY_MARGIN,
+) -> tuple[float, float | None]:
+    """(tip, markers) m: the noise levels a fitted model file should state
+    (`[measurement.noise]`), so that the live health watches for a change from what the
+    fitted model achieves rather than from the tracker's noise.
+
+    The model runs as the service runs it: the real-time `Estimator` ticks the recorded
+    inputs (delayed by the model's τ, as the health pairs them) in order, twice (the
+    second pass from the first's state, as a robot runs on); per channel, the worst RMS
+    per coordinate of measured - estimate (in the tracker frame ν) over `window`
+    consecutive samples, times `margin`, never below the tracker's noise `noise`.  Where
+    the fitted model captures the change exactly that is the tracker's noise; where the
+    library's law is simpler than the robot's (friction) it is more, and the misfit is not
+    white: it comes back in the same phase of every sweep, so the worst window, not the
+    mean, is what the detector must accept.
+    """
+    L, F = inputs_at(data, np.arange(len(data)), effects.time_delay)
+    est = Estimator(params, effects)
+    for _ in range(2):
+        ticks = [est.update(L[k], F[k]) for k in range(len(data))]
+
+    def worst(measured: np.ndarray, estimated: np.ndarray, floor: float) -> float:
+        r = (measured - map_points(estimated, nu)).reshape(len(data), -1)
+        seen = np.isfinite(r).any(axis=1)
+        ms = np.nanmean(r[seen] ** 2, axis=1)
+        if not ms.size:
+            return floor
+        width = min(window, ms.size)
+        means = np.convolve(ms, np.ones(width) / width, mode="valid")
+        return max(floor, margin * float(np.sqrt(means.max())))
+
+    tip = worst(data.tip, np.array([e.tip for e in ticks]), noise.tip)
+    markers = None
+    if noise.markers is not None and data.markers is not None:
+        markers = worst(data.markers, np.array([e.markers for e in ticks]), noise.markers)
+    return tip, markers

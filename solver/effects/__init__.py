@@ -17,15 +17,18 @@ from .friction import (
     FRICTION,
     LAWS,
     SLIDE_RULES,
+    SLIP_LENGTH,
     WRAP_SMOOTHING,
     CableFriction,
     FrictionState,
+    advance_slide,
     coulomb_shares,
     friction_factors,
     friction_law,
     hole_count,
+    hole_hauls,
     hole_paths,
-    hole_slides,
+    new_slide_state,
     slide_after,
     smooth_abs,
 )
@@ -47,9 +50,11 @@ def candidates() -> dict[str, Candidate]:
 
 
 __all__ = [
-    "G0", "LAWS", "NOMINAL", "SLIDE_RULES", "UNITS", "WRAP_SMOOTHING", "ZERO_MEAN_OFFSETS",
+    "G0", "LAWS", "NOMINAL", "SLIDE_RULES", "SLIP_LENGTH", "UNITS", "WRAP_SMOOTHING", "ZERO_MEAN_OFFSETS",
     "CableFriction", "Candidate", "Change", "Effect", "Effects", "FrictionState", "SpanLaw",
-    "candidates", "coulomb_shares", "friction_factors", "friction_law", "gravity_from_weights",
-    "hole_count", "hole_paths", "hole_slides", "offsets_of", "register", "slide_after",
+    "advance_slide", "candidates", "coulomb_shares", "friction_factors", "friction_law",
+    "gravity_from_weights",
+    "hole_count", "hole_hauls", "hole_paths", "new_slide_state", "offsets_of",
+    "register", "slide_after",
     "smooth_abs", "unit_of_key",
 ]

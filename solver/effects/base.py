@@ -192,8 +192,15 @@ class Effect:
         """`state` with a caller's known value of `key` (e.g. friction's `slide`)."""
         raise ValueError(f"{self.name} has no state {key!r}")
 
-    def advance(self, model: Model, state: Any, L: np.ndarray) -> None:
-        """Update `state` for a new command L before the tick's solve."""
+    def follows_free_equilibrium(self, effects: Effects) -> bool:
+        """Whether the unit's state follows the model's equilibrium without the unit (then
+        `advance` is given it: friction's slides follow the friction-free path)."""
+        return False
+
+    def advance(self, model: Model, state: Any, L: np.ndarray,
+                free: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """Update `state` for a new command L before the tick's solve; `free`: (θ (n,) rad,
+        tensions (4,) N) of the equilibrium without the units that follow it, for L."""
 
     def settle(self, model: Model, state: Any, geo: Geometry, tensions: np.ndarray) -> None:
         """Update `state` with the tick's equilibrium."""

@@ -24,11 +24,19 @@ Span i lies beyond the holes q <= 2i and carries
 - `both`: both keys set.
 
 How the slide is known is part of the model (key `cable_friction_slide`, `SLIDE_RULES`):
-"holes" finds it at every hole from the command change, the change of the path to that
-hole and of the cable's stretch (`hole_slides`); "command" uses the command change alone,
-one direction per cable.  The slide history is the unit's state (`FrictionState`), kept
-per tick beside the model, not in the solver.  Only the capstan factor depends on θ
-beyond the spans' own terms; the constant law adds diagonal stiffness only.
+"holes" follows every hole, "command" one direction per cable (`advance_slide`, the one
+rule that the live estimator and the diagnosis' replay share).  At hole q the cable
+material moves towards the actuator by h_qj = -ΔL_j + Δx_qj - (l_free + x_qj)·ΔT_j/(k·l_ini)
+(`hole_hauls`), with the path x_q and tensions T of the robot's equilibrium *without*
+friction for the same inputs (the live estimator tracks it beside its own, `Model.free_effects`;
+the replay takes the nominal model's): a reversal of the friction cannot feed back into
+the slides it follows.  The "command" rule takes h_j = -ΔL_j.  The friction reverses over a
+slip length δ (key `cable_friction_slip`, m; Dahl's pre-sliding): s ← σ + (s - σ)·e^(-|h|/δ),
+σ = sign(h), so s runs continuously from -1 to +1 while the cable slides a few δ, and a
+hole that barely moves (near the tip anchor) keeps its direction.  The slide history is
+the unit's state (`FrictionState`), kept per tick beside the model, not in the solver.
+Only the capstan factor depends on θ beyond the spans' own terms; the constant law adds
+diagonal stiffness only.
 """
 
 from __future__ import annotations
@@ -38,15 +46,19 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from ..cables import span_lengths
 from ..params import RobotParams
 from .base import Candidate, Change, Effect, SpanLaw
 
 if TYPE_CHECKING:
     from ..model import Model
-    from ..statics import Geometry
 
 #: how a cable's sliding direction is inferred: from the command and the stretch, or the command
 SLIDE_RULES = ("holes", "command")
+#: slip length δ (m) over which a hole's friction reverses, the default of `cable_friction_slip`
+SLIP_LENGTH = 2e-5
+#: a cable that moves less than this (m) at a hole keeps its direction there when δ = 0
+STILL = 1e-9
 #: |θ| is smoothed as √(θ² + ε²) so the friction term has a continuous Jacobian (rad).
 WRAP_SMOOTHING = 1e-4
 #: friction laws (SPEC §7 `law`)
@@ -63,26 +75,31 @@ def hole_paths(span_lengths: np.ndarray) -> np.ndarray:
     return before[(np.arange(hole_count(span_lengths.shape[0])) + 1) // 2]
 
 
-def hole_slides(
-    p: RobotParams, dL: np.ndarray, x: np.ndarray, dx: np.ndarray, dT: np.ndarray
+def hole_hauls(
+    p: RobotParams, dL: np.ndarray, x: np.ndarray, x_last: np.ndarray, dT: np.ndarray
 ) -> np.ndarray:
-    """How far the cable material moves towards the actuator at every hole (2n-1, 4), m.
+    """How far the cable material moves towards the actuator at every hole (2n-1, 4), m,
+    when the command changes by dL (4,), the path to the holes from x_last to x (2n-1, 4)
+    and the tensions by dT (4,).
 
     The material at hole q sits at ρ_q = C - L + (l_free + x_q)/(1 + ε) along the cable
     (l_free = l_ini - robot length outside the robot, ε = T/(k·l_ini) its strain), so a
     step moves it by Δρ_q ≈ -ΔL + Δx_q - (l_free + x_q)·ΔT/(k·l_ini): the command hauls
     the cable in, a longer path to the hole pulls material through it, stretch lets less
     through.  Near the anchor at the tip the first two cancel and the cable hardly slides.
-    Leading sample axes broadcast: dL, dT (..., 4), x, dx (..., 2n-1, 4).
     """
     free = p.cable_length - p.straight_tip_z
-    return -dL[..., None, :] + dx - (free + x) * (dT / (p.k * p.cable_length))[..., None, :]
+    return -dL[None, :] + (x - x_last) - (free + x) * (dT / (p.k * p.cable_length))[None, :]
 
 
-def slide_after(last: np.ndarray, haul: np.ndarray, threshold: float = 1e-9) -> np.ndarray:
-    """Sliding direction per cable (+1 hauled in, -1 paid out) after a move of `haul` (m):
-    its sign where the cable moved by more than `threshold`, else the last direction."""
-    return np.where(np.abs(haul) > threshold, np.sign(haul), last)
+def slide_after(last: np.ndarray, haul: np.ndarray, slip: float) -> np.ndarray:
+    """Sliding direction s after a move of `haul` (m), +1 hauled in, -1 paid out, from
+    `last`: s = σ + (last - σ)·e^(-|haul|/δ), σ = sign(haul), for slip length δ = `slip`
+    (m); with δ = 0, σ where the cable moved by more than `STILL`, else `last`."""
+    sign = np.sign(haul)
+    if slip <= 0.0:
+        return np.where(np.abs(haul) > STILL, sign, last)
+    return sign + (last - sign) * np.exp(-np.abs(haul) / slip)
 
 
 def smooth_abs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -136,19 +153,46 @@ def friction_law(mu: float, force: float) -> str:
 
 @dataclass
 class FrictionState:
-    """Friction's slide history: the directions (4,) or (2n-1, 4), the last command L (m),
-    the hole paths x_q (2n-1, 4) m and tensions (4,) N of the last estimate, and the last
-    tick's (x, Δx, ΔT) that the "holes" rule reads."""
+    """Friction's slide history: the directions s (4,) or (2n-1, 4), the last command L
+    (m) and, for the "holes" rule, the hole paths x_q (2n-1, 4) m and tensions (4,) N of
+    its friction-free equilibrium."""
 
     slide: np.ndarray
-    last_L: np.ndarray | None
-    holes: tuple[np.ndarray, np.ndarray] | None
-    motion: tuple[np.ndarray, np.ndarray, np.ndarray]
+    last_L: np.ndarray | None = None
+    path: tuple[np.ndarray, np.ndarray] | None = None
 
     def copy(self) -> FrictionState:
         """An independent copy."""
         return FrictionState(self.slide.copy(), None if self.last_L is None else self.last_L.copy(),
-                             self.holes, self.motion)
+                             self.path)
+
+
+def new_slide_state(n_joints: int, rule: str) -> FrictionState:
+    """The slide state before the first command: no direction yet (0), per hole or per cable."""
+    return FrictionState(np.zeros((hole_count(n_joints), 4) if rule == "holes" else 4))
+
+
+def advance_slide(
+    p: RobotParams | None, state: FrictionState, L: np.ndarray, rule: str, slip: float,
+    free: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
+    """Follow command L (4,) m: the slides after the move from the last command, by rule
+    `rule` (`SLIDE_RULES`) and slip length `slip` (m); the "holes" rule reads robot `p` and
+    `free` = (θ (n,) rad, tensions (4,) N), the equilibrium without friction for L.  The
+    live estimator and the diagnosis' replay (`identify.slide_directions`) both step this,
+    one command at a time."""
+    path = None
+    if rule == "holes":
+        if free is None:
+            raise ValueError('the "holes" slide rule needs the friction-free equilibrium')
+        path = (hole_paths(span_lengths(p, free[0])), np.array(free[1], dtype=float))
+    if state.last_L is not None:
+        dL = L - state.last_L
+        haul = -dL if path is None else hole_hauls(p, dL, path[0], state.path[0],
+                                                   path[1] - state.path[1])
+        state.slide = slide_after(state.slide, haul, slip)
+    state.last_L = np.array(L, dtype=float)
+    state.path = path
 
 
 class CableFriction(Effect):
@@ -156,7 +200,8 @@ class CableFriction(Effect):
 
     name = "cable_friction"
     keys: ClassVar[dict[str, Any]] = {
-        "cable_friction": 0.0, "cable_friction_force": 0.0, "cable_friction_slide": SLIDE_RULES[0]}
+        "cable_friction": 0.0, "cable_friction_force": 0.0, "cable_friction_slide": SLIDE_RULES[0],
+        "cable_friction_slip": SLIP_LENGTH}
     has_span_law = True
     stateful = True
     state_keys = ("slide",)
@@ -166,6 +211,11 @@ class CableFriction(Effect):
         if key == "cable_friction_slide":
             if value not in SLIDE_RULES:
                 raise ValueError(f"cable_friction_slide must be one of {SLIDE_RULES}, got {value!r}")
+            return value
+        if key == "cable_friction_slip":
+            value = float(value)
+            if not value >= 0.0 or not np.isfinite(value):
+                raise ValueError(f"cable_friction_slip must be a finite length >= 0 m, got {value!r}")
             return value
         return super().check(key, value)
 
@@ -192,11 +242,7 @@ class CableFriction(Effect):
 
     # -- state -----------------------------------------------------------------------------
     def new_state(self, model: Model) -> FrictionState:
-        holes = hole_count(model.params.n_joints)
-        per_hole = model.effects.cable_friction_slide == "holes"
-        zeros = np.zeros((holes, 4))
-        return FrictionState(np.zeros((holes, 4) if per_hole else 4), None, None,
-                             (zeros, zeros, np.zeros(4)))
+        return new_slide_state(model.params.n_joints, model.effects.cable_friction_slide)
 
     def set_state(self, model: Model, state: FrictionState, key: str, value: Any) -> FrictionState:
         holes = hole_count(model.params.n_joints)
@@ -206,27 +252,15 @@ class CableFriction(Effect):
         state.slide = s
         return state
 
-    def advance(self, model: Model, state: FrictionState, L: np.ndarray) -> None:
-        """Sliding directions from the command change: one per cable ("command" rule) or
-        one per hole ("holes" rule, `hole_slides`, with the path and tension changes of the
-        last tick), each held while its cable stands still there."""
-        if state.last_L is not None:
-            dL = L - state.last_L
-            if model.effects.cable_friction_slide == "command":
-                haul = -dL
-            else:
-                haul = hole_slides(model.params, dL, *state.motion)
-            state.slide = slide_after(state.slide, haul)
-        state.last_L = L.copy()
+    def follows_free_equilibrium(self, effects: Any) -> bool:
+        return self.active(effects) and effects.cable_friction_slide == "holes"
 
-    def settle(self, model: Model, state: FrictionState, geo: Geometry, tensions: np.ndarray) -> None:
-        """Remember the hole paths x_q and tensions of this estimate and their change."""
-        if model.effects.cable_friction_slide != "holes":
-            return
-        x = hole_paths(geo.spans)
-        if state.holes is not None:
-            state.motion = (x, x - state.holes[0], tensions - state.holes[1])
-        state.holes = (x, tensions.copy())
+    def advance(self, model: Model, state: FrictionState, L: np.ndarray,
+                free: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """The slides after command L (`advance_slide`, the model's rule and slip length)."""
+        eff = model.effects
+        advance_slide(model.params, state, L, eff.cable_friction_slide, eff.cable_friction_slip,
+                      free)
 
     def copy_state(self, state: FrictionState) -> FrictionState:
         return state.copy()
