@@ -390,15 +390,16 @@ def cables_crossing_kernel(T_lin, k, step, dg, taut, ends_taut):
     return changed
 
 
-@_kernel(f"float64({_V}, {_V}, {_A}, {_A}, {_A}, {_V}, {_V}, float64, boolean, {_V})")
-def predictor_rhs_kernel(d_now, d_last, dg, J, R, tensions, moments, k, tip_frame, out):
-    """The right-hand side whose H⁻¹ moves the last estimate θ_k onto the equilibrium path
+@_kernel(f"float64({_V}, {_V}, {_A}, {_A}, {_A}, {_V}, {_V}, float64, boolean, {_V}, {_V})")
+def predictor_rhs_kernel(d_now, d_last, dg, J, R, tensions, moments, k, tip_frame, tangent, parabola):
+    """The right-hand sides whose H⁻¹ moves the last estimate θ_k onto the equilibrium path
     at the new inputs (`sqp.Estimator._predicted`), for the inputs u = (L, F/k)'s change
     d_now since the last tick and d_last in it (zeros: unknown).
 
-    When d_now = s·d_last (up to 10 % off that line, 0 < s <= 2) the path is a parabola
-    through θ_(k-1): out = ∂M/∂u·(d_now + s² d_last) + (1 - s²)·M_k and s² is returned (the
-    caller subtracts s²(θ_k - θ_(k-1))); otherwise out = ∂M/∂u·d_now + M_k, 0 returned.
+    tangent = ∂M/∂u·d_now + M_k.  When d_now = s·d_last (up to 10 % off that line,
+    0 < s <= 2) the path may be taken as the parabola through θ_(k-1):
+    parabola = ∂M/∂u·(d_now + s² d_last) + (1 - s²)·M_k, and s² is returned (the caller
+    subtracts s²(θ_k - θ_(k-1))); otherwise 0 is returned and `parabola` is left as it was.
     ∂M/∂u·du = k·(Σ_j ∂l_j/∂θ dL_j over the taut cables (T_j = T_pre + k(l_j - L_j),
     M = -Σ T_j ∂l_j/∂θ) + J·dF), with R·dF for a force in the tip frame: exact for the
     nominal model (friction's factors on the tension are left out: it feeds a predictor)."""
@@ -416,24 +417,37 @@ def predictor_rhs_kernel(d_now, d_last, dg, J, R, tensions, moments, k, tip_fram
             off2 += o * o
         if 0.0 < s <= 2.0 and off2 <= 0.01 * now2:
             s2 = s * s
-    dL = np.empty(4)
-    for j in range(4):
-        dL[j] = d_now[j] + s2 * d_last[j] if tensions[j] > 0.0 else 0.0
-    dF, f = np.empty(3), np.empty(3)
-    for a in range(3):
-        dF[a] = d_now[4 + a] + s2 * d_last[4 + a]
-    for a in range(3):
-        f[a] = dF[a]
-        if tip_frame:
-            f[a] = R[a, 0] * dF[0] + R[a, 1] * dF[1] + R[a, 2] * dF[2]
-    for i in range(out.shape[0]):
-        v = 0.0
+    n = tangent.shape[0]
+    for pass_ in range(2 if s2 > 0.0 else 1):
+        w = s2 if pass_ else 0.0
+        dL, f = np.empty(4), np.empty(3)
         for j in range(4):
-            v += dg[i, j] * dL[j]
+            dL[j] = d_now[j] + w * d_last[j] if tensions[j] > 0.0 else 0.0
         for a in range(3):
-            v += J[i, a] * f[a]
-        out[i] = k * v + (1.0 - s2) * moments[i]
+            f[a] = d_now[4 + a] + w * d_last[4 + a]
+        if tip_frame:
+            f0, f1, f2 = f[0], f[1], f[2]
+            for a in range(3):
+                f[a] = R[a, 0] * f0 + R[a, 1] * f1 + R[a, 2] * f2
+        out = parabola if pass_ else tangent
+        for i in range(n):
+            v = 0.0
+            for j in range(4):
+                v += dg[i, j] * dL[j]
+            for a in range(3):
+                v += J[i, a] * f[a]
+            out[i] = k * v + (1.0 - w) * moments[i]
     return s2
+
+
+@_kernel(f"boolean({_V}, {_V}, {_V})")
+def closer_kernel(a, b, x):
+    """max_i |a_i - x_i| < max_i |b_i - x_i|: whether a is the closer of a, b to x."""
+    da, db = 0.0, 0.0
+    for i in range(x.shape[0]):
+        da = max(da, abs(a[i] - x[i]))
+        db = max(db, abs(b[i] - x[i]))
+    return da < db
 
 
 @dataclass(frozen=True)

@@ -487,6 +487,9 @@ class Estimator:
         self._motion: tuple[np.ndarray, np.ndarray] | None = None  # its change of θ and of the inputs
         self._tangent = None
         self._last_terms = None
+        #: this tick's two predictions (tangent, parabola), when both were made
+        self._predictions: tuple[np.ndarray, np.ndarray] | None = None
+        self._parabola_won = False  # whether the parabola was the closer one at the last tick
         self._radius = self.trust_radius
         self.state = State(self.model)
         if self._free is not None:
@@ -623,6 +626,7 @@ class Estimator:
             self._motion = (theta - last, inputs - self._inputs)
         else:  # no motion to extrapolate after a first or failed tick
             self._motion = None
+        self._judge_predictions(theta)
         self._theta, self._inputs, self._frame = theta, inputs, frame
         self._last_terms = terms
         self._tangent = (self._qp.last_factor() if self.predict and self._qp_solves and not degraded
@@ -641,29 +645,46 @@ class Estimator:
         """The tick's start: the last estimate θ_k moved along the equilibrium path to the new
         inputs u (L, F/k) by its tangent, dθ = H⁻¹ ∂M/∂u du, plus the last estimate's own
         residual H⁻¹M_k, solved with the last tick's factorisation (no new one).  When u
-        moves along the same line as in the last tick (du = s·du_k), the path is taken as a
-        parabola through θ_(k-1) with that tangent at θ_k (`kernels.predictor_rhs_kernel`):
+        moves along the same line as in the last tick (du = s·du_k), the path can be taken
+        as the parabola through θ_(k-1) with that tangent at θ_k
+        (`kernels.predictor_rhs_kernel`):
 
             θ = θ_k + H⁻¹(M_k (1 - s²) + ∂M/∂u (du + s² du_k)) - s² (θ_k - θ_(k-1)),
 
-        O(du³) from the equilibrium where the path is smooth (a secant, O(du²), left a
-        200-joint robot on a 0.2 s sweep 2e-6 of its length off after two iterations)."""
+        O(du³) from the equilibrium where the path is smooth; it is the start when it came
+        closer than the tangent to the last tick's estimate (not so on the first ticks from
+        rest of a long robot, where the path is far from any parabola).  (A secant, O(du²),
+        left a 200-joint robot on a 0.2 s sweep 2e-6 of its length off after two iterations.)"""
+        self._predictions = None
         if self._tangent is None or self._inputs is None or frame != self._frame:
             return theta
         geo, terms = self._geometry, self._last_terms
         d_theta, d_last = (None, _NO_MOTION) if self._motion is None else self._motion
-        rhs = np.empty(theta.shape[0])
+        n = theta.shape[0]
+        rhs_tangent, rhs_parabola = np.empty(n), np.empty(n)
         s2 = kernels.predictor_rhs_kernel(
             inputs - self._inputs, d_last, np.ascontiguousarray(geo.dg),
             np.ascontiguousarray(geo.tip_jacobian), np.ascontiguousarray(geo.frames.tip_rotation),
-            terms.tensions, terms.moments, self.params.k, frame == "tip", rhs)
-        predicted = theta + self._tangent(rhs)
+            terms.tensions, terms.moments, self.params.k, frame == "tip", rhs_tangent, rhs_parabola)
+        predicted = theta + self._tangent(rhs_tangent)
         if s2:
-            predicted -= s2 * d_theta
+            parabola = theta + self._tangent(rhs_parabola) - s2 * d_theta
+            self._predictions = (predicted, parabola)
+            if self._parabola_won:
+                predicted = parabola
         if not np.isfinite(predicted).all():
             return theta
         lim = self.params.joint_limit
         return np.minimum(np.maximum(predicted, -lim), lim)  # np.clip, cheaper
+
+    def _judge_predictions(self, theta: np.ndarray) -> None:
+        """Remember whether the parabola came closer to this tick's estimate θ than the
+        tangent (max |Δθ|): the next tick starts from the parabola only then."""
+        if self._predictions is None:
+            self._parabola_won = False
+            return
+        tangent, parabola = self._predictions
+        self._parabola_won = bool(kernels.closer_kernel(parabola, tangent, np.ascontiguousarray(theta)))
 
     def _iterate(
         self, theta: np.ndarray, L: np.ndarray, F: np.ndarray, frame: str, budget: int, tol: float

@@ -323,12 +323,12 @@ def test_predictor_input_derivative_matches_finite_differences(frame, slack):
     for i in range(7):
         du = np.zeros(7)
         du[i] = 1.0
-        rhs = np.empty(p.n_joints)
+        rhs, unused = np.empty(p.n_joints), np.full(p.n_joints, np.nan)
         s2 = kernels.predictor_rhs_kernel(
             du, np.zeros(7), np.ascontiguousarray(geo.dg), np.ascontiguousarray(geo.tip_jacobian),
             np.ascontiguousarray(geo.frames.tip_rotation), tensions, np.zeros(p.n_joints), p.k,
-            frame == "tip", rhs)
-        assert s2 == 0.0
+            frame == "tip", rhs, unused)
+        assert s2 == 0.0 and np.isnan(unused).all()
         h = 1e-7 if i < 4 else 1e-7 / p.k * 1e3
         up, down = u.copy(), u.copy()
         up[i] += h
@@ -338,23 +338,42 @@ def test_predictor_input_derivative_matches_finite_differences(frame, slack):
         assert np.abs(rhs - fd).max() <= 1e-6 * max(np.abs(fd).max(), np.abs(M0).max())
 
 
-def test_predictor_follows_a_parabola_along_a_line_of_inputs():
-    """Inputs moving along one line: the parabola through the last two estimates with the
-    tangent at the last (weight s² returned) is the start, s = |du| / |du_k|; off that line
-    (by more than 10 %) or backwards, the tangent alone (0 returned)."""
+def test_predictor_offers_a_parabola_along_a_line_of_inputs():
+    """Inputs moving along one line (du = s·du_k): besides the tangent's right-hand side,
+    the parabola's, ∂M/∂u (du + s² du_k) + (1 - s²) M_k, with s² returned; off that line
+    (by more than 10 %), backwards or faster than 2x, the tangent alone (0 returned)."""
     p = RobotParams()
     geo = configuration_terms(p, np.full(p.n_joints, 0.1))
-    args = (np.ascontiguousarray(geo.dg), np.ascontiguousarray(geo.tip_jacobian),
-            np.ascontiguousarray(geo.frames.tip_rotation), np.ones(4), np.zeros(p.n_joints), p.k, False)
     rng = np.random.default_rng(4)
+    moments = rng.normal(size=p.n_joints)
+    args = (np.ascontiguousarray(geo.dg), np.ascontiguousarray(geo.tip_jacobian),
+            np.ascontiguousarray(geo.frames.tip_rotation), np.ones(4), moments, p.k, False)
     d_last = rng.normal(size=7)
     side = rng.normal(size=7)
     side -= (side @ d_last) / (d_last @ d_last) * d_last
     side *= 0.5 * np.linalg.norm(d_last) / np.linalg.norm(side)
+    n = p.n_joints
+
+    def derivative(du):  # ∂M/∂u·du: the tangent's right-hand side without the residual
+        out, unused = np.empty(n), np.empty(n)
+        kernels.predictor_rhs_kernel(du, np.zeros(7), *args, out, unused)
+        return out - moments
+
     for d_now, expected in ((1.5 * d_last, 2.25), (d_last + 0.05 * side, 1.0), (2.5 * d_last, 0.0),
                             (-d_last, 0.0), (d_last + side, 0.0)):
-        rhs = np.empty(p.n_joints)
-        assert kernels.predictor_rhs_kernel(d_now, d_last, *args, rhs) == pytest.approx(expected)
+        tangent, parabola = np.empty(n), np.full(n, np.nan)
+        s2 = kernels.predictor_rhs_kernel(d_now, d_last, *args, tangent, parabola)
+        assert s2 == pytest.approx(expected, rel=1e-3)
+        np.testing.assert_allclose(tangent, derivative(d_now) + moments, rtol=1e-12, atol=1e-12)
+        if s2:
+            np.testing.assert_allclose(parabola, derivative(d_now + s2 * d_last) + (1 - s2) * moments,
+                                       rtol=1e-12, atol=1e-12)
+        else:
+            assert np.isnan(parabola).all()
+    # the parabola is the next start only when it came closer (max |Δθ|) than the tangent
+    x = np.zeros(3)
+    assert kernels.closer_kernel(np.array([0.1, -0.1, 0.0]), np.array([0.0, 0.2, 0.0]), x)
+    assert not kernels.closer_kernel(np.array([0.3, 0.0, 0.0]), np.array([0.0, -0.2, 0.1]), x)
 
 
 def fast_sweep(p, ticks, period=0.2):
