@@ -292,10 +292,9 @@ def replay(
     d_tip = np.zeros((N, 3, P)) if jacobian else None
     d_tens = np.zeros((N, 4, P)) if jacobian else None
     d_marks = np.zeros((N, n, 3, P)) if jacobian and want_markers else None
-    # the real-time estimator's solver, iterated to convergence: continuation from sample to sample,
-    # on the dense reference step from the last estimate, as the diagnosis was validated (with the
-    # structured step, the predictor and the tip test the friction-from-tips fit of
-    # tests/test_diagnose.py moved from mu 0.15 to 0.11: open)
+    # the real-time estimator's solver, iterated to convergence: continuation from sample to sample
+    # on its default step (the friction fits are those of the dense reference step and no
+    # predictor since live and replay follow one slide rule: tests/test_effects.py)
     est: Estimator | None = None  # made when first needed
     # a non-conservative model (friction) is solved by Newton from the warm start, and by the
     # SQP where Newton gives up (`newton_equilibrium`)
@@ -313,8 +312,7 @@ def replay(
         if found is None:
             if est is None:
                 est = Estimator(q, var.effects, max_iterations=REPLAY_ITERATIONS,
-                                tolerance=MOMENT_TOLERANCE, ok_tolerance=MOMENT_TOLERANCE, step="dense",
-                                tip_tolerance=np.inf, predict=False)
+                                tolerance=MOMENT_TOLERANCE, ok_tolerance=MOMENT_TOLERANCE)
             if start is not None and (theta_start is not None or newton_state is not None):
                 est.reset(start)
             est.update(L, F, slide=s)

@@ -209,6 +209,26 @@ def short_recording() -> Recording:
     return Recording(t, L, F, tip, T=np.zeros((t.size, 4)), markers=np.zeros((t.size, N, 3)))
 
 
+@pytest.mark.parametrize(("name", "values"), [("cable_friction", 0.15), ("cable_friction_constant", 0.5)])
+def test_replay_is_the_dense_reference_solve_with_friction(name, values):
+    """The diagnosis' replay of a friction model (per-hole slides, a reversal, a rising
+    load) on the estimator's default step, with its predictor and tip test, gives the
+    equilibria of the dense reference step without them: a friction fit does not depend on
+    the step (it did while live and replay paired the slides differently)."""
+    data = short_recording()
+    idx = np.arange(len(data))
+    nominal = identify.replay(P, (), np.zeros(0), data, idx, identify.slide_directions(data.L)).channels
+    slide = identify.slide_directions(data.L, P, nominal.theta, nominal.tensions)
+    assert np.ptp(slide[:, 0], axis=0).max() > 1.5  # a reversal at the base holes
+    got = identify.replay(P, (name,), np.array([values]), data, idx, slide).channels
+    model = identify.build(P, (name,), np.array([values]))
+    ref = Estimator(model.params, model.effects, max_iterations=200, tolerance=1e-11,
+                    ok_tolerance=1e-11, step="dense", tip_tolerance=np.inf, predict=False)
+    tips = np.array([ref.update(data.L[k], data.F[k], slide=slide[k]).tip for k in idx])
+    np.testing.assert_allclose(got.tip, tips, atol=1e-8)
+    assert np.abs(got.tip - nominal.tip).max() > 1e-4  # the friction moved the tip
+
+
 @pytest.mark.parametrize(("name", "values"), [
     ("cable_offset", np.array([1e-4, -5e-5, 2e-5])),
     ("joint_stiffness_per_joint", np.asarray(PER_JOINT)),
