@@ -10,7 +10,8 @@ then from this process
    whose input_seq names it (one perf_counter clock, so no clock offsets).
 
 It prints p50/p90/p99/max (µs), throughput, dropped (the service's conflation count)
-and lost counts, and p50 / ping p50 ("ratio") and (p50 - ping p50) / ping p50 ("added").
+and lost counts, and each percentile against the same percentile of the ping: p50 / ping
+p50 ("p50 ×") and p99 / ping p99 ("p99 ×").
 A second table splits each latency into its legs from the timestamps the messages carry
 (both processes read the same wall clock): "out" from the command's t to the start of its
 solve (the hop in, decoding, any wait behind the previous tick), "solve" (the estimate's
@@ -181,14 +182,14 @@ def format_table(ping: dict[str, float], rows: list[dict[str, Any]]) -> str:
              "",
              f"{'rate Hz':>8} {'sent':>6} {'estim.':>6} {'dropped':>7} {'lost':>5} "
              f"{'thru Hz':>8} {'p50 µs':>7} {'p90 µs':>7} {'p99 µs':>7} {'max µs':>8} "
-             f"{'ratio':>6} {'added':>6}"]
+             f"{'p50 ×':>6} {'p99 ×':>6}"]
     for r in rows:
-        ratio = r["p50"] / ping["p50"]
         lines.append(
             f"{r['rate']:>8.0f} {r['sent']:>6d} {r['estimated']:>6d} {r['dropped']:>7d} "
             f"{r['lost']:>5d} {r['throughput']:>8.0f} {r['p50'] * us:>7.0f} {r['p90'] * us:>7.0f} "
-            f"{r['p99'] * us:>7.0f} {r['max'] * us:>8.0f} {ratio:>6.2f} {ratio - 1:>6.2f}")
-    lines += ["ratio = p50 / ping p50; added = (p50 - ping p50) / ping p50", "",
+            f"{r['p99'] * us:>7.0f} {r['max'] * us:>8.0f} {r['p50'] / ping['p50']:>6.2f} "
+            f"{r['p99'] / ping['p99']:>6.2f}")
+    lines += ["p50 × = p50 / ping p50; p99 × = p99 / ping p99 (the #11 targets: ≤ 1.5 and ≤ 2)", "",
               "legs of the latency, p50 / p99 µs (out: hop in + wait; back: hop back + callback)",
               f"{'rate Hz':>8} " + " ".join(f"{name:>15}" for name in LEGS)]
     for r in rows:

@@ -150,3 +150,20 @@ def test_bench_latency_measures_the_service_and_splits_its_legs(tmp_path: Path) 
     assert all(legs[k]["p50"] > 0 for k in ("out", "solve", "back"))
     # the legs are parts of one path: their medians cannot add up to more than the whole's p90
     assert sum(legs[k]["p50"] for k in ("out", "solve", "back")) < row["p90"]
+
+
+def test_bench_latency_drives_the_long_robot_with_a_tracker(tmp_path: Path) -> None:
+    """`hrm bench latency --robot-toml examples/long.toml --measure`: the service runs the
+    200-joint robot, the client sends that robot's commands and 200-marker measurements,
+    and the live health judges them (not timed)."""
+    out = tmp_path / "bench.json"
+    run = subprocess.run(
+        [sys.executable, "-m", "clients.cli", "bench", "latency", "--rates", "200",
+         "--duration", "0.5", "--pings", "50", "--port", str(free_port()), "--json", str(out),
+         "--robot-toml", "examples/long.toml", "--measure"],
+        capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert run.returncode == 0, run.stderr
+    assert "200 joints" in run.stdout and "p99 ×" in run.stdout
+    (row,) = json.loads(out.read_text())["rates"]
+    assert row["estimated"] >= 90
+    assert row["health"]["samples"] > 0
