@@ -19,6 +19,7 @@ from ..params import RobotParams
 from ..recording import Recording
 from .noise import Noise
 from .registration import kabsch, map_derivatives, map_points, registration_jacobian
+from .workers import run_all
 
 #: registration parameters
 N_REG = 6
@@ -214,3 +215,23 @@ def fit(
         int(valid[held].sum()), float(tip_err[use].mean()) if use.any() else float("nan"),
         iterations, rep.channels, r, _confounded(names, A),
     )
+
+
+@dataclass(frozen=True)
+class Job:
+    """One `fit` of a batch: the effects, the start of π (None: nominal), of ν (None: the
+    weighted Kabsch fit) and of the equilibria (None: continuation)."""
+
+    names: tuple[str, ...]
+    start: np.ndarray | None = None
+    registration: np.ndarray | None = None
+    theta_start: np.ndarray | None = None
+
+
+def fit_all(
+    p: RobotParams, jobs: Sequence[Job], data: Recording, idx: np.ndarray, train: np.ndarray,
+    slide: np.ndarray, noise: Noise, progress: Callable[[int], None] | None = None,
+) -> list[Fit]:
+    """`fit` of every job, in the jobs' order, side by side in `workers.run_all`."""
+    return run_all(fit, [((p, j.names, data, idx, train, slide, noise, j.start, j.registration),
+                          {"theta_start": j.theta_start}) for j in jobs], progress)

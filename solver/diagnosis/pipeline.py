@@ -30,6 +30,7 @@ from .noise import Noise, estimate_noise, robust_sigma
 from .outliers import point_outliers
 from .select import Selection, friction_law, select_effects
 from .stages import Stages
+from .workers import run_all
 
 #: smallest position noise (m) the outlier test assumes: no tracker resolves better
 OUTLIER_SIGMA_FLOOR = 1e-6
@@ -182,9 +183,10 @@ def diagnose(
     base_nu = sel.baseline.registration
     chain_held = [heldout_tip_error(clean, mapped(nominal, base_nu), held)]
     fitted = nominal
-    for step in sel.steps:
-        fitted = replay(p, step.names, step.values, clean, every, slide, False, use_m, progress,
-                        nominal.theta).channels
+    for step, rep in zip(sel.steps, run_all(replay, [
+            ((p, step.names, step.values, clean, every, slide, False, use_m), {"theta_start": nominal.theta})
+            for step in sel.steps], progress), strict=True):
+        fitted = rep.channels
         chain_held.append(heldout_tip_error(clean, mapped(fitted, step.registration), held))
     stages.done("full replays of the accepted models")
     diag = Diagnosis(noise, nominal, fitted, base_nu, final.registration, final.registration_std,

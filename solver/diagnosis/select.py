@@ -17,7 +17,7 @@ import numpy as np
 from ..identify import SPECS, nominal_values, values_of
 from ..params import RobotParams
 from ..recording import Recording
-from .fit import Fit, fit
+from .fit import Fit, Job, fit, fit_all
 from .inverse_statics import explain_residual
 from .locate import diverging_joint, offset_cable
 from .noise import Noise
@@ -213,14 +213,12 @@ def select_effects(
     while len(steps) < max_effects and current.held_rms > explained_rms:
         where = located(p, data, idx, train, current, slide, noise) if any(
             SPECS[n].located for n in candidates) else set()
-        trials = []
-        for name in pool:
-            if _excluded(name, current.names) or SPECS[name].located not in (None, *where):
-                continue
-            start = np.concatenate([current.values, nominal_values(p, [name])])
-            trials.append(fit(p, (*current.names, name), data, idx, train, slide, noise, start,
-                              current.registration, progress=progress,
-                              theta_start=current.channels.theta))
+        trials = fit_all(p, [
+            Job((*current.names, name), np.concatenate([current.values, nominal_values(p, [name])]),
+                current.registration, current.channels.theta)
+            for name in pool
+            if not _excluded(name, current.names) and SPECS[name].located in (None, *where)],
+            data, idx, train, slide, noise, progress)
         if not trials:
             break
         trials.sort(key=lambda f: f.bic)

@@ -1,0 +1,106 @@
+"""The diagnosis's faster paths give the fits of the plain ones: a friction model's replay
+(Newton on the full K) lands on the SQP's equilibria, and fits run in worker processes are
+the fits run one after another."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solver import identify
+from solver.cables import cable_lengths
+from solver.diagnosis import workers
+from solver.diagnosis.fit import Job, fit, fit_all
+from solver.diagnosis.noise import Noise
+from solver.generate import paper_protocol, simulate, truth_from_effects
+from solver.model import State
+from solver.params import RobotParams
+from solver.recording import Recording
+from solver.sqp import Estimator
+
+P = RobotParams()
+SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
+
+
+@pytest.fixture(scope="module")
+def recording() -> Recording:
+    sim = simulate(P, truth_from_effects({"cable_friction": 0.1, "force_bias": [0.0, 0.03, 0.0]}),
+                   SCHEDULE, dt=0.3, seed=2)
+    return Recording.of(sim)
+
+
+def sqp_equilibria(names, values, data, slide, theta_start) -> np.ndarray:
+    """θ per sample by the real-time estimator's SQP alone, iterated to the replay's tolerance."""
+    model = identify.build(P, names, values)
+    L, F = identify.inputs_at(data, np.arange(len(data)), model.effects.time_delay)
+    est = Estimator(model.params, model.effects, max_iterations=200, tolerance=identify.MOMENT_TOLERANCE,
+                    ok_tolerance=identify.MOMENT_TOLERANCE, step="dense", tip_tolerance=np.inf,
+                    predict=False)
+    out = []
+    for k in range(len(data)):
+        est.reset(theta_start[k])
+        e = est.update(L[k], F[k], slide=slide[k])
+        assert e.status == "ok"
+        out.append(e.joint_angles)
+    return np.array(out)
+
+
+def test_a_friction_replay_lands_on_the_sqp_equilibria(recording):
+    data = recording
+    every = np.arange(len(data))
+    nominal = identify.replay(P, (), np.zeros(0), data, every, identify.slide_directions(data.L)).channels
+    slide = identify.slide_directions(data.L, P, nominal.theta, nominal.tensions)
+    names, values = ("force_bias", "cable_friction"), np.array([0.0, 0.03, 0.0, 0.1])
+    assert not identify.build(P, names, values).conservative  # the Newton path
+    rep = identify.replay(P, names, values, data, every, slide, False, True, None, nominal.theta)
+    theta = sqp_equilibria(names, values, data, slide, nominal.theta)
+    assert np.abs(rep.channels.theta - nominal.theta).max() > 1e-3  # the model moved the shape
+    np.testing.assert_allclose(rep.channels.theta, theta, rtol=0, atol=1e-8)
+
+
+def test_newton_converges_from_near_and_gives_up_from_far():
+    """From near the straight equilibrium of straight commands Newton lands on it; from a
+    start whose step exceeds the Newton radius it leaves the sample to the SQP (None)."""
+    model = identify.build(P, ("cable_friction",), np.array([0.1]))
+    state = State(model)
+    state.set(slide=np.ones((2 * P.n_joints - 1, 4)))
+    L = cable_lengths(P, np.zeros(P.n_joints))
+    config = identify.configurations(P)
+    near = identify.newton_equilibrium(model, state, L, np.zeros(3), np.full(P.n_joints, 1e-3), config)
+    assert near is not None
+    geo, terms = near
+    assert np.abs(terms.moments).max() <= identify.MOMENT_TOLERANCE
+    assert np.abs(geo.theta).max() < 1e-6
+    far = np.full(P.n_joints, 0.5)
+    assert identify.newton_equilibrium(model, state, L, np.zeros(3), far, config) is None
+
+
+def test_fits_in_workers_are_the_fits_one_after_another(recording, monkeypatch):
+    data = recording
+    idx = np.arange(0, len(data), 2)
+    train = np.arange(idx.size) % 4 != 0
+    slide = identify.slide_directions(data.L)
+    noise = Noise(1e-4, None, None)
+    jobs = [Job(("force_bias",)), Job(("cable_friction",)), Job(("pretension",))]
+    monkeypatch.setenv(workers.WORKERS_VARIABLE, "2")
+    if workers.workers() < 2:
+        pytest.skip("one CPU: no workers to compare with")
+    solves: list[int] = []
+    side_by_side = fit_all(P, jobs, data, idx, train, slide, noise, solves.append)
+    monkeypatch.setenv(workers.WORKERS_VARIABLE, "1")
+    counted: list[int] = []
+    one_by_one = [fit(P, j.names, data, idx, train, slide, noise, progress=counted.append) for j in jobs]
+    assert sum(solves) == sum(counted) > 0  # the workers' progress is passed on
+    for a, b in zip(side_by_side, one_by_one, strict=True):
+        assert a.names == b.names
+        np.testing.assert_array_equal(a.values, b.values)
+        np.testing.assert_array_equal(a.registration, b.registration)
+        assert a.sse_train == b.sse_train and a.sse_held == b.sse_held
+
+
+def test_the_number_of_workers_is_checked(monkeypatch):
+    monkeypatch.setenv(workers.WORKERS_VARIABLE, "two")
+    with pytest.raises(ValueError, match=workers.WORKERS_VARIABLE):
+        workers.workers()
+    monkeypatch.setenv(workers.WORKERS_VARIABLE, "0")
+    assert workers.workers() == 1
