@@ -35,6 +35,7 @@ from .effects import (
     advance_slide,
     candidates,
     new_slide_state,
+    unit_of_key,
 )
 from .kinematics import cross
 from .model import Model, State
@@ -220,6 +221,29 @@ def newton_equilibrium(
     return None
 
 
+def joint_terms_only(model: Model, other: Model) -> bool:
+    """True when `other` differs from `model` only in values of effect units that add a
+    moment at each joint and touch neither the inputs, the cables nor a state (a joint
+    stiffness): M changes by their joint terms alone and the tensions not at all."""
+    if other.params != model.params:
+        return False
+    a, b = model.effects.values, other.effects.values
+    for key in a.keys() | b.keys():
+        if a.get(key) != b.get(key):
+            unit = unit_of_key(key)
+            if not unit.has_joint_terms or unit.transforms_inputs or unit.has_span_law or unit.stateful:
+                return False
+    return True
+
+
+def joint_moments(model: Model, geo: Geometry) -> np.ndarray:
+    """The moments (n,) N·m of the model's joint-term units at the configuration `geo`."""
+    M = np.zeros(geo.theta.shape)
+    for unit in model.joint_units:
+        M += unit.joint_terms(model, geo, False)[0]
+    return M
+
+
 @dataclass
 class Channels:
     """What the model predicts per sample: tip (N,3), markers (N,n,3), tensions (N,4), θ (N,n)."""
@@ -275,8 +299,9 @@ def replay(
     n, N, P = q.n_joints, idx.shape[0], values.shape[0]
     L_all, F_all = inputs_at(data, idx, var.effects.time_delay)
     # the bumped models for ∂M/∂π, ∂T/∂π by finite differences: model, its state, recorded
-    # inputs, step, whether it shares the configuration terms of `var`
-    bumped: list[tuple[Model, State, np.ndarray, np.ndarray, float, bool]] = []
+    # inputs, step, whether it shares the configuration terms of `var`, whether it differs
+    # in joint terms alone (then only those are differenced)
+    bumped: list[tuple[Model, State, np.ndarray, np.ndarray, float, bool, bool]] = []
     if jacobian:
         steps = np.concatenate([SPECS[nm].steps_for(p.n_joints) for nm in names])
         for a in range(P):
@@ -284,7 +309,8 @@ def replay(
             v2[a] += steps[a]
             var2 = build(p, names, v2)
             L2, F2 = inputs_at(data, idx, var2.effects.time_delay)
-            bumped.append((var2, State(var2), L2, F2, steps[a], shares_geometry(q, var2.params)))
+            bumped.append((var2, State(var2), L2, F2, steps[a], shares_geometry(q, var2.params),
+                           joint_terms_only(var, var2)))
     tip = np.empty((N, 3))
     tens = np.empty((N, 4))
     thetas = np.empty((N, n))
@@ -327,7 +353,14 @@ def replay(
         if jacobian:
             dM = np.empty((n, P))
             dT = np.empty((4, P))
-            for a, (var2, state2, L2, F2, h, same) in enumerate(bumped):
+            base_joint = None
+            for a, (var2, state2, L2, F2, h, same, joint_only) in enumerate(bumped):
+                if joint_only:
+                    if base_joint is None:
+                        base_joint = joint_moments(var, geo)
+                    dM[:, a] = (joint_moments(var2, geo) - base_joint) / h
+                    dT[:, a] = 0.0
+                    continue
                 geo2 = geo if same else configuration_terms(var2.params, theta)
                 state2.set(slide=s)
                 t2 = combine_terms(var2, geo2, *var2.inputs(L2[k], F2[k]), "base", state2,

@@ -13,6 +13,7 @@ from solver.diagnosis import workers
 from solver.diagnosis.fit import Job, fit, fit_all
 from solver.diagnosis.noise import Noise
 from solver.generate import paper_protocol, simulate, truth_from_effects
+from solver.kinematics import kinematic_angles
 from solver.model import State
 from solver.params import RobotParams
 from solver.recording import Recording
@@ -104,3 +105,35 @@ def test_the_number_of_workers_is_checked(monkeypatch):
         workers.workers()
     monkeypatch.setenv(workers.WORKERS_VARIABLE, "0")
     assert workers.workers() == 1
+
+
+def test_a_joint_stiffness_is_differenced_in_its_joint_terms_alone():
+    """On a friction model a bump of a joint stiffness changes the joint terms only (so the
+    replay differences those), a bump of μ or of the force bias does not; the replay's
+    sensitivities match central differences of replays either way."""
+    n = P.n_joints
+    names = ("cable_friction", "joint_stiffness_per_joint", "force_bias")
+    values = np.concatenate([[0.1], np.linspace(0.005, 0.02, n), [0.0, 0.02, 0.0]])
+    base = identify.build(P, names, values)
+    for a, expected in ((0, False), (1, True), (n, True), (n + 1, False)):
+        bumped = values.copy()
+        bumped[a] += 1e-3
+        assert identify.joint_terms_only(base, identify.build(P, names, bumped)) is expected
+    t = np.arange(0.0, 2.0, 0.1)
+    bend = np.deg2rad(60) * np.sin(np.pi * t / 2.0)
+    L = np.array([cable_lengths(P, kinematic_angles(P, b, 0.3 * b)) for b in bend])
+    F = np.column_stack([np.zeros_like(t), 0.2 * t, np.zeros_like(t)])
+    data = Recording(t, L, F, np.zeros((t.size, 3)), T=np.zeros((t.size, 4)))
+    idx = np.arange(len(data))
+    slide = identify.slide_directions(data.L)
+    rep = identify.replay(P, names, values, data, idx, slide, True)
+    steps = np.concatenate([identify.SPECS[nm].steps_for(n) for nm in names]) * 10
+    for a in (0, 1, n, n + 2):
+        e = np.zeros_like(values)
+        e[a] = steps[a]
+        hi = identify.replay(P, names, values + e, data, idx, slide).channels
+        lo = identify.replay(P, names, values - e, data, idx, slide).channels
+        for got, up, down in [(rep.d_tip[..., a], hi.tip, lo.tip),
+                              (rep.d_tensions[..., a], hi.tensions, lo.tensions)]:
+            fd = (up - down) / (2 * steps[a])
+            assert np.abs(got - fd).max() <= 1e-3 * np.abs(fd).max() + 1e-9

@@ -220,12 +220,14 @@ def fit(
 @dataclass(frozen=True)
 class Job:
     """One `fit` of a batch: the effects, the start of π (None: nominal), of ν (None: the
-    weighted Kabsch fit) and of the equilibria (None: continuation)."""
+    weighted Kabsch fit) and of the equilibria (None: continuation), and the slide
+    directions when they are not the batch's."""
 
     names: tuple[str, ...]
     start: np.ndarray | None = None
     registration: np.ndarray | None = None
     theta_start: np.ndarray | None = None
+    slide: np.ndarray | None = None
 
 
 def fit_all(
@@ -233,5 +235,6 @@ def fit_all(
     slide: np.ndarray, noise: Noise, progress: Callable[[int], None] | None = None,
 ) -> list[Fit]:
     """`fit` of every job, in the jobs' order, side by side in `workers.run_all`."""
-    return run_all(fit, [((p, j.names, data, idx, train, slide, noise, j.start, j.registration),
-                          {"theta_start": j.theta_start}) for j in jobs], progress)
+    return run_all(fit, [((p, j.names, data, idx, train, slide if j.slide is None else j.slide, noise,
+                           j.start, j.registration), {"theta_start": j.theta_start}) for j in jobs],
+                   progress)

@@ -280,11 +280,17 @@ def refit(
 ) -> Fit:
     """Fit `names`, starting from the values `like` has for them (nominal otherwise), its
     registration and its equilibria."""
+    job = refit_job(p, names, like)
+    return fit(p, job.names, data, idx, train, slide, noise, job.start, job.registration,
+               progress=progress, theta_start=job.theta_start)
+
+
+def refit_job(p: RobotParams, names: Sequence[str], like: Fit, slide: np.ndarray | None = None) -> Job:
+    """The `refit` of `names` like `like` as a `Job` (for `fit_all`), with its own `slide`."""
     start = np.concatenate([
         values_of(like.names, like.values, n) if n in like.names else nominal_values(p, [n])
         for n in names]) if names else np.zeros(0)
-    return fit(p, names, data, idx, train, slide, noise, start, like.registration,
-               progress=progress, theta_start=like.channels.theta)
+    return Job(tuple(names), start, like.registration, like.channels.theta, slide)
 
 
 def chain(
@@ -292,8 +298,8 @@ def chain(
     noise: Noise, final: Fit, progress: Callable[[int], None] | None,
 ) -> list[Fit]:
     """The nested fits names[:1], names[:2], ... ending in `final` (for the evidence)."""
-    return [*(refit(p, final.names[:i], data, idx, train, slide, noise, final, progress)
-              for i in range(1, len(final.names))), final]
+    return [*fit_all(p, [refit_job(p, final.names[:i], final) for i in range(1, len(final.names))],
+                     data, idx, train, slide, noise, progress), final]
 
 
 def _prune(
@@ -378,12 +384,11 @@ def friction_law(
     def names_of(law: str) -> tuple[str, ...]:
         return (*rest[:k], *FRICTION_LAWS[law], *rest[k:])
 
-    fits: dict[tuple[str, str], Fit] = {}
-    for law in ("capstan", "constant"):
-        for rule in rules:
-            names = names_of(law)
-            fits[law, rule] = final if (names == final.names and rule == rules[0]) else refit(
-                p, names, data, idx, train, slides[rule], noise, final, progress)
+    combos = [(law, rule) for law in ("capstan", "constant") for rule in rules]
+    todo = [c for c in combos if not (names_of(c[0]) == final.names and c[1] == rules[0])]
+    done = dict(zip(todo, fit_all(p, [refit_job(p, names_of(law), final, slides[rule]) for law, rule in todo],
+                                  data, idx, train, slides[rules[0]], noise, progress), strict=True))
+    fits = {c: done.get(c, final) for c in combos}
 
     def rule_of(law: str) -> str:
         other = min(rules[1:], key=lambda r: fits[law, r].bic, default=rules[0])
