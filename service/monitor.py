@@ -223,13 +223,13 @@ class LiveHealth:
             a, b = idx
             est = interpolate(self._entry(snap[a]), self._entry(snap[b]), t,
                               self._entry(snap[a - 1]) if a == b and a > 0 else None)
+            if times[b] - times[a] > max_gap:
+                self.gaps += 1  # between estimates of conflated commands: interpolation
+                continue  # error, not the model's, and no command to capture
             self.ring.add(obs.t, est.L, est.F, obs.tip, obs.markers, est.T)
             if snap[a][1].status != "ok" or snap[b][1].status != "ok":
                 self.unconverged += 1  # the solver's lag behind a step, not the model's
                 continue
-            if times[b] - times[a] > max_gap:
-                self.gaps += 1  # between estimates of conflated commands: interpolation
-                continue  # error, not the model's
             r = residuals(obs.tip, obs.markers, est, self.registration)
             event = self.detector.update(obs.t, r, est)
             self._shown = (snap[b][6], obs.t)

@@ -230,3 +230,32 @@ def test_status_and_health_lines_say_state_channel_and_location() -> None:
           "latency": {}, "health": mon.report()}
     assert "health: drift on tip" in summary_line(st)
     assert [parse_seconds(x) for x in ("30s", "2m", "500ms", "4")] == [30.0, 120.0, 0.5, 4.0]
+
+
+def test_served_accuracy_is_the_noise_for_a_right_model_and_the_worst_window_otherwise():
+    """What `hrm diagnose --model-out` states as the model's noise: the tracker noise when
+    the model is the robot's (the served estimates leave only noise), and the worst 25-sample
+    window × 1.2 of what a wrong model leaves; the registration maps the served estimate
+    into the tracker frame first."""
+    from clients.sim import trajectory
+    from clients.sim_truth import measured_run
+    from solver.diagnosis.noise import Noise, served_accuracy
+    from solver.effects import NOMINAL, Effects
+    from solver.params import RobotParams
+    from solver.recording import Recording
+
+    p = RobotParams()
+    sweep = trajectory("pan", 50.0, 2.0)
+    L, F = sweep.commands(p), sweep.F
+    shift = Registration((2e-4, -1e-4, 3e-4), (0.0, 0.0, 1e-3))
+    seen, _ = measured_run(p, L, F, {}, noise=5e-5, seed=4, registration=shift)
+    rec = Recording(np.arange(len(L)) / 50.0, L, F, seen.tip, None, seen.markers)
+    nu = np.array([*shift.translation, *shift.rotation])
+    noise = Noise(5e-5, 5e-5, None)
+    tip, markers = served_accuracy(rec, p, NOMINAL, nu, noise)
+    assert tip == markers == 5e-5  # the windows stay within what the noise does
+    wrong = Effects(cable_friction=0.15)
+    tip_w, markers_w = served_accuracy(rec, p, wrong, nu, noise)
+    assert tip_w > 3 * 5e-5 and markers_w > 2 * 5e-5
+    unregistered = served_accuracy(rec, p, NOMINAL, np.zeros(6), noise)[0]
+    assert unregistered > 3 * 5e-5

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.stats import chi2
 
 from ..effects import Effects
 from ..identify import inputs_at
@@ -70,6 +71,8 @@ def estimate_noise(data: Recording, pred: Channels, use_markers: bool, use_tensi
 ACCURACY_WINDOW = 25
 #: margin of `served_accuracy` over the worst window
 ACCURACY_MARGIN = 1.2
+#: a window's mean square counts as misfit when noise alone reaches it with less than this chance
+ACCURACY_LEVEL = 1e-3
 
 
 def served_accuracy(
@@ -84,11 +87,12 @@ def served_accuracy(
     inputs (delayed by the model's τ, as the health pairs them) in order, twice (the
     second pass from the first's state, as a robot runs on); per channel, the worst RMS
     per coordinate of measured - estimate (in the tracker frame ν) over `window`
-    consecutive samples, times `margin`, never below the tracker's noise `noise`.  Where
-    the fitted model captures the change exactly that is the tracker's noise; where the
-    library's law is simpler than the robot's (friction) it is more, and the misfit is not
-    white: it comes back in the same phase of every sweep, so the worst window, not the
-    mean, is what the detector must accept.
+    consecutive samples, times `margin`, when noise alone would reach that window's mean
+    square with a chance below `ACCURACY_LEVEL` (σ²·χ²_d/d, d the coordinates in the window),
+    else the tracker's noise `noise`.  Where the fitted model captures the change exactly
+    that is the tracker's noise; where the library's law is simpler than the robot's
+    (friction) it is more, and the misfit is not white: it comes back in the same phase of
+    every sweep, so the worst window, not the mean, is what the detector must accept.
     """
     L, F = inputs_at(data, np.arange(len(data)), effects.time_delay)
     est = Estimator(params, effects)
@@ -103,6 +107,9 @@ def served_accuracy(
             return floor
         width = min(window, ms.size)
         means = np.convolve(ms, np.ones(width) / width, mode="valid")
+        dof = width * r.shape[1]
+        if means.max() <= floor**2 * chi2.ppf(1.0 - ACCURACY_LEVEL, dof) / dof:
+            return floor  # within what the tracker's noise does
         return max(floor, margin * float(np.sqrt(means.max())))
 
     tip = worst(data.tip, np.array([e.tip for e in ticks]), noise.tip)
