@@ -10,4 +10,6 @@
     locate                    where a mismatch lives, in numbers and words
     inverse_statics           the extra moments the data ask for, on a named dictionary
     pipeline                  all of it on one recording: `diagnose`
+    stages                    the wall-clock time of each step
+    workers                   independent fits and replays side by side in worker processes
 """
