@@ -167,12 +167,13 @@ def test_model_file_round_trip_with_friction_rule(tmp_path):
     assert load_model(path) == (P, eff)
 
 
-def test_follower_and_friction_models_converge():
+@pytest.mark.parametrize("step", [None, "lifted"], ids=["default", "lifted"])
+def test_follower_and_friction_models_converge(step):
     L = kinematic_command(P, 60)
-    e = solve_equilibrium(P, L, np.array([0.0, 0.0, -0.5]), frame="tip")
+    e = solve_equilibrium(P, L, np.array([0.0, 0.0, -0.5]), frame="tip", step=step)
     assert e.moment_residual < 1e-9
-    f = solve_equilibrium(P, L, effects=Effects(cable_friction=0.1), slide=np.ones(4))
-    g = solve_equilibrium(P, L)
+    f = solve_equilibrium(P, L, effects=Effects(cable_friction=0.1), slide=np.ones(4), step=step)
+    g = solve_equilibrium(P, L, step=step)
     assert f.moment_residual < 1e-9
     assert abs(f.joint_angles[0]) < abs(g.joint_angles[0])  # hauling friction: bends less
 
