@@ -1,9 +1,13 @@
 """Which effects the data support: greedy forward selection by BIC, confirmed on held-out
-blocks, with a time delay judged on the holds.
+blocks, each effect on its own evidence.
 
 Every model carries the tracker registration, so an effect is credited only with what a
 rigid change of the tracker frame cannot explain, and the registration with nothing a
-physical effect explains better.
+physical effect explains better.  An effect of one cable or one joint is tried where the
+residual points there (`located`); no fit may lower one measured channel's error by
+raising another's (`_channel_worsened`); a time delay is judged on the holds, where a lag
+predicts no error (`_delay_contradicted`); the friction law and slide rule are chosen
+together once friction is found (`friction_law`).
 """
 
 from __future__ import annotations
