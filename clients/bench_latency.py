@@ -66,6 +66,16 @@ def query_status(session: zenoh.Session, keys: schema.Keys, timeout: float = 1.0
     return None
 
 
+def service_status(session: zenoh.Session, keys: schema.Keys, tries: int = 5) -> dict:
+    """The status reply, asked up to `tries` times 2 s apart (a loaded machine may answer
+    late); TimeoutError if the service never answers."""
+    for _ in range(tries):
+        st = query_status(session, keys, 2.0)
+        if st is not None:
+            return st
+    raise TimeoutError(f"the service did not answer on {keys.status} ({tries} tries of 2 s)")
+
+
 def wait_for_service(session: zenoh.Session, keys: schema.Keys, timeout: float = 20.0) -> dict:
     """Poll the status queryable until the service answers."""
     deadline = time.monotonic() + timeout
@@ -143,7 +153,7 @@ def run_rate(session: zenoh.Session, pub: RobotPublisher | RosCommandPublisher, 
     tip and markers when `measured` is given (`--measure`, a RobotPublisher); latency and
     counts of that run."""
     keys = pub.keys
-    before = query_status(session, keys)["counters"]
+    before = service_status(session, keys)["counters"]
     sends: dict[float, float] = {}
     pacer = Pacer(rate)
     n = max(1, round(rate * duration))
@@ -160,7 +170,7 @@ def run_rate(session: zenoh.Session, pub: RobotPublisher | RosCommandPublisher, 
         pacer.wait()
     elapsed = time.perf_counter() - t0
     time.sleep(0.3)  # the last estimates
-    status = query_status(session, keys)
+    status = service_status(session, keys)
     after = status["counters"]
     got = [s for s in sends if s in probe.arrivals]
     lat = np.array([probe.arrivals[s] - sends[s] for s in got])
