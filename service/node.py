@@ -376,9 +376,9 @@ class Service:
         return taken
 
     def _monitor_step(self) -> bool:
-        """Between ticks: one measurement taken and one paired, if any; True if it did work."""
-        took = self._take_markers(1, wait=False)
-        return self.health.pair(1, wait=False) > 0 or took > 0
+        """Between ticks: one measurement paired, else one taken out of its ring (one piece of
+        work per look at the command ring); True if it did either."""
+        return self.health.pair(1, wait=False) > 0 or self._take_markers(1, wait=False) > 0
 
     # -- estimation (its own thread) ----------------------------------------------------------
     def _run(self) -> None:
