@@ -390,7 +390,7 @@ class Service:
         the spin (at 1 kHz on 2 cores this cut the p99 latency by about a fifth).  Then it
         blocks in `recv` until a command arrives or `close()` undeclares the ring."""
         if self.config.spin > 0:
-            # Zenoh's Python callbacks (queries, markers, pings) get the GIL within 50 µs
+            # Zenoh's Python callbacks (queries, pings) and the other threads get the GIL within 50 µs
             sys.setswitchinterval(5e-5)
         hot_until = 0.0
         ring = self._command_ring.handler  # not the subscriber, which `close()` must undeclare
