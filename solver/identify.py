@@ -244,6 +244,16 @@ def joint_moments(model: Model, geo: Geometry) -> np.ndarray:
     return M
 
 
+def warm_starts(theta: np.ndarray, idx: np.ndarray, theta_idx: np.ndarray) -> np.ndarray:
+    """Starting points (N,n) rad for replaying on every sample a model whose equilibria at
+    samples `idx` are `theta_idx`: the equilibria `theta` (N,n) of another model (the
+    nominal one) moved by the change at those samples, interpolated linearly between them
+    (so the replay follows the other model's branch from closer than its equilibria)."""
+    k = np.arange(theta.shape[0])
+    change = theta_idx - theta[idx]
+    return theta + np.column_stack([np.interp(k, idx, change[:, j]) for j in range(theta.shape[1])])
+
+
 @dataclass
 class Channels:
     """What the model predicts per sample: tip (N,3), markers (N,n,3), tensions (N,4), θ (N,n)."""

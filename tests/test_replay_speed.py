@@ -21,6 +21,7 @@ from solver.sqp import Estimator
 
 P = RobotParams()
 SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
+RNG = np.random.default_rng(0)
 
 
 @pytest.fixture(scope="module")
@@ -137,3 +138,13 @@ def test_a_joint_stiffness_is_differenced_in_its_joint_terms_alone():
                               (rep.d_tensions[..., a], hi.tensions, lo.tensions)]:
             fd = (up - down) / (2 * steps[a])
             assert np.abs(got - fd).max() <= 1e-3 * np.abs(fd).max() + 1e-9
+
+
+def test_warm_starts_move_the_nominal_equilibria_by_the_fitted_change():
+    theta = RNG.normal(size=(9, 3))
+    idx = np.array([0, 4, 8])
+    fitted = theta[idx] + np.array([[0.0, 1.0, 2.0], [1.0, 1.0, 0.0], [2.0, 0.0, 0.0]])
+    start = identify.warm_starts(theta, idx, fitted)
+    np.testing.assert_allclose(start[idx], fitted)
+    np.testing.assert_allclose(start[2] - theta[2], [0.5, 1.0, 1.0])  # halfway between 0 and 4
+    np.testing.assert_allclose(start[6] - theta[6], [1.5, 0.5, 0.0])

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..effects import SLIDE_RULES, Effects
-from ..identify import Channels, physical_model, replay, slide_directions, uses_friction
+from ..identify import Channels, physical_model, replay, slide_directions, uses_friction, warm_starts
 from ..params import RobotParams
 from ..recording import Recording
 from ..sqp import kinematic_guess
@@ -184,7 +184,8 @@ def diagnose(
     chain_held = [heldout_tip_error(clean, mapped(nominal, base_nu), held)]
     fitted = nominal
     for step, rep in zip(sel.steps, run_all(replay, [
-            ((p, step.names, step.values, clean, every, slide, False, use_m), {"theta_start": nominal.theta})
+            ((p, step.names, step.values, clean, every, slide, False, use_m),
+             {"theta_start": warm_starts(nominal.theta, idx, step.channels.theta)})
             for step in sel.steps], progress), strict=True):
         fitted = rep.channels
         chain_held.append(heldout_tip_error(clean, mapped(fitted, step.registration), held))
