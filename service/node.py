@@ -298,16 +298,18 @@ class Service:
     def _admit_marker(self, payload: bytes) -> MarkerObservation | None:
         """Decode, validate and seq-check one measurement; None (and an error) if bad."""
         key = self.keys.markers
-        self._received["markers"] += 1
         try:
             obs = schema.decode_markers(payload, self.params.n_joints)
             with self._lock:
                 prev = self._seq.check(key, obs.seq, time.monotonic())
         except SchemaError as exc:
             self._reject("markers", key, exc)
-            return None
-        if prev is not None and obs.seq > prev + 1:
-            self._markers_missed += obs.seq - prev - 1
+            obs = None
+        else:
+            if prev is not None and obs.seq > prev + 1:
+                self._markers_missed += obs.seq - prev - 1
+        # counted once judged, so that a status showing it also shows its outcome
+        self._received["markers"] += 1
         return obs
 
     def _take_force(self, validate: int = 0) -> None:

@@ -95,11 +95,17 @@ class Client:
         ]
         self._seq = {"cable_lengths": 0, "tip_force": 0}
 
-    def status(self, timeout: float = 2.0) -> dict[str, Any] | None:
-        for reply in self.session.get(self.keys.status, timeout=timeout):
-            if reply.ok is not None:
-                return schema.decode_map(reply.ok.payload.to_bytes())
-        return None
+    def status(self, timeout: float = 5.0) -> dict[str, Any] | None:
+        """The service's status, asking again until `timeout` s (a loaded machine may miss a
+        first query's deadline); None if nothing answered."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            for reply in self.session.get(self.keys.status, timeout=max(min(left, 1.0), 0.05)):
+                if reply.ok is not None:
+                    return schema.decode_map(reply.ok.payload.to_bytes())
+            if time.monotonic() >= deadline:
+                return None
 
     def wait_ready(self, timeout: float = 20.0) -> dict[str, Any]:
         """Poll the status queryable until the service answers."""
