@@ -65,6 +65,9 @@ ESCAPE_STEP = 0.02
 #: QP solves per SQP step at most, re-modelling the cables that the step takes across the
 #: slack/taut kink of their tension (an active-set iteration on max(0, ·)).
 ACTIVE_SET_ROUNDS = 3
+#: chord steps at most when a tick's budget is spent before its tip test passes (each one
+#: configuration, residual and solve with the last factorisation: no K, no LDLᵀ).
+CHORD_STEPS = 3
 
 
 @dataclass(frozen=True)
@@ -397,7 +400,8 @@ class Estimator:
     A tick starts from the predictor (`_predicted`), always takes one Newton step, and stops
     when max |M| <= `tolerance` and the next step would move the tip by at most
     `tip_tolerance` (default 2e-7 of the robot's length), or when its budget is spent (then
-    with that next step as a chord step, when it lowers the residual).  With an infinite
+    with that next step as a chord step, up to `CHORD_STEPS` times while it lowers the
+    residual).  With an infinite
     `tip_tolerance` the start itself can be the estimate (no step when it meets `tolerance`).
     """
 
@@ -766,17 +770,20 @@ class Estimator:
             theta, geo, terms, res = trial, trial_geo, trial_terms, trial_res
             radius = min(2 * radius, self.trust_radius)
             self.unstable = False
-        if not (settled or degraded or shifted or last_H is None):
+        for _ in range(0 if settled or degraded or shifted or last_H is None else CHORD_STEPS):
             # the budget is spent: the check's Newton correction, by the last factorisation
-            # (a chord step: no new K, no factorisation), taken when it lowers the residual
+            # (a chord step: no new K, no factorisation), taken while it lowers the residual
+            # and the tip is not yet within its tolerance
             held = self._held(terms.moments, theta)
             correction = self._qp.newton_step(last_H, terms.moments, held)
-            if not (res <= tol and self._tip_moved(geo, correction) <= self.tip_tolerance):
-                chord_geo = self._configuration(np.clip(theta + correction, -lim, lim), keep=geo)
-                chord_terms = self._terms(chord_geo, L, F, frame, with_stiffness=False)
-                chord_res = self._residual(chord_terms.moments, chord_geo.theta)
-                if chord_res <= res:
-                    theta, geo, terms, res = chord_geo.theta, chord_geo, chord_terms, chord_res
+            if res <= tol and self._tip_moved(geo, correction) <= self.tip_tolerance:
+                break
+            chord_geo = self._configuration(np.clip(theta + correction, -lim, lim), keep=geo)
+            chord_terms = self._terms(chord_geo, L, F, frame, with_stiffness=False)
+            chord_res = self._residual(chord_terms.moments, chord_geo.theta)
+            if chord_res > res:
+                break
+            theta, geo, terms, res = chord_geo.theta, chord_geo, chord_terms, chord_res
         self._geometry = geo
         self._radius = radius
         return theta, terms, res, it, degraded
