@@ -384,12 +384,14 @@ def fast_sweep(p, ticks, period=0.2):
     return [command_at(p, a, b) for a, b in zip(bx, by, strict=True)], F
 
 
-def test_two_iteration_tick_within_1e_6_of_the_length_on_the_fast_sweep():
-    """The benchmark's 0.2 s sweep of a 200-joint robot (0.88 m): after every tick (at most 2
-    iterations) the tip is within 1e-6 of the robot's length of the converged equilibrium,
-    the return to straight (the most compliant shape) included."""
-    p = RobotParams(n_joints=200)
-    Ls, F = fast_sweep(p, 200)
+@pytest.mark.parametrize(("n", "ticks"), [(200, 200), (1000, 40)])
+def test_two_iteration_tick_within_1e_6_of_the_length_on_the_fast_sweep(n, ticks):
+    """The benchmark's 0.2 s sweep of a 200-joint robot (0.88 m), and the first ticks of a
+    1000-joint one (4.3 m, which curls up under the first grams of load): after every tick
+    (at most 2 iterations, then chord steps) the tip is within 1e-6 of the robot's length of
+    the converged equilibrium, the return to straight (the most compliant shape) included."""
+    p = RobotParams(n_joints=n)
+    Ls, F = fast_sweep(p, ticks)
     est = Estimator(p)
     worst = 0.0
     for L, f in zip(Ls, F, strict=True):
