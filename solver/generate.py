@@ -146,21 +146,22 @@ class Truth:
 
     def joint_stiffnesses(self, n: int) -> np.ndarray:
         """κ_i of every joint (n,), N·m/rad."""
-        kappa = np.full(n, self.joint_stiffness)
-        for joint, value in self.stiff_joints.items():
-            if not 1 <= joint <= n:
-                raise ValueError(f"stiff joint {joint} is not one of joints 1..{n}")
-            kappa[joint - 1] += value
-        return kappa
+        return per_joint(np.full(n, self.joint_stiffness), self.stiff_joints, "stiff joint")
 
     def constant_moments(self, n: int) -> np.ndarray:
         """The constant moments m_i of the kinked joints (n,), N·m."""
-        m = np.zeros(n)
-        for joint, value in self.joint_moments.items():
-            if not 1 <= joint <= n:
-                raise ValueError(f"kinked joint {joint} is not one of joints 1..{n}")
-            m[joint - 1] += value
-        return m
+        return per_joint(np.zeros(n), self.joint_moments, "kinked joint")
+
+
+def per_joint(base: np.ndarray, extra: dict[int, float], what: str) -> np.ndarray:
+    """`base` (n,) with `extra` {joint from 1: value} added at those joints."""
+    out = base.copy()
+    n = out.size
+    for joint, value in extra.items():
+        if not 1 <= joint <= n:
+            raise ValueError(f"{what} {joint} is not one of joints 1..{n}")
+        out[joint - 1] += value
+    return out
 
 
 @dataclass(frozen=True)

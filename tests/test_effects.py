@@ -5,8 +5,6 @@ file and the service running them."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -292,4 +290,3 @@ def test_serve_runs_the_new_units(service_factory, client_factory, tmp_path) -> 
     nominal = solve_equilibrium(P, commands[-1])
     np.testing.assert_allclose(shape["joint_angles"], ref.joint_angles, atol=1e-5)
     assert np.abs(ref.joint_angles - nominal.joint_angles).max() > 1e-3  # the effects matter
-    time.sleep(0.01)

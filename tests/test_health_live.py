@@ -138,6 +138,14 @@ def transitions(states: list[str]) -> list[str]:
     return [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
 
 
+def assert_back_at_the_noise(states: list[str], after: dict, metres: list[float]) -> None:
+    """After the reload: a settling window and no drift, health ok, and the residual (m:
+    before, during, after the change) back at the tracker's noise."""
+    assert "settling" in states and "drift" not in states
+    assert after["state"] == "ok"
+    assert metres[2] < 1.5 * NOISE < 0.5 * metres[1]
+
+
 @pytest.mark.slow
 def test_friction_switching_on_caught_captured_diagnosed_reloaded(
     service_factory, client_factory, tmp_path: Path
@@ -181,9 +189,7 @@ def test_friction_switching_on_caught_captured_diagnosed_reloaded(
           f"(held-out excess {diag.excess}, {len(rec)} rows); "
           f"after the reload {metres[2] * 1e6:.0f} µm (file noise {after['noise'][ch] * 1e6:.0f} µm), "
           f"health {transitions(states)}; loop in {time.monotonic() - t_start:.0f} s")
-    assert "settling" in states and "drift" not in states
-    assert after["state"] == "ok"
-    assert metres[2] < 1.5 * NOISE < 0.5 * metres[1]  # back at the tracker's noise
+    assert_back_at_the_noise(states, after, metres)
     assert svc.proc.poll() is None
     pub.undeclare()
 
@@ -226,9 +232,7 @@ def test_force_sensor_offset_caught_captured_diagnosed_reloaded(
           f"{after['noise'][ch] * 1e6:.0f} µm; force_bias "
           f"{np.round(diag.effects.force_bias, 4)} N); health after the reload {changes}; "
           f"loop in {time.monotonic() - t_start:.0f} s")
-    assert "settling" in states and "drift" not in states
-    assert after["state"] == "ok"
-    assert metres[2] < 1.5 * NOISE < 0.5 * metres[1]  # back at the tracker's noise
+    assert_back_at_the_noise(states, after, metres)
     st = c.status()
     assert st["model_path"] == str(fitted) and st["health"]["state"] == "ok"
     assert svc.proc.poll() is None

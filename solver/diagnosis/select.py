@@ -218,8 +218,7 @@ def select_effects(
         where = located(p, data, idx, train, current, slide, noise) if any(
             SPECS[n].located for n in candidates) else set()
         trials = fit_all(p, [
-            Job((*current.names, name), np.concatenate([current.values, nominal_values(p, [name])]),
-                current.registration, current.channels.theta)
+            refit_job(p, (*current.names, name), current)
             for name in pool
             if not _excluded(name, current.names) and SPECS[name].located in (None, *where)],
             data, idx, train, slide, noise, progress)
