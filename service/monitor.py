@@ -164,7 +164,6 @@ class LiveHealth:
         now = time.monotonic()
         with self._lock:
             timeout = self.detector.check_timeout(time.time())
-            report = self.detector.report()
         events = [self._events.popleft() for _ in range(len(self._events))]
         if timeout is not None:
             events.append(timeout)
@@ -173,6 +172,8 @@ class LiveHealth:
             if event["state"] == "drift":
                 self._on_drift(event)
         if not events and now - self._last_publish >= 1.0 / HEALTH_RATE:
+            with self._lock:  # built only when it is due (every 1/HEALTH_RATE s)
+                report = self.detector.report()
             self._send(report)
         if self._auto_capture_at is not None and self.detector.last_t is not None \
                 and self.detector.last_t >= self._auto_capture_at:
@@ -221,11 +222,11 @@ class LiveHealth:
             if idx is None:
                 continue  # before every estimate kept: too old to judge
             a, b = idx
-            est = interpolate(self._entry(snap[a]), self._entry(snap[b]), t,
-                              self._entry(snap[a - 1]) if a == b and a > 0 else None)
             if times[b] - times[a] > max_gap:
                 self.gaps += 1  # between estimates of conflated commands: interpolation
                 continue  # error, not the model's, and no command to capture
+            est = interpolate(self._entry(snap[a]), self._entry(snap[b]), t,
+                              self._entry(snap[a - 1]) if a == b and a > 0 else None)
             self.ring.add(obs.t, est.L, est.F, obs.tip, obs.markers, est.T)
             if snap[a][1].status != "ok" or snap[b][1].status != "ok":
                 self.unconverged += 1  # the solver's lag behind a step, not the model's
