@@ -55,14 +55,19 @@ class Health:
 
     def __init__(self, session, keys: schema.Keys) -> None:
         self.q: queue.Queue = queue.Queue()
+        self.seq = -1
         self._sub = session.declare_subscriber(
             keys.health, lambda s: self.q.put((time.time(), schema.decode_map(s.payload.to_bytes()))))
 
     def drain(self) -> list[dict]:
-        """The messages since the last drain, each with its arrival time as `arrived`."""
+        """The messages since the last drain, each with its arrival time as `arrived`; each
+        carries the SPEC §5 `t` (s) and a `seq` that increases."""
         out = []
         while not self.q.empty():
             arrived, msg = self.q.get()
+            assert isinstance(msg["t"], float) and abs(msg["t"] - arrived) < 5.0, msg
+            assert msg["seq"] > self.seq, (msg["seq"], self.seq)
+            self.seq = msg["seq"]
             out.append({**msg, "arrived": arrived})
         return out
 
