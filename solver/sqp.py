@@ -774,8 +774,7 @@ class Estimator:
             # the budget is spent: the check's Newton correction, by the last factorisation
             # (a chord step: no new K, no factorisation), taken while it lowers the residual
             # and the tip is not yet within its tolerance
-            held = self._held(terms.moments, theta)
-            correction = self._qp.newton_step(last_H, terms.moments, held)
+            correction = self._newton_correction(terms, theta, last_H)
             if res <= tol and self._tip_moved(geo, correction) <= self.tip_tolerance:
                 break
             chord_geo = self._configuration(np.clip(theta + correction, -lim, lim), keep=geo)
@@ -804,10 +803,17 @@ class Estimator:
         with its factorisation, no new one), or (none this tick) the current one."""
         if math.isinf(self.tip_tolerance):
             return True
-        held = self._held(terms.moments, theta)
         if H is None:
+            held = self._held(terms.moments, theta)
             H = self._qp.hessian(self._stiffened(geo, terms, F, frame).jacobian, held)[0]
-        return self._tip_moved(geo, self._qp.newton_step(H, terms.moments, held)) <= self.tip_tolerance
+        return self._tip_moved(geo, self._newton_correction(terms, theta, H)) <= self.tip_tolerance
+
+    def _newton_correction(
+        self, terms: StaticsTerms, theta: np.ndarray, H: Hessian | np.ndarray
+    ) -> np.ndarray:
+        """The next Newton step H⁻¹M (rad) with the joints on their stops held, solved with
+        H's factorisation (no new one)."""
+        return self._qp.newton_step(H, terms.moments, self._held(terms.moments, theta))
 
     def _step(
         self, geo: Geometry, terms: StaticsTerms, L: np.ndarray, theta: np.ndarray, radius: float
