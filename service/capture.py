@@ -68,9 +68,12 @@ class CaptureRing:
         end = data[-1, 0] if end is None else end
         return data[(data[:, 0] > end - seconds) & (data[:, 0] <= end)]
 
-    def write(self, path: str | Path, seconds: float, end: float | None = None) -> tuple[Path, int]:
-        """Save the last `seconds` (up to `end`) as a SPEC §6 CSV; (path, rows).  Columns of
-        tensions and markers appear only when some row has them.  ValueError when empty."""
+    def write(
+        self, path: str | Path, seconds: float, end: float | None = None
+    ) -> tuple[Path, int, float, float]:
+        """Save the last `seconds` (up to `end`) as a SPEC §6 CSV; (path, rows, first and last
+        t written, s).  Columns of tensions and markers appear only when some row has them.
+        ValueError when empty."""
         data = self.window(seconds, end)
         if len(data) < 2:
             raise ValueError(f"only {len(data)} measurement(s) in the last {seconds:g} s: "
@@ -82,4 +85,4 @@ class CaptureRing:
         write_recording(path, data[:, 0], data[:, 1:5], data[:, 5:8], data[:, 8:11],
                         T if np.isfinite(T).any() else None,
                         mk if self.n_markers and np.isfinite(mk).any() else None)
-        return path, len(data)
+        return path, len(data), float(data[0, 0]), float(data[-1, 0])

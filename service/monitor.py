@@ -268,10 +268,9 @@ class LiveHealth:
         if path is None:
             stamp = time.strftime("%Y%m%d-%H%M%S")
             path = self.capture_dir / f"capture-{stamp}-{reason}-{len(self.captures)}.csv"
-        out, rows = self.ring.write(path, seconds)
-        w = self.ring.window(seconds)
-        info = {"path": str(Path(out).resolve()), "rows": rows, "t0": float(w[0, 0]),
-                "t1": float(w[-1, 0]), "seconds": seconds, "reason": reason}
+        out, rows, t0, t1 = self.ring.write(path, seconds)
+        info = {"path": str(Path(out).resolve()), "rows": rows, "t0": t0, "t1": t1,
+                "seconds": seconds, "reason": reason}
         self.captures.append(info)
         del self.captures[:-20]
         return info

@@ -197,7 +197,7 @@ def test_capture_ring_writes_a_spec_recording_and_stays_bounded(tmp_path) -> Non
         ring.add(k * 0.01, np.full(4, k), np.zeros(3), rng.normal(size=3), mk, None)
     ring.add(5.0, np.zeros(4), np.zeros(3), None, None, None)  # t going back: skipped
     assert len(ring) == 500
-    path, rows = ring.write(tmp_path / "cap.csv", seconds=2.0)
+    path, rows, _, _ = ring.write(tmp_path / "cap.csv", seconds=2.0)
     assert rows == 200
     rec = read_recording(path)
     assert len(rec) == 200 and rec.T is None and rec.markers.shape == (200, N, 3)
