@@ -47,6 +47,7 @@ from .statics import (
     StaticsTerms,
     combine_terms,
     configuration_terms,
+    joint_unit_moments,
     shares_geometry,
     with_stiffness_terms,
 )
@@ -236,14 +237,6 @@ def joint_terms_only(model: Model, other: Model) -> bool:
     return True
 
 
-def joint_moments(model: Model, geo: Geometry) -> np.ndarray:
-    """The moments (n,) N·m of the model's joint-term units at the configuration `geo`."""
-    M = np.zeros(geo.theta.shape)
-    for unit in model.joint_units:
-        M += unit.joint_terms(model, geo, False)[0]
-    return M
-
-
 def warm_starts(theta: np.ndarray, idx: np.ndarray, theta_idx: np.ndarray) -> np.ndarray:
     """Starting points (N,n) rad for replaying on every sample a model whose equilibria at
     samples `idx` are `theta_idx`: the equilibria `theta` (N,n) of another model (the
@@ -367,8 +360,8 @@ def replay(
             for a, (var2, state2, L2, F2, h, same, joint_only) in enumerate(bumped):
                 if joint_only:
                     if base_joint is None:
-                        base_joint = joint_moments(var, geo)
-                    dM[:, a] = (joint_moments(var2, geo) - base_joint) / h
+                        base_joint = joint_unit_moments(var, geo)
+                    dM[:, a] = (joint_unit_moments(var2, geo) - base_joint) / h
                     dT[:, a] = 0.0
                     continue
                 geo2 = geo if same else configuration_terms(var2.params, theta)

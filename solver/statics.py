@@ -209,6 +209,15 @@ def tension_gains(law: SpanLaw, shape: tuple[int, int]) -> np.ndarray:
     return gain - law.dshift if law.dshift is not None else gain
 
 
+def joint_unit_moments(model: Model, geo: Geometry) -> np.ndarray:
+    """The moments (n,) N·m of the model's joint-term units (e.g. joint stiffness) at the
+    configuration `geo`."""
+    M = np.zeros(geo.theta.shape)
+    for unit in model.joint_units:
+        M += unit.joint_terms(model, geo, False)[0]
+    return M
+
+
 def combine_terms(
     model: Model,
     geo: Geometry,
@@ -229,8 +238,7 @@ def combine_terms(
     M += geo.tip_jacobian @ (fk.tip_rotation @ F if frame == "tip" else F)
     if geo.gravity is not None:
         M += geo.gravity[0]
-    for unit in model.joint_units:
-        M += unit.joint_terms(model, geo, False)[0]
+    M += joint_unit_moments(model, geo)
     terms = StaticsTerms(M, None, T, fk)
     return with_stiffness_terms(model, geo, terms, F, frame, state) if with_stiffness else terms
 
