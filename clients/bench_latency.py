@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from clients.health import query
 from clients.sim import Pacer, RobotPublisher, trajectory
 from service import schema
 from service.config import ZenohOptions
@@ -60,27 +61,16 @@ def start_service(endpoint: str, robot: str, args: list[str]) -> subprocess.Pope
 
 def query_status(session: zenoh.Session, keys: schema.Keys, timeout: float = 1.0) -> dict | None:
     """The service's status reply, or None if nobody answered."""
-    for reply in session.get(keys.status, timeout=timeout):
-        if reply.ok is not None:
-            return schema.decode_map(reply.ok.payload.to_bytes())
-    return None
+    return query(session, keys.status, None, timeout)
 
 
-def service_status(session: zenoh.Session, keys: schema.Keys, tries: int = 5) -> dict:
-    """The status reply, asked up to `tries` times 2 s apart (a loaded machine may answer
-    late); TimeoutError if the service never answers."""
-    for _ in range(tries):
-        st = query_status(session, keys, 2.0)
-        if st is not None:
-            return st
-    raise TimeoutError(f"the service did not answer on {keys.status} ({tries} tries of 2 s)")
-
-
-def wait_for_service(session: zenoh.Session, keys: schema.Keys, timeout: float = 20.0) -> dict:
-    """Poll the status queryable until the service answers."""
+def wait_for_service(session: zenoh.Session, keys: schema.Keys, timeout: float = 20.0,
+                     query_timeout: float = 0.5) -> dict:
+    """Poll the status queryable (each query waiting `query_timeout` s: a loaded machine may
+    answer late) until the service answers; TimeoutError after `timeout` s."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        st = query_status(session, keys, 0.5)
+        st = query_status(session, keys, query_timeout)
         if st is not None:
             return st
         time.sleep(0.1)
@@ -153,7 +143,7 @@ def run_rate(session: zenoh.Session, pub: RobotPublisher | RosCommandPublisher, 
     tip and markers when `measured` is given (`--measure`, a RobotPublisher); latency and
     counts of that run."""
     keys = pub.keys
-    before = service_status(session, keys)["counters"]
+    before = wait_for_service(session, keys, 10.0, 2.0)["counters"]
     sends: dict[float, float] = {}
     pacer = Pacer(rate)
     n = max(1, round(rate * duration))
@@ -170,7 +160,7 @@ def run_rate(session: zenoh.Session, pub: RobotPublisher | RosCommandPublisher, 
         pacer.wait()
     elapsed = time.perf_counter() - t0
     time.sleep(0.3)  # the last estimates
-    status = service_status(session, keys)
+    status = wait_for_service(session, keys, 10.0, 2.0)
     after = status["counters"]
     got = [s for s in sends if s in probe.arrivals]
     lat = np.array([probe.arrivals[s] - sends[s] for s in got])
