@@ -136,6 +136,9 @@ class Measurement:
         unknown = sorted(set(data) - {"registration", "noise"})
         if unknown:
             raise ValueError(f"unknown measurement table(s): {', '.join(unknown)}")
+        for name in ("registration", "noise"):
+            if not isinstance(data.get(name, {}), dict):
+                raise ValueError(f"`measurement.{name}` must be a table, got {data[name]!r}")
         reg = dict(data.get("registration", {}))
         bad = sorted(set(reg) - {"translation", "rotation"})
         if bad:

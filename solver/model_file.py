@@ -12,12 +12,12 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 from .effects import Effects
 from .measurement import NO_MEASUREMENT, Measurement
 from .params import RobotParams
+from .toml_file import located, read_toml, table
 
 
 def _value(v: object) -> str:
@@ -39,29 +39,32 @@ def model_toml(
     return head + p.to_toml() + ("\n[effects]\n" + table if table else "") + measurement.to_toml()
 
 
-def _read(path: str | Path) -> dict:
-    with open(path, "rb") as fh:
-        return tomllib.load(fh)
+def read_model_file(path: str | Path) -> tuple[RobotParams, Effects, Measurement]:
+    """Robot parameters, effects and measuring system of a model file, read once (a plain
+    robot file has no effects and an identity registration with unknown noise).
+    ValueError naming the file, the line and the key of the first thing wrong."""
+    data, text = read_toml(path)
+    effects = table(data, "effects", path)
+    measurement = table(data, "measurement", path)
+    robot = {k: v for k, v in data.items() if k not in ("effects", "measurement")}
+    if "robot" in robot:
+        robot = table(robot, "robot", path)
+    keys = [*robot, *effects, *measurement]
+    keys += [k for sub in measurement.values() if isinstance(sub, dict) for k in sub]
+    try:
+        return (RobotParams.from_dict(robot), Effects.from_dict(effects),
+                Measurement.from_dict(measurement))
+    except (ValueError, TypeError) as exc:
+        raise located(path, text, keys, ValueError(str(exc))) from None
 
 
 def load_measurement(path: str | Path) -> Measurement:
     """The measuring system a model file describes (identity registration, unknown noise
     when it has no `[measurement]` table)."""
-    try:
-        return Measurement.from_dict(_read(path).get("measurement", {}))
-    except (ValueError, TypeError) as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    return read_model_file(path)[2]
 
 
 def load_model(path: str | Path) -> tuple[RobotParams, Effects]:
     """Robot parameters and effects of a model file (a plain robot file has no effects);
     its `[measurement]` tables are `load_measurement`'s."""
-    data = _read(path)
-    effects = data.pop("effects", {})
-    data.pop("measurement", None)
-    if "robot" in data and isinstance(data["robot"], dict):
-        data = data["robot"]
-    try:
-        return RobotParams.from_dict(data), Effects.from_dict(effects)
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    return read_model_file(path)[:2]

@@ -9,12 +9,13 @@ algorithms use on every tick.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .toml_file import located, read_toml
 
 
 def _as_float(name: str, value: Any) -> float:
@@ -32,6 +33,41 @@ def _as_vector(name: str, value: Any, size: int | None) -> tuple[float, ...]:
     if size is not None and len(value) != size:
         raise ValueError(f"{name} must have {size} entries, got {len(value)}")
     return tuple(_as_float(f"{name}[{i}]", v) for i, v in enumerate(value))
+
+
+#: most joints a robot may have: the service's input rings and capture ring and the live
+#: health's Jacobians are allocated for n_joints; at 200 (examples/long.toml, 0.87 m) a
+#: capture ring of 30,000 rows takes 148 MB
+MAX_JOINTS = 200
+#: closed range of each scalar parameter (SI units): wide enough for any rolling-joint robot
+#: from a catheter to a manipulator arm, narrow enough that no product of them overflows
+PARAMETER_RANGES: dict[str, tuple[float, float]] = {
+    "rolling_radius": (1e-6, 1.0),
+    "segment_height": (1e-6, 2.0),
+    "hole_radius": (1e-7, 1.0),
+    "cable_diameter": (1e-7, 0.1),
+    "cable_length": (1e-4, 100.0),
+    "cable_youngs_modulus": (1e6, 1e13),
+    "pretension": (0.0, 1e6),
+    "cable_rated_tension": (1e-3, 1e6),
+    "tip_offset": (0.0, 10.0),
+    "segment_mass": (0.0, 100.0),
+    "tip_mass": (0.0, 100.0),
+}
+UNITS = {"cable_youngs_modulus": "Pa", "pretension": "N", "cable_rated_tension": "N",
+         "segment_mass": "kg", "tip_mass": "kg"}
+UNITS.update({k: "m" for k in PARAMETER_RANGES if k not in UNITS})
+#: largest gravity component (m/s²)
+MAX_GRAVITY = 100.0
+#: largest gap between neighbouring cable angles (deg): at 180° or more, all the holes lie
+#: in a half-plane and the tension-only cables cannot bend a joint one of the ways
+MAX_CABLE_GAP = 180.0
+
+
+def largest_cable_gap(cable_angles: tuple[float, ...]) -> float:
+    """The largest angle (deg) between neighbouring cables around the segment axis."""
+    a = np.sort(np.mod(np.asarray(cable_angles, dtype=float), 360.0))
+    return float(np.max(np.diff(np.append(a, a[0] + 360.0))))
 
 
 @dataclass(frozen=True)
@@ -74,27 +110,37 @@ class RobotParams:
         set_(self, "holes", holes)
 
     def _validate(self) -> None:
-        if self.n_joints < 2 or self.n_joints % 2:
-            raise ValueError(f"n_joints must be even and >= 2, got {self.n_joints}")
-        positive = (
-            "rolling_radius", "segment_height", "hole_radius", "cable_diameter", "cable_length",
-            "cable_youngs_modulus", "cable_rated_tension", "joint_limit",
-        )
-        for name in positive:
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("pretension", "tip_offset", "segment_mass", "tip_mass"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        """ValueError naming the key, its value and the valid range, for the first bad one."""
+        if not 2 <= self.n_joints <= MAX_JOINTS or self.n_joints % 2:
+            raise ValueError(f"n_joints must be even, between 2 and {MAX_JOINTS} (MAX_JOINTS: "
+                             f"the largest robot the service and the live health allocate), "
+                             f"got {self.n_joints}")
+        for name, (low, high) in PARAMETER_RANGES.items():
+            v = getattr(self, name)
+            if not low <= v <= high:
+                kind = "positive, " if low > 0 else "non-negative, "
+                raise ValueError(f"{name} must be {kind}between {low:g} and {high:g} "
+                                 f"{UNITS[name]}, got {v!r}")
+        for i, g in enumerate(self.gravity):
+            if abs(g) > MAX_GRAVITY:
+                raise ValueError(f"gravity[{i}] must be within ±{MAX_GRAVITY:g} m/s², got {g!r}")
         r = self.rolling_radius
         if self.hole_radius >= r:
             raise ValueError(f"hole_radius ({self.hole_radius}) must be < rolling_radius ({r})")
         if self.segment_height > 2 * r:
             raise ValueError(f"segment_height ({self.segment_height}) must be <= 2*rolling_radius")
-        if self.joint_limit >= math.pi / 2:
-            raise ValueError(f"joint_limit ({self.joint_limit} rad) must be < pi/2")
+        if not 0 < self.joint_limit < math.pi / 2:
+            raise ValueError(f"joint_limit must be between 0 and pi/2 rad (exclusive), got "
+                             f"{self.joint_limit!r}")
         if self.pretension >= self.cable_rated_tension:
             raise ValueError("pretension must be below cable_rated_tension")
+        gap = largest_cable_gap(self.cable_angles)
+        if gap >= MAX_CABLE_GAP:
+            raise ValueError(
+                f"cable_angles {list(self.cable_angles)} leave a gap of {gap:g} deg between "
+                f"neighbouring cables; it must be below {MAX_CABLE_GAP:g} deg, so that the "
+                "tension-only cables can bend every joint both ways (with all cables on one "
+                "side, or on one line, the joint stiffness is singular and nothing estimates)")
 
     # -- derived quantities ---------------------------------------------------------------
     @property
@@ -143,15 +189,15 @@ class RobotParams:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> RobotParams:
-        """Load a robot TOML file (top-level keys of SPEC §1, or a `[robot]` table)."""
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+        """Load a robot TOML file (top-level keys of SPEC §1, or a `[robot]` table);
+        ValueError naming the file, the line and the key of what is wrong."""
+        data, text = read_toml(path)
         if "robot" in data and isinstance(data["robot"], dict):
             data = data["robot"]
         try:
             return cls.from_dict(data)
         except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None
+            raise located(path, text, list(data), exc) from None
 
     def to_toml(self) -> str:
         """TOML text of every parameter, readable back by `from_toml`."""
