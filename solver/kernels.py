@@ -32,13 +32,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cables import cable_geometry
-from .effects import NOMINAL, Effects, friction_factors
+from .effects import NOMINAL, Effects
+from .geometry import Geometry
 from .jit import NO_JIT_VARIABLE as NO_JIT_VARIABLE  # re-exported: the switch's name
 from .jit import NUMBA, available
 from .kinematics import Frames
 from .model import Model, State
 from .params import RobotParams
-from .statics import Geometry, StaticsTerms, with_stiffness_terms
+from .statics import StaticsTerms, with_stiffness_terms
 from .structured import Hessian, Stiffness
 
 _NUMBA = NUMBA
@@ -70,11 +71,13 @@ _V, _A = "float64[::1]", "float64[:, ::1]"
 
 # --- the model vector: robot constants, immutable -------------------------------------------
 def supports(model: Model) -> bool:
-    """True when the compiled tick covers the model's effect units: the statics of the
-    robot with capstan friction and one joint stiffness for every joint, and any input-side
-    effect (applied before the tick).  Otherwise the estimator runs the numpy reference."""
-    eff = model.effects
-    return not eff.cable_friction_force and not isinstance(eff.joint_stiffness, tuple)
+    """True when the compiled tick covers the model's effect units: every unit's statics
+    terms take the two forms the kernels fold in (`effects.CompiledForm`: one linear spring
+    κ at every joint, in `moments_kernel` and `stiffness_kernel`; a tension factor along the
+    cables, such as capstan friction, the `fac` of `moments_kernel`, whose stiffness is the
+    numpy reference's), input-side units being applied before the tick.  Otherwise the
+    estimator runs the numpy reference."""
+    return model.compiled_form is not None
 
 
 def model_vector(p: RobotParams) -> np.ndarray:
@@ -483,6 +486,8 @@ class _Slot:
                                  views["dg"], views["d2g"], views["tip_jacobian"],
                                  views["contact_roll"], gravity)
         self.terms = StaticsTerms(views["moments"], None, views["tensions"], frames)
+        #: the span law of the last `TickWorkspace.terms` in this slot (None: none)
+        self.law = None
         sym, turn = (views["sym_S"], views["sym_T"]), (views["follow_X"], views["axes"])
         K = _Prepared(views["stiff_d"], sym,
                       prepared=Hessian(views["hess_d"], views["sym_S"], views["hess_Y"]))
@@ -507,17 +512,18 @@ class TickWorkspace:
     def __init__(self, p: RobotParams, effects: Effects = NOMINAL) -> None:
         if not available():
             raise RuntimeError("the compiled kernels are off (numba missing or HRM_NO_JIT set)")
+        #: the model the kernels run (robot and effects), its units in their compiled forms
+        self.physics = Model(p, effects)
+        form = self.physics.compiled_form
+        if form is None:
+            raise ValueError(f"the compiled tick does not cover the effects {effects!r}")
         self.params, self.effects = p, effects
         self.model = model_vector(p)
         #: where each field of `_FIELDS` starts in a slot buffer (the kernels index it flat)
         self.layout = _offsets(p.n_joints)
         self._slots = (_Slot(p), _Slot(p))
-        self._ones = np.ones((p.n_joints, 4))  # the capstan factors without friction
-        self._kappa = float(effects.joint_stiffness)
-        self._mu = float(effects.cable_friction)
-        #: the model and a state for the numpy stiffness with friction
-        self._physics = Model(p, effects)
-        self._state = State(self._physics)
+        self._ones = np.ones((p.n_joints, 4))  # the tension factors without a span law
+        self._kappa = form.joint_spring
         self._k = p.k
         self._held = np.zeros(p.n_joints, dtype=bool)
         n = p.n_joints
@@ -556,33 +562,29 @@ class TickWorkspace:
         configuration_kernel(theta, self.model, self.layout, slot.buffer)
         return slot.geometry
 
-    def _friction(self, geo: Geometry, slide: np.ndarray | None, with_derivative: bool):
-        if not (self._mu and slide is not None and slide.any()):
-            return self._ones, None
-        return friction_factors(geo.theta, self._mu, slide, with_derivative)
-
     def terms(
-        self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str,
-        slide: np.ndarray | None = None,
+        self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str, state: State | None = None,
     ) -> StaticsTerms:
-        """M and T at `geo` (a slot's) for L (m), F (N) in `frame`: `statics.combine_terms`
-        without the stiffness."""
+        """M and T at `geo` (a slot's) for L (m), F (N) in `frame`, the effect units in
+        `state`: `statics.combine_terms` without the stiffness."""
         slot = self._slot_of(geo)
-        fac = self._friction(geo, slide, False)[0]
+        # a tension-factor law (`CompiledForm.tension_factor`) does not read the tensions
+        slot.law = self.physics.span_law(geo, state, None, False)
+        fac = self._ones if slot.law is None or slot.law.factor is None else slot.law.factor
         moments_kernel(self.model, self.layout, slot.buffer, L, F, frame == "tip", self._kappa, fac)
         return slot.terms
 
     def stiffened(
         self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str,
-        slide: np.ndarray | None = None,
+        state: State | None = None,
     ) -> StaticsTerms:
-        """`terms` (from `terms` at `geo`, same inputs) with K = ∂M/∂θ: `statics.with_stiffness_terms`
-        (by numpy with friction: its wrap-angle derivative adds a lower triangle)."""
+        """`terms` (from `terms` at `geo`, same inputs and state) with K = ∂M/∂θ:
+        `statics.with_stiffness_terms` (by numpy under a span law: the factor's
+        θ-derivative adds a lower triangle)."""
         if terms.jacobian is not None:
             return terms
-        if self._mu and slide is not None and slide.any():
-            self._state.set(slide=slide)
-            return with_stiffness_terms(self._physics, geo, terms, F, frame, self._state)
         slot = self._slot_of(geo)
+        if slot.law is not None:
+            return with_stiffness_terms(self.physics, geo, terms, F, frame, state)
         stiffness_kernel(self.model, self.layout, slot.buffer, F, frame == "tip", self._kappa)
         return slot.stiff_terms[frame]

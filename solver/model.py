@@ -12,15 +12,16 @@ from typing import Any
 
 import numpy as np
 
-from .effects import NOMINAL, UNITS, Effect, Effects, SpanLaw
+from .effects import NOMINAL, UNITS, CompiledForm, Effect, Effects, SpanLaw
+from .geometry import Geometry
 from .params import RobotParams
 
 
 class Model:
     """Robot parameters and the effects they run with, sorted by what each unit changes."""
 
-    __slots__ = ("conservative", "effects", "free_effects", "input_units", "joint_units", "params",
-                 "span_units", "stateful")
+    __slots__ = ("compiled_form", "conservative", "effects", "free_effects", "input_units",
+                 "joint_units", "params", "span_units", "stateful")
 
     def __init__(self, params: RobotParams, effects: Effects = NOMINAL) -> None:
         active = effects.units
@@ -39,6 +40,9 @@ class Model:
         following = [u for u in self.stateful if u.follows_free_equilibrium(effects)]
         self.free_effects = effects.replace(**{k: v for u in following for k, v in u.keys.items()}) \
             if following else None
+        #: the units' statics in the compiled tick's forms, summed (`CompiledForm`), or None
+        #: when one of them is beyond the kernels
+        self.compiled_form = _combined_forms([u.compiled_form(params, effects) for u in active])
 
     def __repr__(self) -> str:
         return f"Model({self.params!r}, {self.effects!r})"
@@ -53,19 +57,38 @@ class Model:
         """The cable lengths (m) and tip force (N) the robot really gets from the recorded
         command L and force reading F."""
         for unit in self.input_units:
-            L, F = unit.inputs(self.effects, L, F)
+            L, F = unit.inputs(self.params, self.effects, L, F)
         return L, F
 
+    def joint_terms(
+        self, geo: Geometry, state: State | None, with_stiffness: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The joint-term units' moments (n,) N·m at `geo` and (when `with_stiffness`) the
+        diagonal of their stiffness (n,) N·m/rad, summed."""
+        M = np.zeros(geo.theta.shape)
+        diag = np.zeros(geo.theta.shape) if with_stiffness else None
+        for u in self.joint_units:
+            m, d = u.joint_terms(self.params, self.effects, geo, _part(state, u), with_stiffness)
+            M += m
+            if with_stiffness:
+                diag += d
+        return M, diag
+
+    def energy(self, geo: Geometry) -> float:
+        """The joint-term units' potential energy (J) at `geo`."""
+        return sum((u.energy(self.params, self.effects, geo) for u in self.joint_units), 0.0)
+
     def span_law(
-        self, theta: np.ndarray, state: State | None, T: np.ndarray, derivative: bool
+        self, geo: Geometry, state: State | None, T: np.ndarray | None, derivative: bool
     ) -> SpanLaw | None:
-        """How the tension varies along the cables at θ for actuator tensions T (None: the
-        actuator's everywhere).  The units' factors multiply, their log-derivatives add;
-        their shifts add (each taken from T, to first order in the others)."""
+        """How the tension varies along the cables at the configuration `geo` for actuator
+        tensions T (None: the actuator's everywhere).  The units' factors multiply, their
+        log-derivatives add; their shifts add (each taken from T, to first order in the others)."""
         if not self.span_units or state is None:
             return None
+        p, values = self.params, self.effects
         laws = [law for u in self.span_units
-                if (law := u.span_law(self, theta, state.parts[u.name], T, derivative)) is not None]
+                if (law := u.span_law(p, values, geo, _part(state, u), T, derivative)) is not None]
         if len(laws) <= 1:
             return laws[0] if laws else None
 
@@ -79,6 +102,17 @@ class Model:
                        total([w.dshift for w in laws], np.sum), dlog)
 
 
+def _combined_forms(forms: list[CompiledForm | None]) -> CompiledForm | None:
+    if any(f is None for f in forms):
+        return None
+    return CompiledForm(sum(f.joint_spring for f in forms), any(f.tension_factor for f in forms))
+
+
+def _part(state: State | None, unit: Effect) -> Any:
+    """`unit`'s part of `state` (None without a state or for a stateless unit)."""
+    return None if state is None else state.parts.get(unit.name)
+
+
 class State:
     """The mutable per-tick state of a model's stateful units (`parts`, by unit name).
 
@@ -89,7 +123,8 @@ class State:
 
     def __init__(self, model: Model, **given: Any) -> None:
         self.model = model
-        self.parts: dict[str, Any] = {u.name: u.new_state(model) for u in UNITS if u.stateful}
+        self.parts: dict[str, Any] = {u.name: u.new_state(model.params, model.effects)
+                                      for u in UNITS if u.stateful}
         self.set(**given)
 
     def set(self, **given: Any) -> None:
@@ -99,7 +134,8 @@ class State:
             unit = next((u for u in UNITS if key in u.state_keys), None)
             if unit is None:
                 raise ValueError(f"no effect has a state {key!r}")
-            self.parts[unit.name] = unit.set_state(self.model, self.parts[unit.name], key, value)
+            self.parts[unit.name] = unit.set_state(self.model.params, self.model.effects,
+                                                   self.parts[unit.name], key, value)
 
     def get(self, key: str) -> Any:
         """A state value by name (e.g. friction's `slide`)."""
@@ -111,13 +147,15 @@ class State:
     def advance(self, L: np.ndarray, free: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Follow a new command L (m) before the tick's solve; `free`: (θ, tensions) of the
         equilibrium of `Model.free_effects` for it, when the model has such units."""
+        p, values = self.model.params, self.model.effects
         for unit in self.model.stateful:
-            unit.advance(self.model, self.parts[unit.name], L, free)
+            unit.advance(p, values, self.parts[unit.name], L, free)
 
-    def settle(self, geo: Any, tensions: np.ndarray) -> None:
+    def settle(self, geo: Geometry, tensions: np.ndarray) -> None:
         """Take in the tick's equilibrium (its configuration terms and tensions)."""
+        p, values = self.model.params, self.model.effects
         for unit in self.model.stateful:
-            unit.settle(self.model, self.parts[unit.name], geo, tensions)
+            unit.settle(p, values, geo, self.parts[unit.name], tensions)
 
     def copy(self) -> State:
         """An independent copy (to restore after a rejected tick)."""

@@ -34,16 +34,15 @@ from scipy.linalg.lapack import dpotrf
 from . import kernels
 from .cables import span_terms
 from .effects import NOMINAL, Effects
+from .geometry import Geometry, configuration_terms
 from .kinematics import is_pan, tip_quaternion
 from .model import Model, State
 from .params import RobotParams
 from .statics import (
-    Geometry,
     StaticsTerms,
     check_frame,
     check_vector,
     combine_terms,
-    configuration_terms,
     diagonal,
     potential_at,
     spring_tensions,
@@ -527,7 +526,7 @@ class Estimator:
         """Statics of the model this estimator runs, at the configuration of `geo`."""
         if self._workspace is None:
             return combine_terms(self.model, geo, L, F, frame, self.state, with_stiffness)
-        terms = self._workspace.terms(geo, L, F, frame, self._kernel_slide())
+        terms = self._workspace.terms(geo, L, F, frame, self.state)
         return self._stiffened(geo, terms, F, frame) if with_stiffness else terms
 
     def _stiffened(self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str) -> StaticsTerms:
@@ -536,12 +535,7 @@ class Estimator:
             return terms
         if self._workspace is None:
             return with_stiffness_terms(self.model, geo, terms, F, frame, self.state)
-        return self._workspace.stiffened(geo, terms, F, frame, self._kernel_slide())
-
-    def _kernel_slide(self) -> np.ndarray | None:
-        """Friction's slide for the compiled tick (which covers the capstan law), None
-        when the model has no tension law along the cables."""
-        return self.state.get("slide") if self.model.span_units else None
+        return self._workspace.stiffened(geo, terms, F, frame, self.state)
 
     def _held(self, moments: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """`joints_on_stops` at the joint limit of this robot (compiled: valid until the next call)."""

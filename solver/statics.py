@@ -24,9 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cables import cable_lengths, span_terms
+from .cables import cable_lengths
 from .effects import NOMINAL, Effects, SpanLaw
-from .kinematics import Frames, cross, forward_kinematics
+from .geometry import Geometry, configuration_terms
+from .kinematics import Frames, cross
 from .model import Model, State
 from .params import RobotParams
 from .structured import Stiffness
@@ -57,49 +58,6 @@ def cable_tensions(p: RobotParams, theta: np.ndarray, L: np.ndarray) -> np.ndarr
     return np.maximum(0.0, p.pretension + p.k * (cable_lengths(p, theta) - L))
 
 
-def gravity_loads(p: RobotParams, fk: Frames) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weights per segment s = 1..n: Σf (n,3) N, Σ p×f (n,3) N·m, Σ p fᵀ (n,3,3) N·m.
-
-    Segment i's mass sits at its centre D_i·(0,0,h/2-r); the tip mass at the tip point.
-    """
-    g = np.asarray(p.gravity)
-    n = p.n_joints
-    F_seg = np.broadcast_to(p.segment_mass * g, (n, 3)).copy()
-    PxF = cross(fk.com, F_seg)
-    PF = fk.com[:, :, None] * F_seg[:, None, :]
-    f_tip = p.tip_mass * g
-    F_seg[-1] += f_tip
-    PxF[-1] += cross(fk.tip, f_tip)
-    PF[-1] += np.outer(fk.tip, f_tip)
-    return F_seg, PxF, PF
-
-
-def _suffix_sum(per_segment: np.ndarray) -> np.ndarray:
-    """Σ over segments s >= b of per-segment values, for b = 1..n (axis 0)."""
-    return np.cumsum(per_segment[::-1], axis=0)[::-1]
-
-
-def load_moments_and_stiffness(
-    fk: Frames, contact_roll: np.ndarray, F_seg: np.ndarray, PxF_seg: np.ndarray,
-    PF_seg: np.ndarray,
-) -> tuple[np.ndarray, Stiffness]:
-    """M_b = Σ_{s >= b} f·(ω_b × (p - c_b)) and ∂M/∂θ for base-frame forces fixed to segments.
-
-    With suffix sums over the carrying segment, ∂²p/∂θ_a∂θ_b = ω_a × (ω_b × (p - c_b))
-    (a < b) sums to K_ab = ω_a·Q_b, Q_b = (G_b - tr(G_b)·I)·ω_b, G_b = Σ (p - c_b) fᵀ:
-    semiseparable on the generators (ω, Q); the diagonal adds the contact point's own
-    rolling, `contact_roll` = ω_b × ∂c_b/∂θ_b.
-    """
-    Fs, PxF, PF = _suffix_sum(F_seg), _suffix_sum(PxF_seg), _suffix_sum(PF_seg)
-    w, c = fk.axes, fk.contacts
-    M = np.einsum("ni,ni->n", w, PxF - cross(c, Fs))
-    G = PF - c[:, :, None] * Fs[:, None, :]
-    trace = np.einsum("nii->n", G)
-    Q = np.einsum("nij,nj->ni", G, w) - trace[:, None] * w
-    diag = np.einsum("ni,ni->n", w, Q) - np.einsum("ni,ni->n", Fs, contact_roll)
-    return M, Stiffness.symmetric(diag, w, Q)
-
-
 def diagonal(K: np.ndarray) -> np.ndarray:
     """Writable view of the diagonal of a square C-contiguous matrix."""
     return K.reshape(-1)[:: K.shape[0] + 1]
@@ -120,41 +78,6 @@ def follower_force_stiffness(geo: Geometry, F_base: np.ndarray) -> Stiffness:
     """J_a·∂F/∂θ_b = (F × J_a)·ω_b (N·m/rad) of a tip-frame force (F_base its base-frame
     value), which turns with the tip: the rank-3 product (F × J) ωᵀ."""
     return Stiffness.low_rank(cross(F_base, geo.tip_jacobian), geo.frames.axes)
-
-
-@dataclass(frozen=True)
-class Geometry:
-    """Everything the statics needs that depends on the configuration θ alone.
-
-    frames; spans g_ij (n,4) and path lengths l (4,) m; dg_ij/dθ_i and d²g_ij/dθ_i² (n,4); the tip Jacobian
-    rows J_a = ω_a × (p_tip - c_a) (n,3) m/rad; ω_a × ∂c_a/∂θ_a (n,3) m/rad², the
-    contact point's own rolling; the gravity moments (n,) and their Jacobian (generator
-    form, `structured.Stiffness`), or None.
-    """
-
-    theta: np.ndarray
-    frames: Frames
-    spans: np.ndarray
-    lengths: np.ndarray
-    dg: np.ndarray
-    d2g: np.ndarray
-    tip_jacobian: np.ndarray
-    contact_roll: np.ndarray
-    gravity: tuple[np.ndarray, Stiffness] | None
-
-
-def configuration_terms(p: RobotParams, theta: np.ndarray) -> Geometry:
-    """Kinematics, cable spans and load derivatives at θ: the costly, input-free part."""
-    fk = forward_kinematics(p, theta)
-    g, dg, d2g = span_terms(p, theta)
-    w = fk.axes
-    J = cross(w, fk.tip - fk.contacts)
-    # ω × ∂c/∂θ = ω × (½ ω × (c - o)) = -½ (c - o), since c - o is perpendicular to the axis ω
-    roll = -0.5 * (fk.contacts - fk.joint_origins)
-    grav = None
-    if p.has_gravity:
-        grav = load_moments_and_stiffness(fk, roll, *gravity_loads(p, fk))
-    return Geometry(theta, fk, g, g.sum(axis=0), dg, d2g, J, roll, grav)
 
 
 @dataclass(frozen=True)
@@ -209,13 +132,10 @@ def tension_gains(law: SpanLaw, shape: tuple[int, int]) -> np.ndarray:
     return gain - law.dshift if law.dshift is not None else gain
 
 
-def joint_unit_moments(model: Model, geo: Geometry) -> np.ndarray:
+def joint_unit_moments(model: Model, geo: Geometry, state: State | None = None) -> np.ndarray:
     """The moments (n,) N·m of the model's joint-term units (e.g. joint stiffness) at the
     configuration `geo`."""
-    M = np.zeros(geo.theta.shape)
-    for unit in model.joint_units:
-        M += unit.joint_terms(model, geo, False)[0]
-    return M
+    return model.joint_terms(geo, state, False)[0]
 
 
 def combine_terms(
@@ -232,13 +152,14 @@ def combine_terms(
     ones), in `state`: the cheap, per-input part of the statics."""
     p, G = model.params, geo.dg
     T = np.maximum(0.0, spring_tensions(p, geo, L))
-    law = model.span_law(geo.theta, state, T, False)
+    law = model.span_law(geo, state, T, False)
     M = -G @ T if law is None else -(span_tensions(T, law) * G).sum(axis=1)
     fk = geo.frames
     M += geo.tip_jacobian @ (fk.tip_rotation @ F if frame == "tip" else F)
     if geo.gravity is not None:
         M += geo.gravity[0]
-    M += joint_unit_moments(model, geo)
+    if model.joint_units:
+        M += joint_unit_moments(model, geo, state)
     terms = StaticsTerms(M, None, T, fk)
     return with_stiffness_terms(model, geo, terms, F, frame, state) if with_stiffness else terms
 
@@ -254,7 +175,7 @@ def with_stiffness_terms(
     """`terms` (from `combine_terms` at `geo` for the same inputs) with K = ∂M/∂θ added, in
     O(n) generator form (`structured.Stiffness`, `.dense()` for the matrix)."""
     p, T, fk = model.params, terms.tensions, geo.frames
-    law = model.span_law(geo.theta, state, T, True)
+    law = model.span_law(geo, state, T, True)
     K = cable_stiffness(geo, law, T, p.k * (T > 0))
     F_base = fk.tip_rotation @ F if frame == "tip" else F
     loads = None
@@ -266,8 +187,8 @@ def with_stiffness_terms(
         loads = geo.gravity[1] if loads is None else loads + geo.gravity[1]
     if loads is not None:
         K = K + loads
-    for unit in model.joint_units:
-        K = K.plus_diagonal(unit.joint_terms(model, geo, True)[1])
+    if model.joint_units:
+        K = K.plus_diagonal(model.joint_terms(geo, state, True)[1])
     return StaticsTerms(terms.moments, K, T, fk)
 
 
@@ -317,7 +238,7 @@ def tension_switch(
     T_model = np.where(taut, spring_tensions(p, geo, L), 0.0)
     dT = T_model - terms.tensions
     switched = p.k * (taut.astype(float) - (terms.tensions > 0))
-    law = model.span_law(geo.theta, state, terms.tensions, True)
+    law = model.span_law(geo, state, terms.tensions, True)
     if law is None:
         return -geo.dg @ dT, cable_stiffness(geo, None, dT, switched)
     gain = tension_gains(law, geo.dg.shape)
@@ -357,9 +278,7 @@ def potential_at(model: Model, geo: Geometry, L: np.ndarray, F: np.ndarray) -> f
     if p.has_gravity:
         g = np.asarray(p.gravity)
         U -= p.tip_mass * float(g @ fk.tip) + p.segment_mass * float(fk.com.sum(axis=0) @ g)
-    for unit in model.joint_units:
-        U += unit.energy(model, geo)
-    return U
+    return U + model.energy(geo)
 
 
 def joint_moments(

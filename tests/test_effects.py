@@ -147,7 +147,7 @@ def test_tension_switch_with_constant_friction(effects, slide):
     T = np.maximum(T_model, 0.0)
     assert T_model[1] < 0
     G = span_terms(P, theta)[1]
-    law = model.span_law(theta, State(model, slide=slide), T, False)
+    law = model.span_law(configuration_terms(P, theta), State(model, slide=slide), T, False)
     span = span_tensions(T, law) + tension_gains(law, G.shape) * (T_model - T)
     tip = moments_and_stiffness(P, theta, L, F).moments + G @ T  # the tip force's moment
     assert np.abs(M - (tip - (span * G).sum(axis=1))).max() < 1e-9

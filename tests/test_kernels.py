@@ -95,9 +95,9 @@ def test_statics_kernels_equal_numpy_reference(p, frame, effects_slide):
             state = State(model) if slide is None else State(model, slide=slide)
             ref = combine_terms(model, configuration_terms(p, theta), L, F, frame, state)
             geo = ws.configuration(theta)
-            terms = ws.terms(geo, L, F, frame, slide)
+            terms = ws.terms(geo, L, F, frame, state)
             assert terms.stiffness is None
-            terms = ws.stiffened(geo, terms, F, frame, slide)
+            terms = ws.stiffened(geo, terms, F, frame, state)
             assert (ref.tensions[1] == 0.0) == slack
             assert_round_off(terms.tensions, ref.tensions, "tensions")
             assert_round_off(terms.moments, ref.moments, "moments")
@@ -111,16 +111,17 @@ def test_statics_kernels_equal_numpy_reference(p, frame, effects_slide):
 def test_compiled_stiffness_matches_finite_differences_of_compiled_moments(p, frame):
     effects, slide = EFFECTS["friction-per-cable"]
     ws = kernels.TickWorkspace(p, effects)
+    state = State(Model(p, effects), slide=slide)
     theta, L, F = random_inputs(p, slack=True)
     geo = ws.configuration(theta)
-    K = ws.stiffened(geo, ws.terms(geo, L, F, frame, slide), F, frame, slide).stiffness.copy()
+    K = ws.stiffened(geo, ws.terms(geo, L, F, frame, state), F, frame, state).stiffness.copy()
     h, n = 1e-6, p.n_joints
     K_fd = np.empty((n, n))
     for i in range(n):
         e = np.zeros(n)
         e[i] = h
-        up = ws.terms(ws.configuration(theta + e), L, F, frame, slide).moments.copy()
-        K_fd[:, i] = (up - ws.terms(ws.configuration(theta - e), L, F, frame, slide).moments) / (2 * h)
+        up = ws.terms(ws.configuration(theta + e), L, F, frame, state).moments.copy()
+        K_fd[:, i] = (up - ws.terms(ws.configuration(theta - e), L, F, frame, state).moments) / (2 * h)
     assert np.abs(K - K_fd).max() < 1e-8
 
 

@@ -8,11 +8,11 @@ import pytest
 from solver import Effects, Model, RobotParams, State, cable_lengths
 from solver.cables import span_terms
 from solver.effects import friction_factors, hole_count, smooth_abs
+from solver.geometry import gravity_loads
 from solver.kinematics import cross
 from solver.statics import (
     combine_terms,
     configuration_terms,
-    gravity_loads,
     joint_moments,
     tension_switch,
 )

@@ -12,7 +12,7 @@ Adding an effect is adding a unit module, registering it here, and its tests.
 The order of registration is the order `hrm diagnose` tries the candidates.
 """
 
-from .base import UNITS, Candidate, Change, Effect, Effects, SpanLaw, register, unit_of_key
+from .base import UNITS, Candidate, Change, CompiledForm, Effect, Effects, SpanLaw, register, unit_of_key
 from .friction import (
     FRICTION,
     LAWS,
@@ -51,7 +51,7 @@ def candidates() -> dict[str, Candidate]:
 
 __all__ = [
     "G0", "LAWS", "NOMINAL", "SLIDE_RULES", "SLIP_LENGTH", "UNITS", "WRAP_SMOOTHING", "ZERO_MEAN_OFFSETS",
-    "CableFriction", "Candidate", "Change", "Effect", "Effects", "FrictionState", "SpanLaw",
+    "CableFriction", "Candidate", "Change", "CompiledForm", "Effect", "Effects", "FrictionState", "SpanLaw",
     "advance_slide", "candidates", "coulomb_shares", "friction_factors", "friction_law",
     "gravity_from_weights",
     "hole_count", "hole_hauls", "hole_paths", "new_slide_state", "offsets_of",

@@ -6,17 +6,22 @@ A unit (`Effect`) owns everything about its effect:
   model) and their checks; effects that are other values of SPEC §1 parameters
   (gravity, cable stiffness, pretension, hole radius) have none, their values are the
   robot file's;
-- how it changes the inputs (`inputs`: the length a cable really gets, the force the
-  sensor really saw), the statics (`joint_terms`: a moment and its diagonal stiffness
-  per joint; `span_law`: how the tension varies along a cable, span by span) and the
-  energy (`energy`, for conservative terms);
+- its physics, as hooks of (robot `p`, the model's effect `values`, the configuration
+  terms `geo`, the unit's own `state`), never the `Model` that holds it: how it changes
+  the inputs (`inputs`: the length a cable really gets, the force the sensor really saw),
+  the statics (`joint_terms`: a moment and its diagonal stiffness per joint; `span_law`:
+  how the tension varies along a cable, span by span) and the energy (`energy`, for
+  conservative terms);
 - its state, when it has one (`new_state`, `advance`, `settle`): kept in a per-tick
   state object beside the immutable model (`solver.model.State`), never in the solver;
+- what the compiled tick can take of it (`compiled_form`: a uniform joint spring, a
+  tension factor along the cables; None: the numpy tick runs the model);
 - its fit candidates (`candidates`): parameters, bounds, finite-difference steps, how
   fitted values change the robot and the effects, and the SPEC §7 report names.
 
 `Effects` is the immutable set of effect values a model runs (what a model file's
 `[effects]` table holds), keyed by the units' keys; `UNITS` lists the registered units.
+See docs/solver.md, "How to write an effect unit".
 """
 
 from __future__ import annotations
@@ -30,8 +35,7 @@ import numpy as np
 from ..params import RobotParams
 
 if TYPE_CHECKING:
-    from ..model import Model
-    from ..statics import Geometry
+    from ..geometry import Geometry
 
 
 @dataclass
@@ -62,8 +66,16 @@ class SpanLaw:
     dlog: tuple[np.ndarray, np.ndarray] | None = None
 
 
-def _zeros(size: int) -> Callable[[RobotParams], np.ndarray]:
-    return lambda p: np.zeros(size)
+@dataclass(frozen=True)
+class CompiledForm:
+    """What a unit's statics terms are in the two forms the compiled tick (`solver.kernels`)
+    folds into its loops: a linear spring -κ·θ_i of one stiffness κ (N·m/rad) at every
+    joint (`joint_spring`), and a span law T_ij = T_j·factor_ij whose factor does not
+    depend on the tensions (`tension_factor`: `span_law` may then be called with T=None).
+    A unit without statics terms has the empty form `CompiledForm()`."""
+
+    joint_spring: float = 0.0
+    tension_factor: bool = False
 
 
 @dataclass(frozen=True)
@@ -153,60 +165,71 @@ class Effect:
         """The value of `key` normalised (floats, tuples), or a ValueError saying why not."""
         return _non_negative(key, value)
 
-    def active(self, effects: Effects) -> bool:
+    def active(self, values: Effects) -> bool:
         """True when the unit changes the model."""
-        return any(key in effects.values for key in self.keys)
+        return any(key in values.values for key in self.keys)
 
-    def validate(self, p: RobotParams, effects: Effects) -> None:
+    def validate(self, p: RobotParams, values: Effects) -> None:
         """ValueError when the values do not fit robot `p` (e.g. a list per joint)."""
 
-    # -- physics ---------------------------------------------------------------------------
-    def inputs(self, effects: Effects, L: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # -- physics: (robot p, the model's effect values, configuration terms, own state) ------
+    def inputs(
+        self, p: RobotParams, values: Effects, L: np.ndarray, F: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The inputs the robot really gets from recorded commands L (m) and force F (N)."""
         return L, F
 
     def joint_terms(
-        self, model: Model, geo: Geometry, with_stiffness: bool
+        self, p: RobotParams, values: Effects, geo: Geometry, state: Any, with_stiffness: bool
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """Extra joint moments (n,) N·m and the diagonal of their stiffness ∂M_i/∂θ_i (n,)
         N·m/rad (None unless `with_stiffness`)."""
         raise NotImplementedError
 
-    def energy(self, model: Model, geo: Geometry) -> float:
+    def energy(self, p: RobotParams, values: Effects, geo: Geometry) -> float:
         """The term's potential energy (J) at `geo`, when conservative."""
         return 0.0
 
     def span_law(
-        self, model: Model, theta: np.ndarray, state: Any, T: np.ndarray, derivative: bool
+        self, p: RobotParams, values: Effects, geo: Geometry, state: Any, T: np.ndarray | None,
+        derivative: bool,
     ) -> SpanLaw | None:
-        """How the unit changes the tension along the cables at θ in `state`, for actuator
-        tensions T (4,) N."""
+        """How the unit changes the tension along the cables at `geo` in `state`, for
+        actuator tensions T (4,) N (None only for a `tension_factor` form); the factor's
+        θ-derivative (`SpanLaw.dlog`) when `derivative`."""
         return None
 
+    def compiled_form(self, p: RobotParams, values: Effects) -> CompiledForm | None:
+        """The unit's statics in the compiled tick's forms (`CompiledForm`), or None when
+        they are beyond them (the estimator then runs the numpy tick).  Default: the empty
+        form for a unit without statics terms, None for one with them."""
+        return None if (self.has_joint_terms or self.has_span_law) else CompiledForm()
+
     # -- state -----------------------------------------------------------------------------
-    def new_state(self, model: Model) -> Any:
+    def new_state(self, p: RobotParams, values: Effects) -> Any:
         """The unit's state before the first tick."""
         return None
 
-    def set_state(self, model: Model, state: Any, key: str, value: Any) -> Any:
+    def set_state(self, p: RobotParams, values: Effects, state: Any, key: str, value: Any) -> Any:
         """`state` with a caller's known value of `key` (e.g. friction's `slide`)."""
         raise ValueError(f"{self.name} has no state {key!r}")
 
-    def follows_free_equilibrium(self, effects: Effects) -> bool:
+    def follows_free_equilibrium(self, values: Effects) -> bool:
         """Whether the unit's state follows the model's equilibrium without the unit (then
         `advance` is given it: friction's slides follow the friction-free path)."""
         return False
 
-    def advance(self, model: Model, state: Any, L: np.ndarray,
+    def advance(self, p: RobotParams, values: Effects, state: Any, L: np.ndarray,
                 free: tuple[np.ndarray, np.ndarray] | None) -> None:
-        """Update `state` for a new command L before the tick's solve; `free`: (θ (n,) rad,
-        tensions (4,) N) of the equilibrium without the units that follow it, for L."""
+        """Update `state` in place for a new command L before the tick's solve; `free`: (θ
+        (n,) rad, tensions (4,) N) of the equilibrium without the units that follow it, for L."""
 
-    def settle(self, model: Model, state: Any, geo: Geometry, tensions: np.ndarray) -> None:
-        """Update `state` with the tick's equilibrium."""
+    def settle(self, p: RobotParams, values: Effects, geo: Geometry, state: Any,
+               tensions: np.ndarray) -> None:
+        """Update `state` in place with the tick's equilibrium (configuration terms, tensions)."""
 
     def copy_state(self, state: Any) -> Any:
-        """An independent copy of `state`."""
+        """An independent copy of `state` (what a snapshot of the tick holds)."""
         return state
 
     # -- fitting ---------------------------------------------------------------------------

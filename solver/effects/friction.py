@@ -48,10 +48,10 @@ import numpy as np
 
 from ..cables import span_lengths
 from ..params import RobotParams
-from .base import Candidate, Change, Effect, SpanLaw
+from .base import Candidate, Change, CompiledForm, Effect, Effects, SpanLaw
 
 if TYPE_CHECKING:
-    from ..model import Model
+    from ..geometry import Geometry
 
 #: how a cable's sliding direction is inferred: from the command and the stretch, or the command
 SLIDE_RULES = ("holes", "command")
@@ -219,48 +219,51 @@ class CableFriction(Effect):
             return value
         return super().check(key, value)
 
-    def active(self, effects: Any) -> bool:
-        return bool(effects.cable_friction or effects.cable_friction_force)
+    def active(self, values: Effects) -> bool:
+        return bool(values.cable_friction or values.cable_friction_force)
 
     def span_law(
-        self, model: Model, theta: np.ndarray, state: FrictionState, T: np.ndarray, derivative: bool
+        self, p: RobotParams, values: Effects, geo: Geometry, state: FrictionState,
+        T: np.ndarray | None, derivative: bool,
     ) -> SpanLaw | None:
         slide = state.slide
         if not slide.any():
             return None
-        eff = model.effects
-        mu, force = eff.cable_friction, eff.cable_friction_force
+        mu, force = values.cable_friction, values.cable_friction_force
         factor = dlog = shift = dshift = None
         if mu:
-            factor, dE = friction_factors(theta, mu, slide, derivative)
+            factor, dE = friction_factors(geo.theta, mu, slide, derivative)
             dlog = None if dE is None else (-mu * dE[0], -mu * dE[1])
         if force:
-            C = coulomb_shares(slide, theta.shape[0])
+            C = coulomb_shares(slide, geo.theta.shape[0])
             shift = C * np.minimum(force, T)
             dshift = C * (T < force)
         return SpanLaw(factor, shift, dshift, dlog)
 
-    # -- state -----------------------------------------------------------------------------
-    def new_state(self, model: Model) -> FrictionState:
-        return new_slide_state(model.params.n_joints, model.effects.cable_friction_slide)
+    def compiled_form(self, p: RobotParams, values: Effects) -> CompiledForm | None:
+        """The capstan law is a tension factor; the constant force's shift is not compiled."""
+        return None if values.cable_friction_force else CompiledForm(tension_factor=True)
 
-    def set_state(self, model: Model, state: FrictionState, key: str, value: Any) -> FrictionState:
-        holes = hole_count(model.params.n_joints)
+    # -- state -----------------------------------------------------------------------------
+    def new_state(self, p: RobotParams, values: Effects) -> FrictionState:
+        return new_slide_state(p.n_joints, values.cable_friction_slide)
+
+    def set_state(self, p: RobotParams, values: Effects, state: FrictionState, key: str,
+                  value: Any) -> FrictionState:
+        holes = hole_count(p.n_joints)
         s = np.asarray(value, dtype=float)
         if s.shape not in ((4,), (holes, 4)) or not np.all(np.isfinite(s)):
             raise ValueError(f"slide must be finite, (4,) or ({holes}, 4), got shape {s.shape}")
         state.slide = s
         return state
 
-    def follows_free_equilibrium(self, effects: Any) -> bool:
-        return self.active(effects) and effects.cable_friction_slide == "holes"
+    def follows_free_equilibrium(self, values: Effects) -> bool:
+        return self.active(values) and values.cable_friction_slide == "holes"
 
-    def advance(self, model: Model, state: FrictionState, L: np.ndarray,
+    def advance(self, p: RobotParams, values: Effects, state: FrictionState, L: np.ndarray,
                 free: tuple[np.ndarray, np.ndarray] | None) -> None:
         """The slides after command L (`advance_slide`, the model's rule and slip length)."""
-        eff = model.effects
-        advance_slide(model.params, state, L, eff.cable_friction_slide, eff.cable_friction_slip,
-                      free)
+        advance_slide(p, state, L, values.cable_friction_slide, values.cable_friction_slip, free)
 
     def copy_state(self, state: FrictionState) -> FrictionState:
         return state.copy()

@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..params import RobotParams
-from .base import Candidate, Change, Effect, finite_vector
+from .base import Candidate, Change, Effect, Effects, finite_vector
 
 #: an orthonormal basis (4, 3) of cable offsets with zero mean (orthogonal to (1,1,1,1))
 ZERO_MEAN_OFFSETS = np.linalg.qr(np.vstack([np.ones(4), np.eye(4)[:3]]).T)[0][:, 1:]
@@ -38,8 +38,10 @@ class CableOffset(Effect):
     def check(self, key: str, value: Any) -> Any:
         return finite_vector(key, value, 4)
 
-    def inputs(self, effects: Any, L: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return L + np.asarray(effects.cable_offset), F
+    def inputs(
+        self, p: RobotParams, values: Effects, L: np.ndarray, F: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        return L + np.asarray(values.cable_offset), F
 
     def candidates(self) -> tuple[Candidate, ...]:
         def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
@@ -67,8 +69,10 @@ class ForceBias(Effect):
     def check(self, key: str, value: Any) -> Any:
         return finite_vector(key, value, 3)
 
-    def inputs(self, effects: Any, L: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return L, F - np.asarray(effects.force_bias)
+    def inputs(
+        self, p: RobotParams, values: Effects, L: np.ndarray, F: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        return L, F - np.asarray(values.force_bias)
 
     def candidates(self) -> tuple[Candidate, ...]:
         def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:

@@ -16,16 +16,15 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from ..params import RobotParams
-from .base import Candidate, Change, Effect, _non_negative
+from .base import Candidate, Change, CompiledForm, Effect, Effects, _non_negative
 
 if TYPE_CHECKING:
-    from ..model import Model
-    from ..statics import Geometry
+    from ..geometry import Geometry
 
 
-def stiffness_of(model: Model) -> np.ndarray | float:
+def stiffness_of(values: Effects) -> np.ndarray | float:
     """κ (N·m/rad): a float, or (n,) per joint."""
-    kappa = model.effects.joint_stiffness
+    kappa = values.joint_stiffness
     return np.asarray(kappa) if isinstance(kappa, tuple) else kappa
 
 
@@ -44,20 +43,25 @@ class JointStiffness(Effect):
             return vals if any(vals) else 0.0
         return _non_negative(key, value)
 
-    def validate(self, p: RobotParams, effects: Any) -> None:
-        kappa = effects.joint_stiffness
+    def validate(self, p: RobotParams, values: Effects) -> None:
+        kappa = values.joint_stiffness
         if isinstance(kappa, tuple) and len(kappa) != p.n_joints:
             raise ValueError(f"joint_stiffness has {len(kappa)} values for {p.n_joints} joints")
 
     def joint_terms(
-        self, model: Model, geo: Geometry, with_stiffness: bool
+        self, p: RobotParams, values: Effects, geo: Geometry, state: Any, with_stiffness: bool
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        kappa = stiffness_of(model)
+        kappa = stiffness_of(values)
         diag = -np.broadcast_to(kappa, geo.theta.shape) if with_stiffness else None
         return -kappa * geo.theta, diag
 
-    def energy(self, model: Model, geo: Geometry) -> float:
-        return 0.5 * float(np.sum(stiffness_of(model) * geo.theta * geo.theta))
+    def energy(self, p: RobotParams, values: Effects, geo: Geometry) -> float:
+        return 0.5 * float(np.sum(stiffness_of(values) * geo.theta * geo.theta))
+
+    def compiled_form(self, p: RobotParams, values: Effects) -> CompiledForm | None:
+        """One κ for every joint is the kernels' joint spring; one per joint is not compiled."""
+        kappa = values.joint_stiffness
+        return None if isinstance(kappa, tuple) else CompiledForm(joint_spring=float(kappa))
 
     def candidates(self) -> tuple[Candidate, ...]:
         def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
