@@ -6,7 +6,8 @@ and the tip force F (3,) N (base frame) at that time, the measured tip (3,) m an
 cells' tensions (4,) N when the commands carry them.  `write` saves a window as a SPEC §6
 recording that `hrm diagnose` reads.  The ring is allocated, and every page touched, at
 the first measurement (a service without a tracker pays nothing), so resident memory
-does not creep up while it fills: 30,000 rows of a 10-joint robot are 10.8 MB.
+does not creep up while it fills: 30,000 rows of a 10-joint robot are 10.8 MB.  Its size is
+bounded in bytes as well as rows (`CAPTURE_BYTES`): a long robot keeps fewer seconds.
 """
 
 from __future__ import annotations
@@ -20,13 +21,20 @@ from .recording import write_recording
 
 #: rows of the ring: 30 s at 1 kHz
 CAPTURE_ROWS = 30_000
+#: bytes of the ring at most: 64 MiB (30,000 rows up to 88 joints; 2,782 rows at 1,000)
+CAPTURE_BYTES = 64 * 2**20
+
+
+def capture_rows(n_markers: int, rows: int = CAPTURE_ROWS) -> int:
+    """Rows the ring keeps for a robot of `n_markers` markers: `rows`, or fewer within CAPTURE_BYTES."""
+    return max(1, min(rows, CAPTURE_BYTES // (8 * (15 + 3 * n_markers))))
 
 
 class CaptureRing:
     """A ring of the last `rows` paired measurements (SPEC §6 columns); thread-safe."""
 
     def __init__(self, n_markers: int, rows: int = CAPTURE_ROWS) -> None:
-        self.rows = rows
+        self.rows = capture_rows(n_markers, rows)
         self.n_markers = n_markers
         self._data: np.ndarray | None = None
         self._n = 0

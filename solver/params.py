@@ -35,10 +35,9 @@ def _as_vector(name: str, value: Any, size: int | None) -> tuple[float, ...]:
     return tuple(_as_float(f"{name}[{i}]", v) for i, v in enumerate(value))
 
 
-#: most joints a robot may have: the service's input rings and capture ring and the live
-#: health's Jacobians are allocated for n_joints; at 200 (examples/long.toml, 0.87 m) a
-#: capture ring of 30,000 rows takes 148 MB
-MAX_JOINTS = 200
+#: most joints a robot may have: the longest robot the solver is benchmarked and tested on
+#: (4.3 m of the prototype's segments); the service's rings are bounded in bytes, not joints
+MAX_JOINTS = 1000
 #: closed range of each scalar parameter (SI units): wide enough for any rolling-joint robot
 #: from a catheter to a manipulator arm, narrow enough that no product of them overflows
 PARAMETER_RANGES: dict[str, tuple[float, float]] = {

@@ -259,3 +259,16 @@ def test_served_accuracy_is_the_noise_for_a_right_model_and_the_worst_window_oth
     assert tip_w > 3 * 5e-5 and markers_w > 2 * 5e-5
     unregistered = served_accuracy(rec, p, NOMINAL, np.zeros(6), noise)[0]
     assert unregistered > 3 * 5e-5
+
+
+def test_capture_ring_is_bounded_in_bytes_for_a_long_robot() -> None:
+    """A 1000-joint robot's ring keeps fewer rows, not more memory: its first row allocates
+    at most CAPTURE_BYTES, and a short robot keeps the full 30 s at 1 kHz."""
+    from service.capture import CAPTURE_BYTES, CAPTURE_ROWS, capture_rows
+
+    assert capture_rows(10) == CAPTURE_ROWS
+    ring = CaptureRing(1000)
+    z = np.zeros(4)
+    ring.add(0.0, z, np.zeros(3), np.zeros(3), np.zeros((1000, 3)), None)
+    assert ring._data is not None and ring._data.nbytes <= CAPTURE_BYTES
+    assert ring.rows < CAPTURE_ROWS and len(ring) == 1
