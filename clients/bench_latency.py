@@ -18,6 +18,15 @@ solve (the hop in, decoding, any wait behind the previous tick), "solve" (the es
 solve_time) and "back" from the estimate's t to its receipt (encoding, the hop back, the
 client's callback).
 
+A busy computer and real-time scheduling, in the same invocation: `--load N` measures again,
+against the same service, with N CPU-bound processes of the benchmark's own beside it
+(normal priority, stopped at the end, each ending by itself should the benchmark die);
+`--realtime[=P]` does all of it twice, the service as it is and under `hrm serve
+--realtime=P` (with this benchmark's own publisher and Zenoh threads on SCHED_FIFO P too, as
+a real-time controller's would be); `--qp structured osqp` does all of it per step QP
+solver.  A last table puts every condition side by side: the share estimated, p50 and p99
+against the quiet run of the same service, and what the path adds beyond ping + solve.
+
 With --ros2 it measures twice in the same run, the service without and then with
 `hrm serve --ros2` (a subscriber on every ROS output topic, so the CDR messages are built,
 serialised and sent), and prints what the ROS topics cost the msgpack latency, per rate,
@@ -36,6 +45,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -43,13 +55,90 @@ import zenoh
 
 from clients.health import query
 from clients.sim import Pacer, RobotPublisher, trajectory
-from service import schema
+from service import realtime, schema
 from service.config import ZenohOptions
+from service.node import QP_SOLVERS
 from solver.model_file import load_model
 from solver.params import RobotParams
 
 PING_PAYLOAD = bytes(64)
 LEGS = ("out", "solve", "back")
+#: one CPU-bound load process: normal scheduling whatever it inherited, ends by itself
+#: after argv[1] s (should the benchmark die before stopping it)
+BUSY_LOOP = ("import os, sys, time\n"
+             "os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"
+             "end = time.monotonic() + float(sys.argv[1])\n"
+             "while time.monotonic() < end:\n"
+             "    pass\n")
+
+
+@dataclass
+class Phase:
+    """One measurement against one service: `load` CPU-bound processes beside it, the ping
+    and a row per rate (`run_rate`); `realtime` is what the service's --realtime was granted."""
+
+    load: int
+    ping: dict[str, float]
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    ros_rows: list[dict[str, Any]] = field(default_factory=list)
+    realtime: dict[str, Any] | None = None
+
+
+class CpuLoad:
+    """`n` CPU-bound processes of the benchmark's own, at normal priority, for a `with`
+    block: the busy computer of `--load`.  Each stops itself after `limit` s at the latest,
+    and all are stopped when the block ends."""
+
+    def __init__(self, n: int, limit: float) -> None:
+        self.n, self.limit = n, limit
+        self._procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> CpuLoad:
+        self._procs = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP, f"{self.limit:.1f}"])
+                       for _ in range(self.n)]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for p in self._procs:
+            p.terminate()
+        for p in self._procs:
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        self._procs = []
+
+
+def phase_seconds(args: argparse.Namespace) -> float:
+    """Generous bound on one phase of `measure` (s): the load processes' own time limit."""
+    return 30.0 + len(args.rates) * (args.duration + 25.0) + args.pings * 0.01
+
+
+@contextmanager
+def realtime_client(priority: int | None) -> Iterator[None]:
+    """With a priority: this thread (the publisher) and this process's Zenoh I/O threads on
+    SCHED_FIFO for the block, as a real-time controller's would be, then back to normal; a
+    line says so if the machine refuses it.  Children forked meanwhile run normally."""
+    if priority is None:
+        yield
+        return
+    state = realtime.RealtimeState(realtime.RealtimeOptions(priority))
+    try:
+        realtime.set_fifo(0, priority)
+    except PermissionError:
+        print(f"hrm bench latency: the benchmark's own threads stay at normal priority: "
+              f"{realtime.fifo_denied(priority)}", flush=True)
+        yield
+        return
+    state.fifo = True
+    realtime.raise_io_threads(state)
+    try:
+        yield
+    finally:
+        for tid in (0, *state.io_threads):
+            with suppress(ProcessLookupError):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
 
 
 def start_service(endpoint: str, robot: str, args: list[str]) -> subprocess.Popen:
@@ -210,6 +299,22 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--pings", type=int, default=2000, help="ping-pong round trips (default: 2000)")
     p.add_argument("--iterations", type=int, default=2,
                    help="the service's SQP iterations per tick (default: %(default)s)")
+    p.add_argument("--qp", nargs="+", choices=sorted(QP_SOLVERS), default=["structured"],
+                   metavar="SOLVER",
+                   help="the service's step QP solver(s), `hrm serve --qp`: 'structured' and/or "
+                        "'osqp'; two are measured one after the other and shown side by side "
+                        "(default: structured)")
+    p.add_argument("--load", type=int, default=0, metavar="N",
+                   help="also measure with N CPU-bound processes of the benchmark's own beside "
+                        "the service (a busy computer; normal priority, stopped at the end of "
+                        "that phase), after the quiet run against the same service; the "
+                        "ratios loaded / quiet are printed (default: 0, quiet only)")
+    p.add_argument("--realtime", type=int, nargs="?", const=realtime.DEFAULT_PRIORITY,
+                   default=None, metavar="PRIORITY",
+                   help="measure twice: the service as it is and under `hrm serve "
+                        "--realtime=PRIORITY` (default priority "
+                        f"{realtime.DEFAULT_PRIORITY}), this benchmark's own publisher and Zenoh "
+                        "threads then on SCHED_FIFO too, as a real-time controller's would be")
     p.add_argument("--spin", type=float, default=None, metavar="S",
                    help="the service's hot-poll time after an estimate (`hrm serve --spin`; "
                         "default: the service's own)")
@@ -290,48 +395,55 @@ class RosCounter:
             s.undeclare()
 
 
-def measure(args: argparse.Namespace, endpoint: str, service_args: list[str], ros: bool
-            ) -> tuple[dict[str, float], list[dict[str, Any]], list[dict[str, Any]]]:
-    """Start the service (unless --connect), ping-pong, then every rate; with `ros` the
-    service runs --ros2, every row gets its ROS messages per second per output, and the
-    rates are run again with the commands sent as ROS 2 JointStates (third list)."""
+def measure(args: argparse.Namespace, endpoint: str, service_args: list[str], ros: bool,
+            loads: tuple[int, ...] = (0,), client_priority: int | None = None) -> list[Phase]:
+    """Start the service (unless --connect), then per entry of `loads` (that many CPU-bound
+    processes beside it, `CpuLoad`): ping-pong, then every rate.  With `ros` the service runs
+    --ros2, every row gets its ROS messages per second per output, and the rates are run
+    again with the commands sent as ROS 2 JointStates (`Phase.ros_rows`).  With
+    `client_priority` this process's publisher and Zenoh threads run SCHED_FIFO meanwhile."""
     proc = None if args.connect else start_service(endpoint, args.robot,
                                                    [*service_args, *(["--ros2"] if ros else [])])
     keys = schema.Keys(args.robot)
+    phases = []
     try:
         with ZenohOptions(mode="peer", connect=(endpoint,)).open() as session:
-            wait_for_service(session, keys)
+            realtime_state = wait_for_service(session, keys).get("realtime")
             probe = Probe(session, keys)
             counter = RosCounter(session) if ros else None
             pub = RobotPublisher(session, args.robot)
             params = robot_params(args)
             L = trajectory("pan", 1000.0, 2.0).commands(params)
             measured = measured_shapes(params, L) if args.measure else None
-            run_rate(session, pub, probe, L, 200.0, 0.5, measured)  # warm-up
-            ping = percentiles(ping_pong(session, keys, probe, args.pings))
-            rows = []
-            for r in args.rates:
-                before = dict(counter.counts) if counter else {}
-                rows.append(run_rate(session, pub, probe, L, r, args.duration, measured))
-                if counter is not None:  # over the time the commands took to send
-                    took = rows[-1]["sent"] / rows[-1]["send_rate"]
-                    rows[-1]["ros_per_s"] = {k: (counter.counts[k] - before[k]) / took
-                                             for k in counter.counts}
+            with realtime_client(client_priority):
+                for load in loads:
+                    with CpuLoad(load, phase_seconds(args)):
+                        run_rate(session, pub, probe, L, 200.0, 0.5, measured)  # warm-up
+                        phase = Phase(load, percentiles(ping_pong(session, keys, probe, args.pings)),
+                                      realtime=realtime_state)
+                        for r in args.rates:
+                            before = dict(counter.counts) if counter else {}
+                            phase.rows.append(run_rate(session, pub, probe, L, r, args.duration, measured))
+                            if counter is not None:  # over the time the commands took to send
+                                took = phase.rows[-1]["sent"] / phase.rows[-1]["send_rate"]
+                                phase.rows[-1]["ros_per_s"] = {k: (counter.counts[k] - before[k]) / took
+                                                               for k in counter.counts}
+                    phases.append(phase)
             pub.undeclare()
-            ros_rows = []
             if counter is not None:
                 counter.close()
                 time.sleep(1.5)  # past --seq-timeout: the forwarded commands' seq starts anew
                 probe.by_input_t = True
                 ros_pub = RosCommandPublisher(session, keys)
-                ros_rows = [run_rate(session, ros_pub, probe, L, r, args.duration) for r in args.rates]
+                phases[0].ros_rows = [run_rate(session, ros_pub, probe, L, r, args.duration)
+                                      for r in args.rates]
                 ros_pub.undeclare()
             probe.close()
     finally:
         if proc is not None:
             proc.terminate()
             proc.wait(10)
-    return ping, rows, ros_rows
+    return phases
 
 
 def format_ros_cost(off: list[dict[str, Any]], on: list[dict[str, Any]]) -> str:
@@ -353,9 +465,54 @@ def robot_params(args: argparse.Namespace) -> RobotParams:
     return load_model(args.robot_toml)[0] if args.robot_toml else RobotParams()
 
 
+def condition_label(qp: str, priority: int | None, phase: Phase) -> str:
+    """"structured QP, SCHED_FIFO 40, load 2": what one measurement ran under."""
+    if priority is None:
+        sched = "normal scheduling"
+    elif phase.realtime is not None and phase.realtime["policy"] == "fifo":
+        sched = f"SCHED_FIFO {priority}"
+    else:
+        sched = f"--realtime={priority} NOT granted (normal scheduling)"
+    return f"{qp} QP, {sched}, " + ("quiet" if phase.load == 0 else f"load {phase.load}")
+
+
+def format_comparison(results: list[dict[str, Any]]) -> str:
+    """One row per condition and rate (µs): estimated share, p50/p99, the ping, the solve,
+    the ratios to the quiet phase of the same service and what the path adds beyond
+    ping + solve (the #18 targets)."""
+    us = 1e6
+    quiet = {(r["qp"], r["realtime"], row["rate"]): row
+             for r in results if r["load"] == 0 for row in r["rates"]}
+    width = max(len(r["label"]) for r in results)
+    lines = [f"{'condition':<{width}} {'rate':>5} {'estimated':>10} {'p50':>6} {'p99':>6} "
+             f"{'ping p50/p99':>12} {'solve':>6} {'p50 vs':>7} {'p99 vs':>7} {'beyond':>7}",
+             f"{'':<{width}} {'Hz':>5} {'of sent':>10} {'µs':>6} {'µs':>6} {'µs':>12} {'p50 µs':>6} "
+             f"{'quiet':>7} {'quiet':>7} {'µs':>7}"]
+    for r in results:
+        ping = r["ping"]
+        for row in r["rates"]:
+            q = quiet.get((r["qp"], r["realtime"], row["rate"]))
+            solve = row["legs"]["solve"]["p50"]
+            ratio50 = f"{row['p50'] / q['p50']:.2f}" if q else "-"
+            ratio99 = f"{row['p99'] / q['p99']:.2f}" if q else "-"
+            lines.append(
+                f"{r['label']:<{width}} {row['rate']:>5.0f} {100 * row['estimated'] / row['sent']:>9.1f}% "
+                f"{row['p50'] * us:>6.0f} {row['p99'] * us:>6.0f} "
+                f"{ping['p50'] * us:>5.0f} / {ping['p99'] * us:<4.0f} {solve * us:>6.0f} "
+                f"{ratio50:>7} {ratio99:>7} {(row['p50'] - ping['p50'] - solve) * us:>7.0f}")
+    lines.append("vs quiet: against the same service's quiet run in this invocation; beyond: "
+                 "p50 - (ping p50 + solve p50), what the path adds to transport and physics")
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.ros2 and args.connect:
         raise SystemExit("hrm bench latency: --ros2 starts the service twice; it cannot go with --connect")
+    if args.connect and (len(args.qp) > 1 or args.realtime is not None):
+        raise SystemExit("hrm bench latency: --qp with two solvers and --realtime start the "
+                         "service per condition; they cannot go with --connect")
+    if args.load < 0:
+        raise SystemExit("hrm bench latency: --load must be >= 0")
     endpoint = args.connect or f"tcp/127.0.0.1:{args.port}"
     service_args = ["--iterations", str(args.iterations)]
     if args.spin is not None:
@@ -366,30 +523,46 @@ def run(args: argparse.Namespace) -> int:
     if args.rerun is not None:
         service_args += ["--rerun", os.path.abspath(args.rerun) if args.rerun.endswith(".rrd")
                          else args.rerun]
-    ping, rows, _ = measure(args, endpoint, service_args, ros=False)
     spin = "" if args.spin is None else f", --spin {args.spin:g} s"
     spin += "" if args.rerun is None else f", Rerun to {args.rerun}"
     spin += "" if not args.measure else ", a measured tip + markers with every command"
     robot = "" if args.robot_toml is None else f"{args.robot_toml}: "
     print(f"hrm bench latency: service in its own process at {endpoint}, {robot}"
           f"{robot_params(args).n_joints} joints, "
-          f"{args.iterations} SQP iterations per tick{spin}, {os.cpu_count()} cores")
-    print(format_table(ping, rows))
-    if args.measure:
-        print("live health after each rate: " + ", ".join(
-            f"{r['rate']:.0f} Hz {r['health']['state']} ({r['health']['samples']} judged)"
-            for r in rows))
-    results: dict[str, Any] = {"ping": ping, "rates": rows}
+          f"{args.iterations} SQP iterations per tick{spin}, {os.cpu_count()} cores, "
+          f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
+    loads = (0, args.load) if args.load else (0,)
+    priorities = [None] if args.realtime is None else [None, args.realtime]
+    results: list[dict[str, Any]] = []
+    for qp in args.qp:
+        for priority in priorities:
+            rt = [] if priority is None else [f"--realtime={priority}"]
+            for phase in measure(args, endpoint, [*service_args, "--qp", qp, *rt], False, loads, priority):
+                label = condition_label(qp, priority, phase)
+                if len(args.qp) > 1 or len(loads) > 1 or priority is not None:
+                    print(f"\n{label}:")
+                print(format_table(phase.ping, phase.rows), flush=True)
+                if args.measure:
+                    print("live health after each rate: " + ", ".join(
+                        f"{r['rate']:.0f} Hz {r['health']['state']} ({r['health']['samples']} judged)"
+                        for r in phase.rows))
+                results.append({"label": label, "qp": qp, "realtime": priority, "load": phase.load,
+                                "granted": phase.realtime, "ping": phase.ping, "rates": phase.rows})
+    if len(results) > 1:
+        print("\nside by side (same invocation):")
+        print(format_comparison(results))
+    out: dict[str, Any] = {"ping": results[0]["ping"], "rates": results[0]["rates"],
+                           "conditions": results, "load_average_at_start": os.getloadavg()}
     if args.ros2:
-        ping_on, rows_on, rows_ros = measure(args, endpoint, service_args, ros=True)
+        ros = measure(args, endpoint, [*service_args, "--qp", args.qp[0]], ros=True)[0]
         print("\nthe same with --ros2 (every ROS output subscribed):")
-        print(format_table(ping_on, rows_on))
+        print(format_table(ros.ping, ros.rows))
         print("\nthe commands as ROS 2 JointStates on /cable_lengths (the msgpack estimate timed):")
-        print(format_table(ping_on, rows_ros))
+        print(format_table(ros.ping, ros.ros_rows))
         print()
-        print(format_ros_cost(rows, rows_on))
-        results["ros2"] = {"ping": ping_on, "rates": rows_on, "ros_commands": rows_ros}
+        print(format_ros_cost(results[0]["rates"], ros.rows))
+        out["ros2"] = {"ping": ros.ping, "rates": ros.rows, "ros_commands": ros.ros_rows}
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=2)
+            json.dump(out, fh, indent=2)
     return 0

@@ -53,12 +53,13 @@ from solver.model_file import load_measurement, load_model
 from solver.params import RobotParams
 from solver.sqp import Estimate, Estimator, solve_equilibrium
 
-from . import schema
+from . import realtime, schema
 from .config import ZenohOptions, model_name
 from .conflation import LatestWins
 from .election import Election
 from .health import RESIDUAL_THRESHOLD
 from .monitor import LiveHealth
+from .realtime import RealtimeOptions, RealtimeState
 from .schema import CableCommand, Keys, MarkerObservation, SchemaError, TipForce
 
 if TYPE_CHECKING:
@@ -85,6 +86,18 @@ class ServiceConfig:
     capture_dir: str = "hrm_captures"
     capture_seconds: float = 30.0
     capture_on_drift: bool = True
+    #: the step QP's solver (`QP_SOLVERS`): "structured" (O(n), numba) or "osqp" (O(n) on OSQP)
+    qp: str = "structured"
+    #: SCHED_FIFO for the estimator thread (`service.realtime`); None: normal scheduling
+    realtime: RealtimeOptions | None = None
+
+    def __post_init__(self) -> None:
+        if self.qp not in QP_SOLVERS:
+            raise ValueError(f"qp must be one of {sorted(QP_SOLVERS)}, got {self.qp!r}")
+
+    def estimator(self, params: RobotParams, effects: Effects) -> Estimator:
+        """The tracker for `params` and `effects` with this configuration's budget and QP."""
+        return Estimator(params, effects, max_iterations=self.max_iterations, step=QP_SOLVERS[self.qp])
 
     def describe(self) -> dict[str, Any]:
         """Plain-value summary for the status queryable."""
@@ -95,6 +108,9 @@ class ServiceConfig:
             "spin": self.spin, "stale_timeout": self.stale_timeout,
             "model_path": self.model_path, "capture_dir": self.capture_dir,
             "capture_seconds": self.capture_seconds, "capture_on_drift": self.capture_on_drift,
+            "qp": self.qp,
+            "realtime": None if self.realtime is None else {
+                "priority": self.realtime.priority, "cpu": self.realtime.cpu},
             "zenoh": {"mode": z.mode, "listen": list(z.listen), "connect": list(z.connect),
                       "config_file": z.config_file, "multicast": z.multicast,
                       "lease": z.effective_lease},
@@ -102,6 +118,9 @@ class ServiceConfig:
         }
 
 
+#: `hrm serve --qp` names -> `Estimator(step=...)`: the structured O(n) step (numba, the
+#: default: the faster, docs/benchmarks.md) or the lifted O(n) step on OSQP (`solver.lifted`)
+QP_SOLVERS = {"structured": "structured", "osqp": "lifted"}
 #: samples each input ring holds (over a second at 1 kHz); only a stalled estimator fills it
 INPUT_RING = 2048
 #: period of the watchdog: idle tip forces validated, stale input flagged (s)
@@ -143,7 +162,7 @@ class Service:
         self.effects = config.effects
         self.model = model_name(config.effects)
         self.model_path = config.model_path
-        self.estimator = Estimator(config.params, config.effects, max_iterations=config.max_iterations)
+        self.estimator = config.estimator(config.params, config.effects)
         self._model_lock = threading.Lock()  # held by a tick; a reload swaps between ticks
         self.reloads = 0
         self.health = LiveHealth(
@@ -175,6 +194,9 @@ class Service:
         self._stop = threading.Event()
         self._started = time.time()
         self._thread: threading.Thread | None = None
+        #: what --realtime was granted, set by the estimator thread as it starts
+        self.realtime: RealtimeState | None = None
+        self._entered = threading.Event()
         self._watchdog: threading.Thread | None = None
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
@@ -212,6 +234,7 @@ class Service:
             lambda exc: self._reject("tip_force", k.tip_force, exc), self.config.seq_timeout)
         self._thread = threading.Thread(target=self._run, name="estimator", daemon=True)
         self._thread.start()
+        self._entered.wait(5.0)  # the estimator thread's scheduling settled (--realtime)
         self._watchdog = threading.Thread(target=self._watch, name="watchdog", daemon=True)
         self._watchdog.start()
         self.health.start()
@@ -391,14 +414,25 @@ class Service:
         ~1.7x one after a busy one).  Each empty poll yields the core (sched_yield), so the
         Zenoh I/O threads that feed the ring, and the processes around, never wait behind
         the spin (at 1 kHz on 2 cores this cut the p99 latency by about a fifth).  Then it
-        blocks in `recv` until a command arrives or `close()` undeclares the ring."""
-        if self.config.spin > 0:
+        blocks in `recv` until a command arrives or `close()` undeclares the ring.
+
+        Under SCHED_FIFO (`--realtime`) `sched_yield` yields to threads of its priority only,
+        so the poll lasts at most `realtime.FIFO_SPIN` and the thread then blocks, which gives
+        the core to ordinary tasks between commands; a flood that never lets it block gets a
+        `FIFO_REST` sleep every `FIFO_MAX_RUN` s."""
+        fifo = self._enter_realtime()
+        spin = realtime.spin_limit(self.config.spin, fifo)
+        if spin > 0:
             # Zenoh's Python callbacks (queries, pings) and the other threads get the GIL within 50 µs
             sys.setswitchinterval(5e-5)
         hot_until = 0.0
+        awake_since = time.perf_counter()  # when the thread last blocked
         ring = self._command_ring.handler  # not the subscriber, which `close()` must undeclare
         while not self._stop.is_set():
             sample = ring.try_recv()
+            if fifo and sample is not None and time.perf_counter() - awake_since > realtime.FIFO_MAX_RUN:
+                time.sleep(realtime.FIFO_REST)  # never blocked for a while: ordinary tasks' turn
+                awake_since = time.perf_counter()
             if sample is None:
                 self.health.idle_at = time.monotonic()  # every input so far is estimated
                 # waiting: one conflated input or one measurement, then look again
@@ -411,12 +445,24 @@ class Service:
                     sample = ring.recv()
                 except zenoh.ZError:  # the ring was undeclared: shutting down
                     return
+                awake_since = time.perf_counter()
             item = self._take_command(sample)
             if item is not None:
                 with self._model_lock:
                     self._estimate(*item)
                 self._validate_conflated(VALIDATE_PER_TICK)  # a flood never lets it wait
-                hot_until = time.perf_counter() + self.config.spin
+                hot_until = time.perf_counter() + spin
+
+    def _enter_realtime(self) -> bool:
+        """With --realtime: this (the estimator) thread on SCHED_FIFO, memory locked, pinned
+        (`service.realtime.enter`), and the Zenoh I/O threads raised; whether FIFO holds."""
+        try:
+            if self.config.realtime is not None:
+                self.realtime = realtime.enter(self.config.realtime)
+                realtime.raise_io_threads(self.realtime)
+        finally:
+            self._entered.set()
+        return self.realtime is not None and self.realtime.fifo
 
     def _watch(self) -> None:
         """Every WATCH_PERIOD s: take and validate tip forces sent while no command comes (so
@@ -424,6 +470,8 @@ class Service:
         while not self._stop.wait(WATCH_PERIOD):
             self._take_force(validate=WATCH_VALIDATE)
             self._check_stale()
+            if self.realtime is not None:  # Zenoh starts I/O threads as links come up
+                realtime.raise_io_threads(self.realtime)
 
     def input_state(self) -> dict[str, Any]:
         """Freshness of the command stream: "waiting" (none yet), "fresh" or "stale".
@@ -549,6 +597,7 @@ class Service:
             "service_time": self.service_time.summary(),
             "solve_time": self.solve_time.summary(),
             "ros2": None if self.ros is None else self.ros.status(),
+            "realtime": None if self.realtime is None else self.realtime.describe(),
         }
 
     def _on_status(self, query: zenoh.Query) -> None:
@@ -615,7 +664,7 @@ class Service:
         if params.n_joints != self.params.n_joints:
             raise ValueError(f"{path}: {params.n_joints} joints, the running model has "
                              f"{self.params.n_joints}; restart the service for another robot")
-        est = Estimator(params, effects, max_iterations=self.config.max_iterations)
+        est = self.config.estimator(params, effects)
         with self._model_lock:
             theta = self.estimator.joint_angles
             if theta is not None:

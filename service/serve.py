@@ -19,9 +19,9 @@ from solver.measurement import NO_MEASUREMENT
 from solver.model_file import load_measurement, load_model
 from solver.params import RobotParams
 
-from . import schema
+from . import realtime, schema
 from .config import add_zenoh_arguments, zenoh_options
-from .node import Service, ServiceConfig
+from .node import QP_SOLVERS, Service, ServiceConfig
 
 RERUN_HELP = (
     "Rerun sink for live visualisation: FILE.rrd (save to a file), 'spawn' (start a "
@@ -56,6 +56,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the core to any other runnable thread) before blocking until one "
                              "arrives: keeps the core hot while commands stream in, at the price "
                              "of a busy core; 0 = always block (default: %(default)s)")
+    parser.add_argument("--qp", choices=sorted(QP_SOLVERS), default="structured",
+                        help="the solver of each SQP step's QP: 'structured' (O(n), numba "
+                             "kernels; the faster) or 'osqp' (the same QP on OSQP in a lifted "
+                             "O(n) form); same statuses, limits and health "
+                             "(default: %(default)s)")
+    rt = parser.add_argument_group(
+        "real-time scheduling", "the estimator thread on SCHED_FIFO so that a busy computer does "
+        "not cost estimates (docs/service.md: needs CAP_SYS_NICE or `ulimit -r`; without it the "
+        "service says so and runs at normal priority)")
+    rt.add_argument("--realtime", type=int, nargs="?", const=realtime.DEFAULT_PRIORITY,
+                    default=None, metavar="PRIORITY",
+                    help="run the estimator thread, and the Zenoh threads that carry its input "
+                         "and output, on SCHED_FIFO at PRIORITY (1-99; default "
+                         f"{realtime.DEFAULT_PRIORITY}), with the process's memory locked "
+                         "(mlockall); the health monitor and the Rerun logger stay at normal "
+                         "priority.  Under FIFO the hot poll (--spin) lasts at most "
+                         f"{realtime.FIFO_SPIN * 1e6:.0f} µs, then the thread blocks")
+    rt.add_argument("--cpu", type=int, default=None, metavar="N",
+                    help="pin the estimator thread to CPU N (an isolated core, ideally)")
+    rt.add_argument("--no-realtime-io", dest="realtime_io", action="store_false",
+                    help="with --realtime, leave Zenoh's I/O threads at normal priority")
     parser.add_argument("--stale-timeout", type=float, default=0.5, metavar="S",
                         help="after this many seconds without a cable command the input is "
                              "flagged stale (status `input.state`, one message on errors) "
@@ -110,6 +131,10 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         raise ValueError("--iterations must be >= 1")
     if not args.capture_seconds > 0:
         raise ValueError("--capture-seconds must be positive")
+    if args.cpu is not None and args.realtime is None:
+        raise ValueError("--cpu goes with --realtime")
+    rt = None if args.realtime is None else realtime.RealtimeOptions(
+        args.realtime, args.cpu, args.realtime_io)
     return ServiceConfig(
         robot=args.robot, params=params, effects=effects, max_iterations=args.iterations,
         zenoh=zenoh_options(args, "service"),
@@ -118,7 +143,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         stale_timeout=args.stale_timeout, ros2=ros2_options(args),
         measurement=measurement, model_path=args.model,
         capture_dir=args.capture_dir, capture_seconds=args.capture_seconds,
-        capture_on_drift=args.capture_on_drift,
+        capture_on_drift=args.capture_on_drift, qp=args.qp, realtime=rt,
     )
 
 
@@ -135,9 +160,11 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGHUP, lambda signum, frame: hup.set())
     service.start()
+    if service.realtime is not None:
+        print(service.realtime.summary(), flush=True)
     z = service.config.zenoh
     print(f"hrm serve: robot {args.robot!r}, model {service.model}, "
-          f"listen {list(z.listen)}, connect {list(z.connect)}, rerun {args.rerun}, "
+          f"QP {args.qp}, listen {list(z.listen)}, connect {list(z.connect)}, rerun {args.rerun}, "
           f"ros2 {'off' if service.ros is None else service.ros.topics.namespace or '/'}; "
           "ready (Ctrl-C to stop)", flush=True)
     try:

@@ -12,7 +12,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -47,17 +47,19 @@ class ServiceProcess:
     """`python -m service` listening on its own loopback port."""
 
     def __init__(self, endpoint: str | None, robot: str, extra: list[str], log: Path,
-                 cwd: Path = ROOT) -> None:
-        """`endpoint` None: no --listen (the Zenoh options are all in `extra`)."""
+                 cwd: Path = ROOT, preexec: Callable[[], None] | None = None) -> None:
+        """`endpoint` None: no --listen (the Zenoh options are all in `extra`); `preexec`
+        runs in the child before the service starts (e.g. dropping privileges)."""
         self.endpoint, self.robot, self.extra, self.log = endpoint, robot, extra, log
-        self.cwd = cwd
+        self.cwd, self.preexec = cwd, preexec
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> ServiceProcess:
         listen = [] if self.endpoint is None else ["--listen", self.endpoint]
         cmd = [sys.executable, "-m", "service", *listen, "--robot", self.robot, *self.extra]
         self._out = open(self.log, "a")
-        self.proc = subprocess.Popen(cmd, cwd=self.cwd, stdout=self._out, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(cmd, cwd=self.cwd, stdout=self._out, stderr=subprocess.STDOUT,
+                                     preexec_fn=self.preexec)
         return self
 
     def kill(self) -> None:
@@ -164,10 +166,11 @@ def service_factory(endpoint: str, tmp_path: Path) -> Iterator[Any]:
     started: list[ServiceProcess] = []
 
     def factory(*extra: str, robot: str = "test", listen: bool = True,
-                cwd: Path = ROOT) -> ServiceProcess:
+                cwd: Path = ROOT, preexec: Callable[[], None] | None = None) -> ServiceProcess:
         """`listen=False`: no --listen on the fixture's endpoint (pass --connect etc. in extra)."""
         log = tmp_path / f"service{len(started)}.log"
-        svc = ServiceProcess(endpoint if listen else None, robot, list(extra), log, cwd).start()
+        svc = ServiceProcess(endpoint if listen else None, robot, list(extra), log, cwd,
+                             preexec).start()
         started.append(svc)
         return svc
 

@@ -105,8 +105,9 @@ def shape_or_error(c: Client, timeout: float = 5.0) -> tuple[str, dict]:
     raise TimeoutError("neither an estimate nor an error")
 
 
-def test_live_service_under_solver_faults(service_factory, client_factory) -> None:
-    service_factory()
+@pytest.mark.parametrize("qp", ["structured", "osqp"])
+def test_live_service_under_solver_faults(service_factory, client_factory, qp) -> None:
+    service_factory("--qp", qp)
     c = client_factory()
     c.wait_ready()
     rejected = 0

@@ -203,15 +203,16 @@ BIAS = np.array([0.0, 0.05, 0.0])  # N: the force sensor's zero drifts by 5 g-fo
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("qp", ["structured", "osqp"])
 def test_force_sensor_offset_caught_captured_diagnosed_reloaded(
-    service_factory, client_factory, tmp_path: Path
+    service_factory, client_factory, tmp_path: Path, qp: str
 ) -> None:
     """The force sensor's zero drifts mid-run (it reads 0.05 N along y while no load
     acts): drift, a capture, its diagnosis, the fitted model reloaded by query without a
-    restart, the residual back at the tracker's noise."""
+    restart, the residual back at the tracker's noise; on either step QP solver."""
     t_start = time.monotonic()
     p, svc, c, health, pub = start(service_factory, client_factory, tmp_path,
-                                   "--capture-seconds", "4", "--no-capture-on-drift")
+                                   "--capture-seconds", "4", "--no-capture-on-drift", "--qp", qp)
     L, F = cycle(p)
     clean, theta = measured_run(p, L, F, {}, noise=NOISE, seed=1)
     same, _ = measured_run(p, L, F, {}, noise=NOISE, seed=2, theta0=theta)  # the robot
@@ -240,6 +241,7 @@ def test_force_sensor_offset_caught_captured_diagnosed_reloaded(
     assert_back_at_the_noise(states, after, metres)
     st = c.status()
     assert st["model_path"] == str(fitted) and st["health"]["state"] == "ok"
+    assert st["config"]["qp"] == qp
     assert svc.proc.poll() is None
     pub.undeclare()
 

@@ -1,4 +1,5 @@
-"""The estimator service over real Zenoh on loopback, as a child process."""
+"""The estimator service over real Zenoh on loopback, as a child process: every test on
+both step QP solvers (`hrm serve --qp structured` and `--qp osqp`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import time
 
 import msgpack
 import numpy as np
+import pytest
 
 from solver.cables import cable_lengths
 from solver.effects import Effects
@@ -21,6 +23,17 @@ P = RobotParams()
 SPEC_FIELDS = {"input_seq", "input_t", "joint_angles", "tip_position", "tip_quaternion",
                "markers", "tensions", "moment_residual", "iterations", "solve_time",
                "status", "model"}
+
+
+@pytest.fixture(params=["structured", "osqp"])
+def qp(request) -> str:
+    return request.param
+
+
+@pytest.fixture
+def service_factory(service_factory, qp):
+    """conftest's factory, every service on the `qp` step solver."""
+    return lambda *extra, **kw: service_factory("--qp", qp, *extra, **kw)
 
 
 def command(bx_deg: float, by_deg: float = 0.0) -> np.ndarray:
@@ -88,12 +101,13 @@ def test_estimates_match_the_converged_model(service_factory, client_factory) ->
     assert shape["input_t"] >= shape["t"] - 1.0
 
 
-def test_status_queryable_and_liveliness(service_factory, client_factory) -> None:
+def test_status_queryable_and_liveliness(service_factory, client_factory, qp) -> None:
     service_factory("--iterations", "3")
     c = client_factory()
     st = c.wait_ready()
     assert c.alive()
     assert st["config"]["max_iterations"] == 3 and st["model"] == "nominal"
+    assert st["config"]["qp"] == qp and st["config"]["realtime"] is None
     assert st["params"] == P.to_dict()
     for k in range(5):
         c.send_lengths(command(10.0 * k))
