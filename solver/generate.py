@@ -15,6 +15,13 @@ its own code rather than the fit's:
   stick longer, and tip loads make cables slip although the command is still.  At a
   hole the tension drops by the capstan factor e^(-μ·s·w) (w the hole's wrap) and by
   s·f/(2n-1), a share of the constant (Coulomb) friction force f per cable;
+- lumped friction (a sheath entry, an actuator pulley, a rigid-body engine's tendon
+  friction): a dry-friction force of at most f on each cable's path length as a whole,
+  against its rate.  Each cable's friction is an elastoplastic element anchored where the
+  path last slipped: it sticks while the path length l_j stays within the slip length δ
+  of the anchor (a spring of stiffness f/δ) and slips, carrying ±min(f, T_j) on the whole
+  cable, beyond it.  It follows the robot's own path with friction, not the command, so a
+  load on a held command makes the cables stick and slip too;
 - gravity: each segment's mass is spread over several points between its contact
   points, the tip mass sits at the tip point; the load is computed point by point;
 - time delay: measurements at t show the state for the continuous command at t - τ;
@@ -73,29 +80,41 @@ def projected_newton(
     tol: float = MOMENT_TOLERANCE,
     max_iter: int = 40,
     max_step: float = 0.1,
+    halvings: int = 10,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Stable equilibrium M(θ) = 0 near θ with |θ_i| <= `limit`; `fun(θ)` -> (M, K=∂M/∂θ).
 
     Newton steps on the free joints with the Hessian -K made positive definite, a step
-    bounded by `max_step` rad, joints pushed into a limit held there.  Returns θ and
-    the boolean mask of free joints.
+    bounded by `max_step` rad and halved (up to `halvings` times) until it lowers max |M|
+    (a kink of the moments, a cable going slack or a friction element slipping, would
+    otherwise make the iterates jump between its two sides), joints pushed into a limit
+    held there.  Returns θ and the boolean mask of free joints.
     """
     theta = np.clip(np.asarray(theta, dtype=float), -limit, limit)
+    M, K = fun(theta)
     for _ in range(max_iter):
-        M, K = fun(theta)
-        pinned = ((theta >= limit - LIMIT_SLACK) & (M > 0)) | ((theta <= -limit + LIMIT_SLACK) & (M < 0))
-        free = ~pinned
-        if np.max(np.abs(M[free]), initial=0.0) < tol:
+        free = ~_pinned(theta, M, limit)
+        res = np.max(np.abs(M[free]), initial=0.0)
+        if res < tol:
             return theta, free
         step = descent_step(K[np.ix_(free, free)], M[free])
         big = np.max(np.abs(step))
         if big > max_step:
             step *= max_step / big
-        theta = theta.copy()
-        theta[free] = np.clip(theta[free] + step, -limit, limit)
-    M, _ = fun(theta)
-    return theta, ~(((theta >= limit - LIMIT_SLACK) & (M > 0)) | ((theta <= -limit + LIMIT_SLACK) & (M < 0)))
+        for _ in range(halvings + 1):
+            trial = theta.copy()
+            trial[free] = np.clip(theta[free] + step, -limit, limit)
+            M_trial, K_trial = fun(trial)
+            if np.max(np.abs(M_trial[free]), initial=0.0) < res:
+                break
+            step = 0.5 * step
+        theta, M, K = trial, M_trial, K_trial
+    return theta, ~_pinned(theta, M, limit)
 
+
+def _pinned(theta: np.ndarray, M: np.ndarray, limit: float) -> np.ndarray:
+    """Joints pushed into their limit (held there)."""
+    return ((theta >= limit - LIMIT_SLACK) & (M > 0)) | ((theta <= -limit + LIMIT_SLACK) & (M < 0))
 
 
 @dataclass(frozen=True)
@@ -103,9 +122,10 @@ class Truth:
     """Hidden physics of the simulated robot; defaults are the nominal robot.
 
     mu: capstan coefficient; friction_force f (N): constant (Coulomb) friction per cable;
-    slip_length δ (m) of the per-hole stick-slip state; gravity (3,) m/s², segment_mass,
-    tip_mass (kg), mass_points per segment; stiffness_factor (-); pretension (N) and
-    hole_radius (m), None = robot file's; joint_stiffness κ (N·m/rad) for every joint;
+    lumped_friction (N): a dry-friction force on each cable's whole path length; slip_length
+    δ (m) of the per-hole stick-slip state and of the lumped friction's stick band; gravity
+    (3,) m/s², segment_mass, tip_mass (kg), mass_points per segment; stiffness_factor (-);
+    pretension (N) and hole_radius (m), None = robot file's; joint_stiffness κ (N·m/rad) for every joint;
     stiff_joints {joint (from 1): κ} extra restoring moments of single joints;
     force_bias (3,) N (recorded minus true); time_delay τ (s); cable_offset (4,) m (what
     cable j really gets minus its command); stiffening {cable (from 0): u_0 (m)};
@@ -114,6 +134,7 @@ class Truth:
 
     mu: float = 0.0
     friction_force: float = 0.0
+    lumped_friction: float = 0.0
     slip_length: float = 2e-5
     gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     segment_mass: float = 0.0
@@ -258,6 +279,8 @@ class TrueRobot:
         frac = (np.arange(truth.mass_points) + 0.5) / truth.mass_points
         self.mass_z = -self.p.rolling_radius + self.p.segment_height * frac
         self.EA = self.p.k * self.p.cable_length
+        #: path lengths (4,) m where the lumped friction last slipped (None before the first step)
+        self.anchor: np.ndarray | None = None
 
     def _hole_tensions(
         self, theta: np.ndarray, s: np.ndarray, T: np.ndarray
@@ -282,6 +305,19 @@ class TrueRobot:
                 dT[j] = self.p.k * u * u / u0
                 slope[j] = 2 * self.p.k * u / u0
         return dT, slope
+
+    def _lumped(self, lengths: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tension the lumped friction adds to the whole of every cable (4,) N, its slope
+        in the path length (4,) N/m, and the raw element force (4,) N: k_s·(l_j - a_j) for
+        path lengths l (4,) m from the anchors a, k_s = f/δ, capped at ±min(f, T_j)."""
+        tr = self.truth
+        f = tr.lumped_friction
+        band = np.minimum(f, T)
+        ks = f / tr.slip_length
+        raw = ks * (lengths - self.anchor)
+        stuck = np.abs(raw) < band
+        slope = np.where(stuck, ks, np.sign(raw) * self.p.k * ((T < f) & (T > 0)))
+        return np.clip(raw, -band, band), slope, raw
 
     def _gravity(self, fk: Frames) -> np.ndarray:
         """Joint moments of the point masses (n,), N·m."""
@@ -317,6 +353,10 @@ class TrueRobot:
             extra = span - T  # (n,4) span tension change
             M -= (extra * G).sum(axis=1)
             K -= ((factor - 1.0) * G * p.k * (T > 0)) @ G.T + np.diag((extra * geo.d2g).sum(axis=1))
+        if self.truth.lumped_friction and self.anchor is not None:
+            phi, slope = self._lumped(geo.lengths, T)[:2]
+            M -= G @ phi
+            K -= (G * slope) @ G.T + np.diag(geo.d2g @ phi)
         if self.truth.segment_mass or self.truth.tip_mass:
             M += self._gravity(geo.frames)
         return M, K, T, geo.frames
@@ -335,6 +375,8 @@ class TrueRobot:
         ε = T/EA), so it slides towards the actuator by Δρ_q ≈ -ΔL + Δx_q - (l_free + x_q)·ΔT/EA.
         """
         lim = self.p.joint_limit
+        if self.truth.lumped_friction and self.anchor is None:
+            self.anchor = cable_lengths(self.p, theta)
         x0 = self._proximal_paths(theta)
         T0 = self.moments(theta, L, F, self.state)[2]
         dL = L - self._last_L if self._last_L is not None else np.zeros(4)
@@ -352,6 +394,12 @@ class TrueRobot:
             relax = np.exp(-np.abs(haul) / self.truth.slip_length)
             s = sign + (self.state - sign) * relax
         self.state = s
+        if self.truth.lumped_friction:
+            # the element slips where its force would leave the band: the anchor follows
+            lengths = cable_lengths(self.p, theta_new)
+            phi, _, raw = self._lumped(lengths, T)
+            ks = self.truth.lumped_friction / self.truth.slip_length
+            self.anchor = np.where(raw != phi, lengths - phi / ks, self.anchor)
         return theta_new, T, fk
 
 
@@ -447,8 +495,11 @@ OPTIONS: dict[str, Option] = {
     "cable_friction": Option("capstan friction μ, stick-slip per hole (cable_friction=0.1)", _scalar("mu")),
     "friction_force": Option("constant (Coulomb) friction force per cable, N, shared by its holes, "
                              "stick-slip per hole (friction_force=0.5)", _scalar("friction_force")),
-    "slip_length": Option("stick-slip length of the friction at a hole, m (slip_length=2e-5)",
-                          _scalar("slip_length")),
+    "lumped_friction": Option("friction force per cable on its whole length, N, against its path's "
+                              "rate (a sheath entry, a pulley, MuJoCo's tendon frictionloss), "
+                              "stick-slip per cable (lumped_friction=0.3)", _scalar("lumped_friction")),
+    "slip_length": Option("stick-slip length of the friction at a hole or of a cable's path, m "
+                          "(slip_length=2e-5)", _scalar("slip_length")),
     "gravity": Option("gravity in the base frame, m/s² (gravity=0,-9.81,0; masses default 5 g tip, "
                       "0.5 g per segment)", _vector("gravity", 3),
                       {"tip_mass": 5e-3, "segment_mass": 5e-4}),

@@ -1,4 +1,4 @@
-"""Cable friction at the holes (SPEC §7 `cable_friction`): one unit, two laws.
+"""Cable friction (SPEC §7 `cable_friction`): one unit, three laws.
 
 The spring law gives the actuator-side tension T_j of cable j.  Friction at the 2n-1
 holes q the cable passes before its last span lowers the tension distally while the
@@ -17,11 +17,15 @@ Span i lies beyond the holes q <= 2i and carries
   wrap; a cable sliding the same way at every hole loses f from the actuator to its
   last span.  Below f of actuator tension the friction is min(f, T_j): a cable that
   carries less cannot be held by more (continuous at T_j = 0, where a slack cable carries
-  no friction, and never a pushing span when hauled).  (A rigid-body
-  simulator that gives a cable one dry-friction force, e.g. a tendon's friction loss,
-  puts all of f on every span: the same total, spread evenly rather than growing along
-  the cable; see docs/diagnose.md.)
-- `both`: both keys set.
+  no friction, and never a pushing span when hauled).
+- `lumped` law (`cable_friction_force` = f with `cable_friction_law = "lumped"`): a
+  dry-friction force f at the cable's entry into the robot (a sheath entry, an actuator
+  pulley), so the whole cable beyond it carries T_ij = T_j - s_j·min(f, T_j), s_j the
+  cable's direction at its entry hole (q = 0): hauled in (s = +1) the robot sees less than
+  the spring pulls, paid out or drawn out by the robot (s = -1) more.  This is what a
+  rigid-body engine's tendon friction does (MuJoCo's `frictionloss`: a force of at most f
+  on the tendon's length, against its rate; docs/decisions.md);
+- `both`: capstan and constant; `capstan+lumped`: capstan and lumped.
 
 How the slide is known is part of the model (key `cable_friction_slide`, `SLIDE_RULES`):
 "holes" follows every hole, "command" one direction per cable (`advance_slide`, the one
@@ -30,13 +34,16 @@ material moves towards the actuator by h_qj = -ΔL_j + Δx_qj - (l_free + x_qj)�
 (`hole_hauls`), with the path x_q and tensions T of the robot's equilibrium *without*
 friction for the same inputs (the live estimator tracks it beside its own, `Model.free_effects`;
 the replay takes the nominal model's): a reversal of the friction cannot feed back into
-the slides it follows.  The "command" rule takes h_j = -ΔL_j.  The friction reverses over a
-slip length δ (key `cable_friction_slip`, m; Dahl's pre-sliding): s ← σ + (s - σ)·e^(-|h|/δ),
-σ = sign(h), so s runs continuously from -1 to +1 while the cable slides a few δ, and a
-hole that barely moves (near the tip anchor) keeps its direction.  The slide history is
+the slides it follows.  The "command" rule takes h_j = -ΔL_j.  The lumped law reads the
+direction at the entry hole (q = 0, x_0 = 0: h_0j = -ΔL_j - l_free·ΔT_j/(k·l_ini), which has
+the sign of -Δl_j, the cable's path shortening Δl_j = ΔL_j + ΔT_j/k, whenever the command
+holds or moves with the path; `entry_slide`).  The friction reverses over a slip length δ
+(key `cable_friction_slip`, m; Dahl's pre-sliding): s ← σ + (s - σ)·e^(-|h|/δ), σ = sign(h),
+so s runs continuously from -1 to +1 while the cable slides a few δ (the stick band), and
+a hole that barely moves (near the tip anchor) keeps its direction.  The slide history is
 the unit's state (`FrictionState`), kept per tick beside the model, not in the solver.
-Only the capstan factor depends on θ beyond the spans' own terms; the constant law adds
-diagonal stiffness only.
+Only the capstan factor depends on θ beyond the spans' own terms; the constant and lumped
+laws add diagonal stiffness and their tension gain ∂T_ij/∂T_j only.
 """
 
 from __future__ import annotations
@@ -61,8 +68,11 @@ SLIP_LENGTH = 2e-5
 STILL = 1e-9
 #: |θ| is smoothed as √(θ² + ε²) so the friction term has a continuous Jacobian (rad).
 WRAP_SMOOTHING = 1e-4
+#: where the friction force f (`cable_friction_force`) acts (key `cable_friction_law`):
+#: shared by the holes, or on the whole cable at its entry
+FORCE_LAWS = ("constant", "lumped")
 #: friction laws (SPEC §7 `law`)
-LAWS = ("capstan", "constant", "both")
+LAWS = ("capstan", "constant", "lumped", "both", "capstan+lumped")
 
 
 def hole_paths(span_lengths: np.ndarray) -> np.ndarray:
@@ -146,9 +156,37 @@ def coulomb_shares(slide: np.ndarray, n: int) -> np.ndarray:
     return np.cumsum(s, axis=0)[0::2] / hole_count(n)
 
 
-def friction_law(mu: float, force: float) -> str:
-    """SPEC §7 `law` of friction with capstan coefficient μ and constant force f (N)."""
-    return "both" if mu and force else ("constant" if force else "capstan")
+def entry_slide(slide: np.ndarray) -> np.ndarray:
+    """The cables' sliding directions at their entry into the robot (4,): `slide` itself
+    when given per cable (4,), else its entry hole's row (q = 0) of the per-hole (2n-1, 4)."""
+    s = np.asarray(slide, dtype=float)
+    return s if s.ndim == 1 else s[0]
+
+
+def lumped_friction_shift(
+    T: np.ndarray, slide: np.ndarray, force: float | np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """What lumped friction takes off the tension of the whole cable (4,) N, s_j·min(f_j, T_j),
+    and its derivative in the actuator tension T_j (4,): actuator-side tensions T (4,) N,
+    directions at the entry s (4,) (+1 hauled in, -1 paid out, between while sticking) and
+    friction forces f (N, one or one per cable).
+
+    The cable beyond the entry carries T_j - s_j·min(f_j, T_j): with s = -1 (the robot draws
+    the cable out) it pulls harder than its spring, with s = +1 less, and a slack cable
+    (T_j = 0) carries none; below f the friction is the tension (continuous at T_j = 0, and
+    a hauled cable never pushes)."""
+    f = np.broadcast_to(np.asarray(force, dtype=float), T.shape)
+    return slide * np.minimum(f, T), slide * (T < f)
+
+
+def friction_law(mu: float, force: float, where: str = FORCE_LAWS[0]) -> str:
+    """SPEC §7 `law` of friction with capstan coefficient μ and a friction force f (N) that
+    acts `where` (`FORCE_LAWS`)."""
+    if not force:
+        return "capstan"
+    if not mu:
+        return where
+    return "both" if where == "constant" else f"capstan+{where}"
 
 
 @dataclass
@@ -196,12 +234,13 @@ def advance_slide(
 
 
 class CableFriction(Effect):
-    """Capstan and/or constant friction of the cables at the holes, with its slide state."""
+    """Capstan friction at the holes and/or a friction force per cable (shared by its holes
+    or lumped at its entry), with its slide state."""
 
     name = "cable_friction"
     keys: ClassVar[dict[str, Any]] = {
-        "cable_friction": 0.0, "cable_friction_force": 0.0, "cable_friction_slide": SLIDE_RULES[0],
-        "cable_friction_slip": SLIP_LENGTH}
+        "cable_friction": 0.0, "cable_friction_force": 0.0, "cable_friction_law": FORCE_LAWS[0],
+        "cable_friction_slide": SLIDE_RULES[0], "cable_friction_slip": SLIP_LENGTH}
     has_span_law = True
     stateful = True
     state_keys = ("slide",)
@@ -211,6 +250,11 @@ class CableFriction(Effect):
         if key == "cable_friction_slide":
             if value not in SLIDE_RULES:
                 raise ValueError(f"cable_friction_slide must be one of {SLIDE_RULES}, got {value!r}")
+            return value
+        if key == "cable_friction_law":
+            if value not in FORCE_LAWS:
+                raise ValueError(f"cable_friction_law says where cable_friction_force acts, one of "
+                                 f"{FORCE_LAWS}, got {value!r} (capstan friction is cable_friction = μ)")
             return value
         if key == "cable_friction_slip":
             value = float(value)
@@ -234,14 +278,18 @@ class CableFriction(Effect):
         if mu:
             factor, dE = friction_factors(geo.theta, mu, slide, derivative)
             dlog = None if dE is None else (-mu * dE[0], -mu * dE[1])
-        if force:
+        if force and values.cable_friction_law == "lumped":
+            shape = (geo.theta.shape[0], 4)
+            shift, dshift = (np.broadcast_to(v, shape)
+                             for v in lumped_friction_shift(T, entry_slide(slide), force))
+        elif force:
             C = coulomb_shares(slide, geo.theta.shape[0])
             shift = C * np.minimum(force, T)
             dshift = C * (T < force)
         return SpanLaw(factor, shift, dshift, dlog)
 
     def compiled_form(self, p: RobotParams, values: Effects) -> CompiledForm | None:
-        """The capstan law is a tension factor; the constant force's shift is not compiled."""
+        """The capstan law is a tension factor; a friction force's shift is not compiled."""
         return None if values.cable_friction_force else CompiledForm(tension_factor=True)
 
     # -- state -----------------------------------------------------------------------------
@@ -276,6 +324,10 @@ class CableFriction(Effect):
         def force(v: np.ndarray, p: RobotParams, change: Change) -> None:
             change.effects["cable_friction_force"] = max(float(v[0]), 0.0)
 
+        def lumped(v: np.ndarray, p: RobotParams, change: Change) -> None:
+            force(v, p, change)
+            change.effects["cable_friction_law"] = "lumped"
+
         return (
             Candidate("cable_friction", self.name, ("mu",), (1e-4,), (0.0,),
                       "capstan friction at the holes (hauling and paying out differ)", mu,
@@ -285,6 +337,11 @@ class CableFriction(Effect):
                       "paying out differ by a fixed force)", force,
                       report=lambda v, s: {"friction_force": float(v[0]),
                                            "friction_force_std": float(s[0]), "law": "constant"}),
+            Candidate("cable_friction_lumped", self.name, ("friction_force",), (1e-4,), (0.0,),
+                      "a friction force per cable at its entry, on its whole length (the robot sees "
+                      "the cable's spring tension minus f hauling in, plus f paying out)", lumped,
+                      report=lambda v, s: {"friction_force": float(v[0]),
+                                           "friction_force_std": float(s[0]), "law": "lumped"}),
         )
 
 
