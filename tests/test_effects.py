@@ -15,7 +15,9 @@ from solver.effects import (
     ZERO_MEAN_OFFSETS,
     candidates,
     coulomb_shares,
+    friction_law,
     hole_count,
+    lumped_friction_shift,
     unit_of_key,
 )
 from solver.kinematics import kinematic_angles
@@ -79,11 +81,15 @@ def test_effects_values_check_and_round_trip(tmp_path):
     path = tmp_path / "m.toml"
     path.write_text(model_toml(P, eff, "test"))
     assert load_model(path) == (P, eff)
+    lumped = Effects(cable_friction_force=0.3, cable_friction_law="lumped")
+    path.write_text(model_toml(P, lumped))
+    assert 'cable_friction_law = "lumped"' in path.read_text() and load_model(path) == (P, lumped)
     assert eff.units and Effects().is_nominal and Effects(joint_stiffness=[0.0] * N).is_nominal
     for bad, message in [({"cable_offset": (1.0, 2.0)}, "4 finite"),
                          ({"cable_friction_force": -1.0}, "non-negative"),
                          ({"joint_stiffness": [0.1, -0.1]}, "non-negative"),
                          ({"cable_friction_slide": "sideways"}, "cable_friction_slide"),
+                         ({"cable_friction_law": "capstan"}, "where cable_friction_force acts"),
                          ({"backlash": 1.0}, "unknown effect")]:
         with pytest.raises(ValueError, match=message):
             Effects(**bad)
@@ -111,10 +117,14 @@ FRICTION = [
     (Effects(cable_friction=0.12, cable_friction_force=0.5), PER_HOLE),
     (Effects(cable_friction_force=0.6, joint_stiffness=list(PER_JOINT),
              cable_offset=(1e-4, 0.0, -1e-4, 0.0)), np.ones(4)),
+    (Effects(cable_friction_force=0.8, cable_friction_law="lumped"), np.array([1.0, -1.0, 0.3, 1.0])),
+    (Effects(cable_friction_force=6.0, cable_friction_law="lumped"), PER_HOLE),
+    (Effects(cable_friction=0.12, cable_friction_force=0.5, cable_friction_law="lumped"), PER_HOLE),
 ]
+FRICTION_IDS = ["constant", "constant-holes", "both", "all", "lumped", "lumped-above-T", "capstan+lumped"]
 
 
-@pytest.mark.parametrize(("effects", "slide"), FRICTION, ids=["constant", "constant-holes", "both", "all"])
+@pytest.mark.parametrize(("effects", "slide"), FRICTION, ids=FRICTION_IDS)
 @pytest.mark.parametrize("frame", ["base", "tip"])
 @pytest.mark.parametrize("slack", [False, True])
 def test_stiffness_of_the_units_matches_finite_differences(effects, slide, frame, slack):
@@ -124,7 +134,8 @@ def test_stiffness_of_the_units_matches_finite_differences(effects, slide, frame
     assert np.abs(K - fd).max() < 1e-8
 
 
-@pytest.mark.parametrize(("effects", "slide"), FRICTION[:3], ids=["constant", "constant-holes", "both"])
+@pytest.mark.parametrize(("effects", "slide"), FRICTION[:3] + FRICTION[4:],
+                         ids=FRICTION_IDS[:3] + FRICTION_IDS[4:])
 def test_tension_switch_with_constant_friction(effects, slide):
     """The active-set model of a slack cable taken taut carries that cable's friction too;
     its K matches finite differences of its M."""
@@ -169,6 +180,33 @@ def test_constant_friction_is_a_share_per_hole():
         assert np.allclose(M - M0, (s * f * shares * G).sum(axis=1), atol=1e-12)
 
 
+def test_lumped_friction_offsets_the_whole_cable_against_its_slide():
+    """Lumped friction: every span of cable j carries T_j - s_j·min(f, T_j), s_j its direction
+    at the entry hole; hauled in the robot sees less than the spring, drawn out more, a
+    slack cable none."""
+    theta, L, F = case(slack=True)
+    f = 0.7
+    model = Model(P, Effects(cable_friction_force=f, cable_friction_law="lumped"))
+    slide = PER_HOLE.copy()
+    slide[0] = [1.0, -1.0, -1.0, 0.5]
+    T = moments_and_stiffness(P, theta, L, F).tensions
+    assert T[1] == 0.0 and T.min(initial=np.inf) >= 0 and (T[[0, 2, 3]] > f).all()
+    span = span_tensions(T, model.span_law(theta, State(model, slide=slide), T, False))
+    assert np.allclose(span, T - slide[0] * np.minimum(f, T))  # the entry hole's direction
+    assert (span[:, 0] < T[0]).all() and (span[:, 2] > T[2]).all() and (span[:, 1] == 0).all()
+    # the moments: the nominal ones with those span tensions
+    G = span_terms(P, theta)[1]
+    M = joint_moments(P, theta, L, F, effects=model.effects, slide=slide)
+    assert np.allclose(M - joint_moments(P, theta, L, F), -(G * (span - T)).sum(axis=1), atol=1e-12)
+    # the free function, per cable forces, below the force the tension itself
+    shift, gain = lumped_friction_shift(np.array([2.0, 0.3, 0.0, 1.0]), np.array([1.0, -1.0, 1.0, 0.0]),
+                                        np.array([0.5, 0.5, 0.5, 2.0]))
+    assert np.allclose(shift, [0.5, -0.3, 0.0, 0.0]) and np.allclose(gain, [0.0, -1.0, 1.0, 0.0])
+    assert [friction_law(0.1, 0.0), friction_law(0.0, f), friction_law(0.0, f, "lumped"),
+            friction_law(0.1, f), friction_law(0.1, f, "lumped")] == [
+                "capstan", "constant", "lumped", "both", "capstan+lumped"]
+
+
 def test_common_cable_offset_is_a_pretension_change():
     """o_j = c on every cable is exactly T_pre - k·c: why the fit keeps the offsets' mean zero."""
     theta, L, F = case()
@@ -197,6 +235,28 @@ def test_constant_friction_hysteresis_in_the_estimator():
     assert e.moment_residual < 1e-9 and est.slide.shape == (hole_count(N), 4)
 
 
+def test_lumped_friction_hysteresis_in_the_estimator():
+    """Lumped friction: the pulled cable hauled in loses f over its whole length, so the robot
+    bends less on the way up than on the way down to the same command, by more than the
+    constant law (which takes off a share per hole) at the same f; the estimator follows
+    the slide by itself, the entry hole's."""
+    eff = Effects(cable_friction_force=0.8, cable_friction_law="lumped")
+    bends = {}
+    for name, effects in [("lumped", eff), ("constant", Effects(cable_friction_force=0.8))]:
+        est = Estimator(P, effects, max_iterations=30, tolerance=1e-10)
+        sweep = np.r_[np.linspace(0, 50, 11), np.linspace(45, 25, 5)]
+        path = []
+        for deg in sweep:
+            e = est.update(cable_lengths(P, kinematic_angles(P, np.deg2rad(deg), 0.0)))
+            assert e.moment_residual < 1e-9
+            path.append(e.joint_angles.sum())
+        up, down = path[int(np.flatnonzero(sweep == 25)[0])], path[-1]
+        bends[name] = abs(down) - abs(up)
+        if name == "lumped":
+            assert est.slide[0, 1] * est.slide[0, 3] < 0  # the bending pair slides opposite ways
+    assert bends["lumped"] > 2 * bends["constant"] > 0
+
+
 # -- the fit's sensitivities ------------------------------------------------------------------
 def short_recording() -> Recording:
     t = np.arange(0.0, 2.0, 0.1)
@@ -207,7 +267,8 @@ def short_recording() -> Recording:
     return Recording(t, L, F, tip, T=np.zeros((t.size, 4)), markers=np.zeros((t.size, N, 3)))
 
 
-@pytest.mark.parametrize(("name", "values"), [("cable_friction", 0.15), ("cable_friction_constant", 0.5)])
+@pytest.mark.parametrize(("name", "values"), [("cable_friction", 0.15), ("cable_friction_constant", 0.5),
+                                             ("cable_friction_lumped", 0.5)])
 def test_replay_is_the_dense_reference_solve_with_friction(name, values):
     """The diagnosis' replay of a friction model (per-hole slides, a reversal, a rising
     load) on the estimator's default step, with its predictor and tip test, gives the
@@ -231,6 +292,7 @@ def test_replay_is_the_dense_reference_solve_with_friction(name, values):
     ("cable_offset", np.array([1e-4, -5e-5, 2e-5])),
     ("joint_stiffness_per_joint", np.asarray(PER_JOINT)),
     ("cable_friction_constant", np.array([0.5])),
+    ("cable_friction_lumped", np.array([0.5])),
 ])
 def test_replay_sensitivities_match_finite_differences(name, values):
     """d(tip, markers, tensions)/dπ of a replay (implicit function theorem on the units'
@@ -261,6 +323,10 @@ def test_candidate_reports_and_degrees_of_freedom():
     assert specs["joint_stiffness_per_joint"].effect == "joint_stiffness" and len(per["joint_stiffness"]) == N
     const = specs["cable_friction_constant"].parameters(np.array([0.3]), np.array([0.01]))
     assert const["law"] == "constant" and const["friction_force"] == 0.3
+    lumped = specs["cable_friction_lumped"].parameters(np.array([0.3]), np.array([0.01]))
+    assert lumped == {"friction_force": 0.3, "friction_force_std": 0.01, "law": "lumped"}
+    eff = identify.physical_model(P, ("cable_friction", "cable_friction_lumped"), np.array([0.1, 0.3]))[1]
+    assert (eff.cable_friction, eff.cable_friction_force, eff.cable_friction_law) == (0.1, 0.3, "lumped")
     assert identify.sizes_of(("gravity", "joint_stiffness_per_joint", "pretension"), 6 + N + 1) == [6, N, 1]
     robot, eff = identify.physical_model(P, ("joint_stiffness_per_joint", "cable_offset"),
                                          np.concatenate([PER_JOINT, v]))
@@ -290,3 +356,28 @@ def test_serve_runs_the_new_units(service_factory, client_factory, tmp_path) -> 
     nominal = solve_equilibrium(P, commands[-1])
     np.testing.assert_allclose(shape["joint_angles"], ref.joint_angles, atol=1e-5)
     assert np.abs(ref.joint_angles - nominal.joint_angles).max() > 1e-3  # the effects matter
+
+
+def test_serve_runs_lumped_friction(service_factory, client_factory, tmp_path) -> None:
+    """`hrm serve --model` runs a fitted model file with lumped friction: the served shapes
+    along a sweep up and back are the estimator's, which differ between the ways up and down."""
+    effects = Effects(cable_friction_force=0.8, cable_friction_law="lumped")
+    path = tmp_path / "fitted.toml"
+    path.write_text(model_toml(P, effects, "fitted by a test"))
+    service_factory("--model", str(path))
+    c = client_factory()
+    c.wait_ready()
+    degrees = np.r_[np.linspace(0, 60, 13), np.linspace(55, 30, 6)]
+    commands = [cable_lengths(P, kinematic_angles(P, np.deg2rad(d), 0.0)) for d in degrees]
+    est = Estimator(P, effects, max_iterations=60, tolerance=1e-11)
+    served, ref = [], []
+    for L in commands:
+        for _ in range(8):
+            c.send_lengths(L)
+            shape = c.next_shape()
+        served.append(shape["joint_angles"])
+        ref.append(est.update(L).joint_angles)
+    assert shape["model"] == "nominal+cable_friction"
+    np.testing.assert_allclose(served, ref, atol=1e-5)
+    up, down = served[int(np.flatnonzero(degrees == 30)[0])], served[-1]
+    assert abs(np.sum(down)) - abs(np.sum(up)) > 1e-3  # the friction's hysteresis, served

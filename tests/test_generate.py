@@ -13,11 +13,13 @@ from clients import diagnose as diagnose_cli
 from clients import generate as generate_cli
 from clients.recording import read_recording
 from solver import Effects, identify, solve_equilibrium
+from solver.cables import cable_lengths
 from solver.diagnosis.fit import fit as fit_effects
 from solver.diagnosis.heldout import heldout_blocks, strata
 from solver.diagnosis.noise import estimate_noise
 from solver.diagnosis.pipeline import fit_subsample
-from solver.generate import OPTIONS, Truth, paper_protocol, simulate, truth_from_effects
+from solver.generate import OPTIONS, TrueRobot, Truth, paper_protocol, simulate, truth_from_effects
+from solver.kinematics import kinematic_angles
 from solver.model_file import load_model
 from solver.params import RobotParams
 from solver.recording import Recording
@@ -92,9 +94,10 @@ def test_generate_then_diagnose_cli(tmp_path, capsys):
 def test_options_table_parses_and_refuses():
     truth = truth_from_effects({"cable_offset": [2.5e-4, 0, 0, 0], "stiff_joint": [4, 0.05],
                                 "friction_force": 0.5, "stiffening_cable": [1, 1e-4],
+                                "lumped_friction": 0.3,
                                 "gravity": [0, -9.81, 0], "tip_mass": 8e-3})
     assert truth.cable_offset == (2.5e-4, 0.0, 0.0, 0.0) and truth.stiff_joints == {4: 0.05}
-    assert truth.friction_force == 0.5 and truth.stiffening == {1: 1e-4}
+    assert truth.friction_force == 0.5 and truth.stiffening == {1: 1e-4} and truth.lumped_friction == 0.3
     assert truth.tip_mass == 8e-3 and truth.segment_mass == 5e-4  # the gravity option's default
     assert np.allclose(truth.joint_stiffnesses(10), np.where(np.arange(1, 11) == 4, 0.05, 0.0))
     for bad, message in [({"backlash": 1.0}, "unknown effect 'backlash'; known: cable_friction"),
@@ -141,6 +144,43 @@ def test_constant_friction_gives_a_load_independent_hysteresis():
         gaps[name] = gap
     assert min(gaps["constant"]) > 1e-4
     assert gaps["constant"][0] / gaps["constant"][1] > 2 * gaps["capstan"][0] / gaps["capstan"][1]
+
+
+def test_lumped_friction_sticks_and_slips_on_the_cables_own_path():
+    """Lumped friction (a force f on each cable's whole length): the generator's robot is the
+    estimator's lumped law at the generator's own friction state (s = -φ/min(f, T)); the
+    ways up and down differ; it follows the robot's own path, so a load raised and taken
+    off again on a held command leaves the tip elsewhere (the cables stuck), which it does
+    not without friction; a slack cable carries none."""
+    f = 0.5
+    sched = paper_protocol(planes_deg=(0.0,), load_planes_deg=(0.0,), sweep_time=2.0,
+                           step_time=0.3, load_angles_deg=(60.0,))
+    t = np.arange(0.0, sched.times[-1] + 1e-9, 0.1)
+    bend, load = sched.at(t)
+    L = np.array([cable_lengths(P, kinematic_angles(P, b[0], b[1])) for b in bend])
+    robot, theta = TrueRobot(P, Truth(lumped_friction=f)), np.zeros(P.n_joints)
+    lumped = Effects(cable_friction_force=f, cable_friction_law="lumped")
+    slack = 0
+    for k in range(len(t)):
+        theta, T, _ = robot.step(theta, L[k], load[k])
+        phi = robot._lumped(cable_lengths(P, theta), T)[0]
+        assert np.all(np.abs(phi) <= np.minimum(f, T))  # a slack cable carries none
+        slack += int((T == 0).any())
+        if k % 9 == 4 and T.min() > 0:
+            est = solve_equilibrium(P, L[k], load[k], effects=lumped, slide=-phi / np.minimum(f, T))
+            assert np.abs(est.joint_angles - theta).max() < 1e-9
+    assert slack  # cable 1 goes slack on the way to 90°
+    runs = {name: simulate(P, truth, sched, dt=0.1, noise=0.0, tension_noise=0.0)
+            for name, truth in [("plain", Truth()), ("lumped", Truth(lumped_friction=f))]}
+    up, down = np.argmin(np.abs(t - 1.0)), np.argmin(np.abs(t - 3.0))
+    gap = {k: np.linalg.norm(r.tip[up] - r.tip[down]) for k, r in runs.items()}
+    assert gap["plain"] < 1e-6 < 2e-4 < gap["lumped"]
+    # the hold at 60°: the first load level (20 g) as the load rises and as it falls again
+    first_level = np.flatnonzero(np.linalg.norm(load, axis=1) > 0)
+    rising, falling = first_level[1], first_level[-1]
+    assert np.allclose(L[rising], L[falling]) and np.allclose(load[rising], load[falling])
+    moved = {k: np.linalg.norm(r.tip[falling] - r.tip[rising]) for k, r in runs.items()}
+    assert moved["plain"] < 1e-7 < 5e-5 < moved["lumped"]
 
 
 def test_stiffening_cable_is_outside_the_library():

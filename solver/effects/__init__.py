@@ -3,7 +3,8 @@
 `base` says what a unit is and holds `Effects` (a model's effect values) and the
 registry `UNITS`; each other module is one unit (or a few small ones):
 
-- `friction`: `cable_friction`, capstan and/or constant (Coulomb), with its slide state;
+- `friction`: `cable_friction`, capstan and/or a friction force per cable (constant:
+  shared by the holes; lumped: on the whole cable), with its slide state;
 - `gravity`; `robot_values`: `cable_stiffness`, `pretension`, `hole_radius`;
 - `joint_stiffness`: uniform or per joint;
 - `inputs`: `force_bias`, `time_delay`, `cable_offset`.
@@ -14,6 +15,7 @@ The order of registration is the order `hrm diagnose` tries the candidates.
 
 from .base import UNITS, Candidate, Change, CompiledForm, Effect, Effects, SpanLaw, register, unit_of_key
 from .friction import (
+    FORCE_LAWS,
     FRICTION,
     LAWS,
     SLIDE_RULES,
@@ -23,11 +25,13 @@ from .friction import (
     FrictionState,
     advance_slide,
     coulomb_shares,
+    entry_slide,
     friction_factors,
     friction_law,
     hole_count,
     hole_hauls,
     hole_paths,
+    lumped_friction_shift,
     new_slide_state,
     slide_after,
     smooth_abs,
@@ -50,11 +54,12 @@ def candidates() -> dict[str, Candidate]:
 
 
 __all__ = [
-    "G0", "LAWS", "NOMINAL", "SLIDE_RULES", "SLIP_LENGTH", "UNITS", "WRAP_SMOOTHING", "ZERO_MEAN_OFFSETS",
+    "FORCE_LAWS", "G0", "LAWS", "NOMINAL", "SLIDE_RULES", "SLIP_LENGTH", "UNITS", "WRAP_SMOOTHING",
+    "ZERO_MEAN_OFFSETS",
     "CableFriction", "Candidate", "Change", "CompiledForm", "Effect", "Effects", "FrictionState", "SpanLaw",
-    "advance_slide", "candidates", "coulomb_shares", "friction_factors", "friction_law",
+    "advance_slide", "candidates", "coulomb_shares", "entry_slide", "friction_factors", "friction_law",
     "gravity_from_weights",
-    "hole_count", "hole_hauls", "hole_paths", "new_slide_state", "offsets_of",
+    "hole_count", "hole_hauls", "hole_paths", "lumped_friction_shift", "new_slide_state", "offsets_of",
     "register", "slide_after",
     "smooth_abs", "unit_of_key",
 ]

@@ -341,7 +341,8 @@ class CableFriction(Effect):
                       "a friction force per cable at its entry, on its whole length (the robot sees "
                       "the cable's spring tension minus f hauling in, plus f paying out)", lumped,
                       report=lambda v, s: {"friction_force": float(v[0]),
-                                           "friction_force_std": float(s[0]), "law": "lumped"}),
+                                           "friction_force_std": float(s[0]), "law": "lumped"},
+                      searched=False),
         )
 
 
