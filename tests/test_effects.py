@@ -43,7 +43,9 @@ PER_HOLE = RNG.choice([-1.0, 0.0, 1.0], size=(hole_count(N), 4))
 
 
 def case(slack: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    theta = RNG.uniform(-0.3, 0.3, N)
+    # |θ| >= 2 mrad: away from the capstan wrap's smoothing of |θ| (1e-4 rad), where central
+    # differences of step H lose their accuracy
+    theta = RNG.uniform(0.002, 0.3, N) * RNG.choice([-1.0, 1.0], N)
     L = cable_lengths(P, theta) + RNG.normal(0, 5e-5, 4)
     if slack:
         L[1] += 1e-3  # cable 1 slack
@@ -191,7 +193,8 @@ def test_lumped_friction_offsets_the_whole_cable_against_its_slide():
     slide[0] = [1.0, -1.0, -1.0, 0.5]
     T = moments_and_stiffness(P, theta, L, F).tensions
     assert T[1] == 0.0 and T.min(initial=np.inf) >= 0 and (T[[0, 2, 3]] > f).all()
-    span = span_tensions(T, model.span_law(theta, State(model, slide=slide), T, False))
+    law = model.span_law(configuration_terms(P, theta), State(model, slide=slide), T, False)
+    span = span_tensions(T, law)
     assert np.allclose(span, T - slide[0] * np.minimum(f, T))  # the entry hole's direction
     assert (span[:, 0] < T[0]).all() and (span[:, 2] > T[2]).all() and (span[:, 1] == 0).all()
     # the moments: the nominal ones with those span tensions
