@@ -23,6 +23,7 @@ from clients.bench_latency import percentiles, start_service, wait_for_service
 from clients.sim import Pacer, RobotPublisher, trajectory
 from service import schema
 from service.config import ZenohOptions
+from service.node import QP_SOLVERS
 from solver.params import RobotParams
 from solver.sqp import EQUILIBRIUM_TOLERANCE, Estimator
 
@@ -99,6 +100,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="length of the scripted session (default: %(default)s)")
     p.add_argument("--port", type=int, default=7452,
                    help="loopback port of the demo's service (default: %(default)s)")
+    p.add_argument("--qp", choices=sorted(QP_SOLVERS), default="structured",
+                   help="the service's step QP solver, `hrm serve --qp` (default: %(default)s)")
     p.set_defaults(func=run)
 
 
@@ -111,8 +114,9 @@ def run(args: argparse.Namespace) -> int:
     traj = trajectory("demo", args.rate, args.duration)
     L = traj.commands(p)
     print(f"hrm demo: service on {endpoint}, {len(L)} commands at {args.rate:.0f} Hz "
-          f"(pan, tilt, diagonal sweeps, circle, loads 0-100 g), Rerun -> {rrd}", flush=True)
-    proc = start_service(endpoint, robot, ["--rerun", str(rrd)])
+          f"(pan, tilt, diagonal sweeps, circle, loads 0-100 g), {args.qp} QP, Rerun -> {rrd}",
+          flush=True)
+    proc = start_service(endpoint, robot, ["--rerun", str(rrd), "--qp", args.qp])
     try:
         with ZenohOptions(mode="peer", connect=(endpoint,)).open() as session:
             wait_for_service(session, keys)
