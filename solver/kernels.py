@@ -72,11 +72,12 @@ _V, _A = "float64[::1]", "float64[:, ::1]"
 # --- the model vector: robot constants, immutable -------------------------------------------
 def supports(model: Model) -> bool:
     """True when the compiled tick covers the model's effect units: every unit's statics
-    terms take the two forms the kernels fold in (`effects.CompiledForm`: one linear spring
-    κ at every joint, in `moments_kernel` and `stiffness_kernel`; a tension factor along the
+    terms take the forms the kernels fold in (`effects.CompiledForm`: one linear spring κ
+    at every joint, in `moments_kernel` and `stiffness_kernel`; a tension factor along the
     cables, such as capstan friction, the `fac` of `moments_kernel`, whose stiffness is the
-    numpy reference's), input-side units being applied before the tick.  Otherwise the
-    estimator runs the numpy reference."""
+    numpy reference's; a tension offset per cable, lumped friction, the `off` of both),
+    input-side units being applied before the tick.  Otherwise the estimator runs the numpy
+    reference."""
     return model.compiled_form is not None
 
 
@@ -254,12 +255,13 @@ def _base_force(buf, o, n, F, tip_frame, out):
             out[a] = F[a]
 
 
-@_kernel(f"void({_V}, int64[::1], {_V}, {_V}, {_V}, boolean, float64, {_A})")
-def moments_kernel(model, o, buf, L, F, tip_frame, kappa, fac):
+@_kernel(f"void({_V}, int64[::1], {_V}, {_V}, {_V}, boolean, float64, {_A}, {_V})")
+def moments_kernel(model, o, buf, L, F, tip_frame, kappa, fac, off):
     """Tensions T_j = max(0, T_pre + k(l_j - L_j)) and joint moments
-    M_i = -Σ_j fac_ij·T_j·∂g_ij/∂θ_i + J_i·F_base + M_grav,i - κθ_i into the slot buffer, for
-    commands L (m), tip force F (N; `tip_frame`: a follower force) and the capstan factors
-    `fac` (n,4) (ones without friction): `statics.combine_terms`."""
+    M_i = -Σ_j (fac_ij·T_j - off_j)·∂g_ij/∂θ_i + J_i·F_base + M_grav,i - κθ_i into the slot
+    buffer, for commands L (m), tip force F (N; `tip_frame`: a follower force), the capstan
+    factors `fac` (n,4) (ones without friction) and the cables' tension offsets `off` (4,) N
+    (lumped friction; zeros without): `statics.combine_terms`."""
     n = fac.shape[0]
     t_, LEN_, DG_, J_, GM_, M_, T_ = o[0], o[9], o[10], o[12], o[14], o[17], o[18]
     pre, k = model[10], model[11]
@@ -271,19 +273,20 @@ def moments_kernel(model, o, buf, L, F, tip_frame, kappa, fac):
     gravity = model[9] != 0.0
     for i in range(n):
         g, J = DG_ + 4 * i, J_ + 3 * i
-        m = -(fac[i, 0] * T0 * buf[g] + fac[i, 1] * T1 * buf[g + 1]
-              + fac[i, 2] * T2 * buf[g + 2] + fac[i, 3] * T3 * buf[g + 3])
+        m = -((fac[i, 0] * T0 - off[0]) * buf[g] + (fac[i, 1] * T1 - off[1]) * buf[g + 1]
+              + (fac[i, 2] * T2 - off[2]) * buf[g + 2] + (fac[i, 3] * T3 - off[3]) * buf[g + 3])
         m += buf[J] * Fb[0] + buf[J + 1] * Fb[1] + buf[J + 2] * Fb[2]
         if gravity:
             m += buf[GM_ + i]
         buf[M_ + i] = m - kappa * buf[t_ + i]
 
 
-@_kernel(f"void({_V}, int64[::1], {_V}, {_V}, boolean, float64)")
-def stiffness_kernel(model, o, buf, F, tip_frame, kappa):
+@_kernel(f"void({_V}, int64[::1], {_V}, {_V}, boolean, float64, {_V}, {_V})")
+def stiffness_kernel(model, o, buf, F, tip_frame, kappa, off, gain):
     """K = ∂M/∂θ N·m/rad in generator form into the slot buffer, O(n), from the tensions
-    `moments_kernel` left there (no friction): the diagonal d, the symmetric pair
-    S = [g' | ω], T = [-k[T_j>0]·g' | J × F_base + Q_grav] (K_ab = K_ba = S_a·T_b, a < b:
+    `moments_kernel` left there (no tension factor; the cables' offsets `off` (4,) N with
+    ∂off/∂T `gain` (4,), zeros without): the diagonal d, the symmetric pair S = [g' | ω],
+    T = [-k[T_j>0](1 - gain_j)·g' | J × F_base + Q_grav] (K_ab = K_ba = S_a·T_b, a < b:
     the springs' rank 4 and the loads', the tip force F·∂²p_tip/∂θ_a∂θ_b = ω_a·(J_b × F))
     and, for a follower force, X = F_base × J (K += X ωᵀ): `statics.with_stiffness_terms`.
     Also the step's H = -sym(K) in the generator form of `structured.Hessian`."""
@@ -301,10 +304,10 @@ def stiffness_kernel(model, o, buf, F, tip_frame, kappa):
         d = -kappa
         for j in range(4):
             tj = buf[T_ + j]
-            dT = k if tj > 0 else 0.0
+            dT = k * (1.0 - gain[j]) if tj > 0 else 0.0
             buf[S + j] = buf[g + j]
             buf[T + j] = -dT * buf[g + j]
-            d -= dT * buf[g + j] * buf[g + j] + tj * buf[c + j]
+            d -= dT * buf[g + j] * buf[g + j] + (tj - off[j]) * buf[c + j]
         w, J, rl = W_ + 3 * a, J_ + 3 * a, ROLL_ + 3 * a
         v0 = buf[J + 1] * f2 - buf[J + 2] * f1  # J_a × F
         v1 = buf[J + 2] * f0 - buf[J] * f2
@@ -523,6 +526,9 @@ class TickWorkspace:
         self.layout = _offsets(p.n_joints)
         self._slots = (_Slot(p), _Slot(p))
         self._ones = np.ones((p.n_joints, 4))  # the tension factors without a span law
+        self._zeros = np.zeros(4)  # the tension offsets and their gains without one
+        #: whether a unit's span law is a tension offset (then read at the tick's tensions)
+        self._offset = form.tension_offset
         self._kappa = form.joint_spring
         self._k = p.k
         self._held = np.zeros(p.n_joints, dtype=bool)
@@ -568,10 +574,13 @@ class TickWorkspace:
         """M and T at `geo` (a slot's) for L (m), F (N) in `frame`, the effect units in
         `state`: `statics.combine_terms` without the stiffness."""
         slot = self._slot_of(geo)
-        # a tension-factor law (`CompiledForm.tension_factor`) does not read the tensions
-        slot.law = self.physics.span_law(geo, state, None, False)
-        fac = self._ones if slot.law is None or slot.law.factor is None else slot.law.factor
-        moments_kernel(self.model, self.layout, slot.buffer, L, F, frame == "tip", self._kappa, fac)
+        # a tension-factor law (`CompiledForm.tension_factor`) does not read the tensions; a
+        # tension offset (`tension_offset`) is read at the springs' tensions
+        T = np.maximum(0.0, self.params.pretension + self._k * (geo.lengths - L)) if self._offset else None
+        slot.law = law = self.physics.span_law(geo, state, T, False)
+        fac = self._ones if law is None or law.factor is None else law.factor
+        off = self._zeros if law is None or law.shift is None else np.array(law.shift[0])  # writable
+        moments_kernel(self.model, self.layout, slot.buffer, L, F, frame == "tip", self._kappa, fac, off)
         return slot.terms
 
     def stiffened(
@@ -579,12 +588,15 @@ class TickWorkspace:
         state: State | None = None,
     ) -> StaticsTerms:
         """`terms` (from `terms` at `geo`, same inputs and state) with K = ∂M/∂θ:
-        `statics.with_stiffness_terms` (by numpy under a span law: the factor's
-        θ-derivative adds a lower triangle)."""
+        `statics.with_stiffness_terms` (by numpy under a tension factor: its θ-derivative
+        adds a lower triangle)."""
         if terms.jacobian is not None:
             return terms
         slot = self._slot_of(geo)
-        if slot.law is not None:
+        law = slot.law
+        if law is not None and law.factor is not None:
             return with_stiffness_terms(self.physics, geo, terms, F, frame, state)
-        stiffness_kernel(self.model, self.layout, slot.buffer, F, frame == "tip", self._kappa)
+        off, gain = (self._zeros, self._zeros) if law is None or law.shift is None else (
+            np.array(law.shift[0]), np.array(law.dshift[0]))
+        stiffness_kernel(self.model, self.layout, slot.buffer, F, frame == "tip", self._kappa, off, gain)
         return slot.stiff_terms[frame]

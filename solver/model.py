@@ -105,7 +105,8 @@ class Model:
 def _combined_forms(forms: list[CompiledForm | None]) -> CompiledForm | None:
     if any(f is None for f in forms):
         return None
-    return CompiledForm(sum(f.joint_spring for f in forms), any(f.tension_factor for f in forms))
+    return CompiledForm(sum(f.joint_spring for f in forms), any(f.tension_factor for f in forms),
+                        any(f.tension_offset for f in forms))
 
 
 def _part(state: State | None, unit: Effect) -> Any:

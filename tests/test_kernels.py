@@ -38,6 +38,10 @@ EFFECTS = {
     "friction-per-cable": (Effects(cable_friction=0.12, cable_friction_slide="command"),
                            np.array([1.0, -1.0, 0.0, 1.0])),
     "friction-per-hole": (Effects(cable_friction=0.1, joint_stiffness=0.01), "holes"),
+    "lumped-per-cable": (Effects(cable_friction_force=0.8, cable_friction_law="lumped"),
+                         np.array([1.0, -1.0, 0.4, 1.0])),
+    "capstan+lumped-per-hole": (Effects(cable_friction=0.1, cable_friction_force=6.0,
+                                        cable_friction_law="lumped", joint_stiffness=0.01), "holes"),
 }
 FRAMES = ("base", "tip")
 FRAME_FIELDS = ("R_up", "o_up", "axes", "contacts", "markers", "com", "tip")
@@ -108,8 +112,9 @@ def test_statics_kernels_equal_numpy_reference(p, frame, effects_slide):
 
 @pytest.mark.parametrize("p", [ROBOTS["n10-gravity"], ROBOTS["n20"]], ids=["n10-gravity", "n20"])
 @pytest.mark.parametrize("frame", FRAMES)
-def test_compiled_stiffness_matches_finite_differences_of_compiled_moments(p, frame):
-    effects, slide = EFFECTS["friction-per-cable"]
+@pytest.mark.parametrize("law", ["friction-per-cable", "lumped-per-cable"])
+def test_compiled_stiffness_matches_finite_differences_of_compiled_moments(p, frame, law):
+    effects, slide = EFFECTS[law]
     ws = kernels.TickWorkspace(p, effects)
     state = State(Model(p, effects), slide=slide)
     theta, L, F = random_inputs(p, slack=True)
@@ -153,8 +158,9 @@ def sweep(p, ticks=300):
         (RobotParams(**GRAVITY), Effects(joint_stiffness=0.01), "tip"),
         (RobotParams(n_joints=20), Effects(cable_friction=0.1), "base"),
         (RobotParams(n_joints=50), Effects(), "base"),
+        (RobotParams(**GRAVITY), Effects(cable_friction_force=0.8, cable_friction_law="lumped"), "base"),
     ],
-    ids=["n10", "n10-gravity-follower", "n20-friction", "n50"],
+    ids=["n10", "n10-gravity-follower", "n20-friction", "n50", "n10-gravity-lumped"],
 )
 def test_estimator_gives_the_same_estimates_on_either_path(p, effects, frame):
     reference, compiled = Estimator(p, effects, compiled=False), Estimator(p, effects, compiled=True)

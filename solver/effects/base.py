@@ -68,14 +68,18 @@ class SpanLaw:
 
 @dataclass(frozen=True)
 class CompiledForm:
-    """What a unit's statics terms are in the two forms the compiled tick (`solver.kernels`)
+    """What a unit's statics terms are in the forms the compiled tick (`solver.kernels`)
     folds into its loops: a linear spring -κ·θ_i of one stiffness κ (N·m/rad) at every
-    joint (`joint_spring`), and a span law T_ij = T_j·factor_ij whose factor does not
-    depend on the tensions (`tension_factor`: `span_law` may then be called with T=None).
-    A unit without statics terms has the empty form `CompiledForm()`."""
+    joint (`joint_spring`), a span law T_ij = T_j·factor_ij whose factor does not depend
+    on the tensions (`tension_factor`: `span_law` may then be called with T=None), and a
+    span law whose shift is the same on every span of a cable, T_ij = T_j - shift_j(T_j)
+    (`tension_offset`, lumped friction: `span_law` is called with the tick's tensions and
+    the kernels take row 0 of its shift and ∂shift/∂T).  A unit without statics terms has
+    the empty form `CompiledForm()`."""
 
     joint_spring: float = 0.0
     tension_factor: bool = False
+    tension_offset: bool = False
 
 
 @dataclass(frozen=True)

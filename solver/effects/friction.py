@@ -289,8 +289,13 @@ class CableFriction(Effect):
         return SpanLaw(factor, shift, dshift, dlog)
 
     def compiled_form(self, p: RobotParams, values: Effects) -> CompiledForm | None:
-        """The capstan law is a tension factor; a friction force's shift is not compiled."""
-        return None if values.cable_friction_force else CompiledForm(tension_factor=True)
+        """The capstan law is a tension factor, the lumped law a tension offset per cable; the
+        constant law's shift, which grows along the cable, is not compiled."""
+        if not values.cable_friction_force:
+            return CompiledForm(tension_factor=True)
+        if values.cable_friction_law == "lumped":
+            return CompiledForm(tension_factor=bool(values.cable_friction), tension_offset=True)
+        return None
 
     # -- state -----------------------------------------------------------------------------
     def new_state(self, p: RobotParams, values: Effects) -> FrictionState:
