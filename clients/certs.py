@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 #: client leaves made by default (one per role in examples/zenoh)
-DEFAULT_CLIENTS = ("estimator", "robot", "viewer")
+DEFAULT_CLIENTS = ("estimator", "robot", "viewer", "operator")
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 
 

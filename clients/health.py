@@ -6,10 +6,12 @@ recent residual in units of the noise, and where the drift lies (what it correla
 with).  `--watch` follows the published health messages instead.
 
     hrm health --capture 30s            # the service writes the last 30 s (SPEC §6 CSV)
-    hrm diagnose hrm_captures/capture-...csv --model-out fitted.toml
-    hrm health --reload fitted.toml     # swapped in between ticks, no restart
+    hrm diagnose ~/.local/state/hrm/captures/capture-...csv --model-out models/fitted.toml
+    hrm health --reload fitted          # models/fitted.toml, swapped in between ticks
 
-The capture and the model file are on the service's machine (paths as it sees them).
+The capture and the model file are on the service's machine.  A client names neither
+path: captures go to the service's --capture-dir (`--name` picks the file name at most),
+and a reload names a model of the service's --model-dir (`hrm serve --model-dir models`).
 """
 
 from __future__ import annotations
@@ -78,13 +80,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--capture", type=parse_seconds, metavar="DURATION",
                    help="have the service write the last DURATION (e.g. 30s) of inputs and "
                         "measurements as a SPEC §6 recording; prints its path")
-    g.add_argument("--reload", nargs="?", const="", metavar="MODEL",
-                   help="have the service load MODEL (default: re-read its --model file), "
-                        "swapped in between ticks")
+    g.add_argument("--reload", nargs="?", const="", metavar="NAME",
+                   help="have the service load model NAME of its --model-dir (NAME.toml; "
+                        "default: re-read its --model file), swapped in between ticks")
     g.add_argument("--watch", action="store_true", help="print every published health message")
-    p.add_argument("--path", default=None,
-                   help="with --capture: the file to write (default: in the service's "
-                        "--capture-dir)")
+    p.add_argument("--name", default=None,
+                   help="with --capture: the file name, written as capture-NAME.csv in the "
+                        "service's --capture-dir (default: a time stamp); never a path")
     p.add_argument("--timeout", type=float, default=10.0, metavar="S",
                    help="how long to wait for the reply (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print the full reply as JSON")
@@ -107,8 +109,8 @@ def run(args: argparse.Namespace) -> int:
             return 0
         if args.capture is not None:
             req: dict[str, Any] = {"seconds": args.capture}
-            if args.path:
-                req["path"] = args.path
+            if args.name:
+                req["name"] = args.name
             key, reply = keys.capture, query(session, keys.capture, req, args.timeout)
         elif args.reload is not None:
             req = {"model": args.reload} if args.reload else {}

@@ -13,6 +13,7 @@ bounded in bytes as well as rows (`CAPTURE_BYTES`): a long robot keeps fewer sec
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -77,18 +78,19 @@ class CaptureRing:
         return data[(data[:, 0] > end - seconds) & (data[:, 0] <= end)]
 
     def write(
-        self, path: str | Path, seconds: float, end: float | None = None
+        self, path: str | Path | Callable[[], Path], seconds: float, end: float | None = None
     ) -> tuple[Path, int, float, float]:
         """Save the last `seconds` (up to `end`) as a SPEC §6 CSV; (path, rows, first and last
-        t written, s).  Columns of tensions and markers appear only when some row has them.
-        ValueError when empty."""
+        t written, s).  `path` may be a function making the file, called only once there is
+        something to write.  Columns of tensions and markers appear only when some row has
+        them.  ValueError when empty."""
         data = self.window(seconds, end)
         if len(data) < 2:
             raise ValueError(f"only {len(data)} measurement(s) in the last {seconds:g} s: "
                              "nothing to capture (are tip or markers published on sensor/markers?)")
         T = data[:, 11:15]
         mk = data[:, 15:].reshape(len(data), self.n_markers, 3)
-        path = Path(path)
+        path = Path(path() if callable(path) else path)
         path.parent.mkdir(parents=True, exist_ok=True)
         write_recording(path, data[:, 0], data[:, 1:5], data[:, 5:8], data[:, 8:11],
                         T if np.isfinite(T).any() else None,

@@ -32,6 +32,7 @@ from solver.measurement import Measurement
 from solver.sqp import Estimate
 
 from .capture import CaptureRing
+from .capture_store import CaptureStore, capture_stem
 from .health import Estimated, HealthMonitor, bracket, interpolate, residuals
 from .schema import MarkerObservation
 
@@ -79,7 +80,7 @@ class LiveHealth:
 
     def __init__(self, n_joints: int, measurement: Measurement, time_delay: float,
                  publish: Callable[[dict[str, Any]], None], error: Callable[[str], None],
-                 capture_dir: Path, capture_seconds: float, capture_on_drift: bool,
+                 captures: CaptureStore, capture_seconds: float, capture_on_drift: bool,
                  show: Callable[[int, float, dict[str, Any]], None] | None = None,
                  drain: Callable[[], object] | None = None) -> None:
         self.n = n_joints
@@ -88,7 +89,8 @@ class LiveHealth:
         self._count = 0  # estimates appended
         self._gap: tuple[int, float] = (-GAP_EVERY, np.inf)  # (at _count, max_gap)
         self._shown: tuple[int, float] | None = None  # (estimate seq, t) last judged
-        self.capture_dir, self.capture_seconds = Path(capture_dir), capture_seconds
+        self.store, self.capture_seconds = captures, capture_seconds
+        self._capture_lock = threading.Lock()  # one capture written (and pruned) at a time
         self.capture_on_drift = capture_on_drift
         self._history: deque[tuple] = deque(maxlen=HISTORY)
         #: monotonic time the estimator last found no command waiting (set by its thread)
@@ -259,18 +261,33 @@ class LiveHealth:
             self._auto_capture_at = event["since"] + (1.0 - PRE_DRIFT) * self.capture_seconds
 
     # -- capture ------------------------------------------------------------------------------
-    def capture(self, seconds: float, path: str | Path | None = None,
+    def capture(self, seconds: float, name: str | None = None,
                 reason: str = "request") -> dict[str, Any]:
-        """Write the last `seconds` of paired measurements as a SPEC §6 CSV; what was written
-        (path, rows, t0, t1, reason).  ValueError when there is nothing to write."""
+        """Write the last `seconds` of paired measurements as a SPEC §6 CSV in the capture
+        directory (file `capture-NAME.csv`, or a time stamp and the reason, never one that
+        exists); what was written (path, rows, t0, t1, reason, the old captures deleted to
+        stay within the bounds).  ValueError when there is nothing to write or the name is
+        not a plain file name."""
         if not seconds > 0:
             raise ValueError(f"capture seconds must be positive, got {seconds!r}")
-        if path is None:
-            stamp = time.strftime("%Y%m%d-%H%M%S")
-            path = self.capture_dir / f"capture-{stamp}-{reason}-{len(self.captures)}.csv"
-        out, rows, t0, t1 = self.ring.write(path, seconds)
-        info = {"path": str(Path(out).resolve()), "rows": rows, "t0": t0, "t1": t1,
-                "seconds": seconds, "reason": reason}
+        if name is not None:
+            capture_stem(name)  # refused before any file is made
+        with self._capture_lock:
+            made: list[Path] = []
+
+            def new_file() -> Path:
+                made.append(self.store.new_file(name, reason))
+                return made[-1]
+
+            try:
+                out, rows, t0, t1 = self.ring.write(new_file, seconds)
+            except BaseException:
+                for path in made:  # a file begun and not finished
+                    path.unlink(missing_ok=True)
+                raise
+            removed = self.store.prune(out)
+        info = {"path": str(out.resolve()), "rows": rows, "t0": t0, "t1": t1,
+                "seconds": seconds, "reason": reason, "deleted": [p.name for p in removed]}
         self.captures.append(info)
         del self.captures[:-20]
         return info
@@ -280,6 +297,7 @@ class LiveHealth:
         with self._lock:
             rep = self.detector.report()
         rep["captures"] = list(self.captures)
+        rep["capture_store"] = self.store.describe()
         rep["inbox_dropped"] = self.inbox_dropped
         rep["unconverged"] = self.unconverged
         rep["gaps"] = self.gaps

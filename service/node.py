@@ -41,7 +41,6 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -54,10 +53,12 @@ from solver.params import RobotParams
 from solver.sqp import Estimate, Estimator, solve_equilibrium
 
 from . import realtime, schema
+from .capture_store import DEFAULT_KEEP, DEFAULT_MAX_MB, CaptureStore
 from .config import ZenohOptions, model_name
 from .conflation import LatestWins
-from .election import Election
+from .election import Election, candidate_prefix, make_instance, robot_hash
 from .health import RESIDUAL_THRESHOLD
+from .model_files import ModelFiles
 from .monitor import LiveHealth
 from .realtime import RealtimeOptions, RealtimeState
 from .schema import CableCommand, Keys, MarkerObservation, SchemaError, TipForce
@@ -83,7 +84,10 @@ class ServiceConfig:
     ros2: Ros2Options | None = None  # ROS 2 topics on the same session (`service.ros2`)
     measurement: Measurement = NO_MEASUREMENT
     model_path: str | None = None
-    capture_dir: str = "hrm_captures"
+    capture_dir: str | None = None  # None: capture_store.default_capture_dir()
+    capture_keep: int = DEFAULT_KEEP
+    capture_max_mb: float = DEFAULT_MAX_MB
+    model_dir: str | None = None  # models a reload may name (`service.model_files`)
     capture_seconds: float = 30.0
     capture_on_drift: bool = True
     #: the step QP's solver (`QP_SOLVERS`): "structured" (O(n), numba) or "osqp" (O(n) on OSQP)
@@ -106,8 +110,10 @@ class ServiceConfig:
             "robot": self.robot, "max_iterations": self.max_iterations,
             "rerun": self.rerun, "viz_rate": self.viz_rate, "seq_timeout": self.seq_timeout,
             "spin": self.spin, "stale_timeout": self.stale_timeout,
-            "model_path": self.model_path, "capture_dir": self.capture_dir,
-            "capture_seconds": self.capture_seconds, "capture_on_drift": self.capture_on_drift,
+            "model_path": self.model_path, "model_dir": self.model_dir,
+            "capture_dir": self.capture_dir, "capture_keep": self.capture_keep,
+            "capture_max_mb": self.capture_max_mb, "capture_seconds": self.capture_seconds,
+            "capture_on_drift": self.capture_on_drift,
             "qp": self.qp,
             "realtime": None if self.realtime is None else {
                 "priority": self.realtime.priority, "cpu": self.realtime.cpu},
@@ -162,12 +168,14 @@ class Service:
         self.effects = config.effects
         self.model = model_name(config.effects)
         self.model_path = config.model_path
+        self.model_files = ModelFiles(config.model_dir)
         self.estimator = config.estimator(config.params, config.effects)
         self._model_lock = threading.Lock()  # held by a tick; a reload swaps between ticks
         self.reloads = 0
         self.health = LiveHealth(
             config.params.n_joints, config.measurement, config.effects.time_delay,
-            self._publish_health, self._health_error, Path(config.capture_dir),
+            self._publish_health, self._health_error,
+            CaptureStore(config.capture_dir, config.capture_keep, config.capture_max_mb),
             config.capture_seconds, config.capture_on_drift, self._show_health,
             lambda: self._take_markers(None, wait=True))
         self._lock = threading.Lock()  # guards the force, the seq guard and the counters
@@ -202,6 +210,9 @@ class Service:
         self._declared: list[Any] = []
         self.viz = None
         self._election: Election | None = None
+        self.robot_hash = robot_hash(config.params)  # of the robot file at start (election)
+        self._instance: str | None = None
+        self._winner: str | None = None
         self._alive: Any = None  # the `alive` liveliness token, held while active
         self.ros: Any = None  # the ROS 2 node (`service.ros2.RosBridge`) with --ros2
 
@@ -214,6 +225,7 @@ class Service:
             self.viz = VizProcess(self.params, self.config.rerun, self.config.viz_rate,
                                   app_id=f"hrm_{self.config.robot}")
         s = self._session = self.config.zenoh.open()
+        self._instance = make_instance(s, self.robot_hash)  # answered by status before the token
         k = self.keys
         self._shape_pub = s.declare_publisher(
             k.shape, express=True, priority=zenoh.Priority.REAL_TIME,
@@ -252,7 +264,8 @@ class Service:
 
             self.ros = RosBridge(s, self.config.ros2, self.params, k, self.model,
                                  self.config.seq_timeout, self._reject).start()
-        self._election = Election(s, self.config.robot, self._set_role)
+        self._election = Election(s, self.config.robot, self._instance, self._set_role,
+                                  self._candidate_ignored)
         return self
 
     @property
@@ -260,9 +273,11 @@ class Service:
         """True while this process is the one estimator that publishes for its robot id."""
         return self._election is not None and self._election.active
 
-    def _set_role(self, active: bool, others: int) -> None:
-        """Election callback: hold the `alive` token (and publish) only while active."""
+    def _set_role(self, active: bool, others: int, winner: str) -> None:
+        """Election callback: hold the `alive` token (and publish) only while active; going
+        to standby is said on `errors`, with the instance that won."""
         assert self._session is not None
+        self._winner = winner
         if active and self._alive is None:
             self._alive = self._session.liveliness().declare_token(self.keys.alive)
         elif not active and self._alive is not None:
@@ -270,9 +285,22 @@ class Service:
             self._alive = None
         if self.ros is not None:
             self.ros.set_active(active)  # the ROS graph shows the active estimator only
-        print(f"hrm serve: robot {self.config.robot!r}: "
-              f"{'active' if active else 'standby (another estimator is active)'}, "
+        role = "active" if active else f"standby: estimator {winner} is active"
+        print(f"hrm serve: robot {self.config.robot!r}: {role}; "
               f"{others} other estimator(s) for this robot id", flush=True)
+        if not active:
+            self._error_pub.put(schema.encode_error(
+                time.time(), f"estimator {self._instance} goes to standby: estimator {winner} "
+                "(started first) is active for this robot id; this one keeps its state warm "
+                "and publishes nothing until that one is gone", self.keys.status, None))
+
+    def _candidate_ignored(self, instance: str, reason: str) -> None:
+        """Election callback: a candidate token that does not count, said on `errors`."""
+        print(f"hrm serve: candidate token {instance!r} ignored: {reason}", flush=True)
+        if self.active:
+            self._error_pub.put(schema.encode_error(
+                time.time(), f"candidate token {instance[:100]!r} ignored: {reason}",
+                f"{candidate_prefix(self.config.robot)}/{instance[:100]}", None))
 
     def close(self) -> None:
         """Stop estimating, withdraw the token and declarations, close Zenoh, flush Rerun."""
@@ -581,8 +609,10 @@ class Service:
             "model_path": self.model_path, "reloads": self.reloads,
             "health": self.health.status(),
             "role": "active" if self.active else "standby",
-            "instance": None if self._election is None else self._election.instance,
+            "instance": self._instance, "robot_hash": self.robot_hash,
+            "active_instance": self._winner,
             "candidates": [] if self._election is None else self._election.candidates(),
+            "ignored_candidates": {} if self._election is None else self._election.ignored(),
             "input": self.input_state(),
             "counters": {
                 "received": sum(received.values()), "estimated": self._estimated,
@@ -627,29 +657,49 @@ class Service:
             {"t": time.time(), "seq": self._health_seq, **self.health.status()}))
 
     @staticmethod
-    def _request(query: zenoh.Query) -> dict[str, Any]:
-        """A query's msgpack map payload ({} without one); SchemaError if it is not a map."""
-        payload = query.payload
-        return {} if payload is None else schema.decode_map(payload.to_bytes())
+    def _request(query: zenoh.Query, key: str) -> dict[str, Any] | None:
+        """The msgpack map a query asking `key` by name carries; None (and no reply) for a
+        query that matched `key` through a wildcard, which must not act.  SchemaError if it
+        has no payload or the payload is not a map."""
+        if str(query.key_expr) != key:
+            return None
+        if query.payload is None:
+            raise SchemaError(f"a query on {key} must carry a msgpack map (an empty one to "
+                              "take every default)")
+        return schema.decode_map(query.payload.to_bytes())
 
     def _on_capture(self, query: zenoh.Query) -> None:
-        """{"seconds": S (default the configured), "path": optional} -> what was written."""
+        """{"seconds": S (default the configured), "name": optional file name} -> what was
+        written (in the service's capture directory)."""
+        key = self.keys.capture
         try:
-            req = self._request(query)
+            req = self._request(query, key)
+            if req is None:
+                return
+            if "path" in req:
+                raise ValueError("a capture takes no path: it is written in the service's "
+                                 "capture directory (--capture-dir); pass a file name as "
+                                 "'name' at most")
             seconds = float(req.get("seconds", self.config.capture_seconds))
-            reply = {"ok": True, **self.health.capture(seconds, req.get("path"))}
+            reply = {"ok": True, **self.health.capture(seconds, req.get("name"))}
         except (ValueError, TypeError, OSError) as exc:
             reply = {"ok": False, "error": str(exc)}
-        query.reply(self.keys.capture, schema.encode_map(reply))
+        query.reply(key, schema.encode_map(reply))
 
     def _on_reload(self, query: zenoh.Query) -> None:
-        """{"model": optional path (default: the current model file)} -> the model now run."""
+        """{"model": optional name of a file in --model-dir (default: the current model file,
+        re-read)} -> the model now run."""
+        key = self.keys.reload
         try:
-            req = self._request(query)
-            reply = {"ok": True, **self.reload(req.get("model"))}
+            req = self._request(query, key)
+            if req is None:
+                return
+            name = req.get("model")
+            path = None if name is None else self.model_files.path_of(name)
+            reply = {"ok": True, **self.reload(path)}
         except (ValueError, TypeError, OSError) as exc:
             reply = {"ok": False, "error": str(exc)}
-        query.reply(self.keys.reload, schema.encode_map(reply))
+        query.reply(key, schema.encode_map(reply))
 
     def reload(self, path: str | None = None) -> dict[str, Any]:
         """Load model file `path` (default: the current one, re-read) and swap it in between

@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+import re
 import struct
 from dataclasses import dataclass
 from typing import Any
@@ -435,3 +436,13 @@ class SeqGuard:
                               f"was {prev})", seq)
         self._last[key] = (seq, now)
         return prev
+
+
+#: a file name a client may send (a capture's, a model's): no separator, no leading dot
+FILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+FILE_NAME_RULE = "letters, digits, '.', '_', '-'; at most 64; no '/', no '..', no leading '.'"
+
+
+def is_file_name(value: object) -> bool:
+    """True for a plain file name (FILE_NAME, no `..`): one that cannot leave a directory."""
+    return isinstance(value, str) and FILE_NAME.fullmatch(value) is not None and ".." not in value

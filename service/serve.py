@@ -20,6 +20,7 @@ from solver.model_file import load_measurement, load_model
 from solver.params import RobotParams
 
 from . import realtime, schema
+from .capture_store import DEFAULT_KEEP, DEFAULT_MAX_MB
 from .config import add_zenoh_arguments, zenoh_options
 from .node import QP_SOLVERS, Service, ServiceConfig
 
@@ -100,9 +101,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ros.add_argument("--ros-viz-rate", type=float, default=30.0, metavar="HZ",
                      help="most messages per second on backbone, shape_markers and diagnostics "
                           "(default: %(default)s)")
-    parser.add_argument("--capture-dir", default="hrm_captures", metavar="DIR",
+    parser.add_argument("--model-dir", default=None, metavar="DIR",
+                        help="models an estimator/reload query may name (`hrm health --reload "
+                             "NAME` loads DIR/NAME.toml); a client never passes a path, so "
+                             "without this a reload only re-reads the --model file")
+    parser.add_argument("--capture-dir", default=None, metavar="DIR",
                         help="where health captures (SPEC §6 recordings of the last seconds of "
-                             "inputs and measurements) are written (default: %(default)s)")
+                             "inputs and measurements) are written, as capture-*.csv (default: "
+                             "$XDG_STATE_HOME/hrm/captures, else ~/.local/state/hrm/captures)")
+    parser.add_argument("--capture-keep", type=int, default=DEFAULT_KEEP, metavar="N",
+                        help="captures kept in --capture-dir; the oldest capture-*.csv are "
+                             "deleted beyond it (default: %(default)s)")
+    parser.add_argument("--capture-max-mb", type=float, default=DEFAULT_MAX_MB, metavar="MB",
+                        help="most megabytes the captures in --capture-dir take; the oldest "
+                             "are deleted beyond it, the newest always kept (default: %(default)s)")
     parser.add_argument("--capture-seconds", type=float, default=30.0, metavar="S",
                         help="seconds a capture holds, on drift and by default on request "
                              "(at most the 30,000 newest measurements) (default: %(default)s)")
@@ -142,8 +154,10 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         viz_rate=args.viz_rate, seq_timeout=args.seq_timeout, spin=args.spin,
         stale_timeout=args.stale_timeout, ros2=ros2_options(args),
         measurement=measurement, model_path=args.model,
-        capture_dir=args.capture_dir, capture_seconds=args.capture_seconds,
-        capture_on_drift=args.capture_on_drift, qp=args.qp, realtime=rt,
+        capture_dir=args.capture_dir, capture_keep=args.capture_keep,
+        capture_max_mb=args.capture_max_mb, model_dir=args.model_dir,
+        capture_seconds=args.capture_seconds, capture_on_drift=args.capture_on_drift,
+        qp=args.qp, realtime=rt,
     )
 
 

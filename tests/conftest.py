@@ -6,6 +6,7 @@ of its own; the service runs as `python -m service` in a child process.
 
 from __future__ import annotations
 
+import os
 import queue
 import signal
 import socket
@@ -58,8 +59,10 @@ class ServiceProcess:
         listen = [] if self.endpoint is None else ["--listen", self.endpoint]
         cmd = [sys.executable, "-m", "service", *listen, "--robot", self.robot, *self.extra]
         self._out = open(self.log, "a")
+        # the default capture directory lies under the test's own tmp directory
+        env = {**os.environ, "XDG_STATE_HOME": str(self.log.parent / "state")}
         self.proc = subprocess.Popen(cmd, cwd=self.cwd, stdout=self._out, stderr=subprocess.STDOUT,
-                                     preexec_fn=self.preexec)
+                                     preexec_fn=self.preexec, env=env)
         return self
 
     def kill(self) -> None:

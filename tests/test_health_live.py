@@ -80,7 +80,7 @@ def start(service_factory, client_factory, tmp_path: Path, *extra: str):
     nominal.write_text(model_toml(p, NOMINAL, "nominal",
                                   Measurement(noise=NoiseLevels(tip=NOISE, markers=NOISE))))
     svc = service_factory("--model", str(nominal), "--capture-dir", str(tmp_path / "captures"),
-                          *extra)
+                          "--model-dir", str(tmp_path), *extra)
     c = client_factory()
     c.wait_ready()
     return p, svc, c, Health(c.session, c.keys), RobotPublisher(c.session, c.keys.robot)
@@ -118,7 +118,7 @@ def drift_after_change(c, health: Health, pub: RobotPublisher, L, F, clean, chan
 def reload_and_run(c, health: Health, pub: RobotPublisher, fitted: Path, L, F, robot):
     """Reload `fitted` by query, run one more cycle of the robot: the health after it and
     the states it went through."""
-    rel = query(c.session, c.keys.reload, {"model": str(fitted)}, 10.0)
+    rel = query(c.session, c.keys.reload, {"model": fitted.stem}, 10.0)  # by name, no path
     assert rel["ok"] and rel["reloads"] == 1, rel
     health.drain()
     judged = query(c.session, c.keys.health, None, 2.0)["samples"]

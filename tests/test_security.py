@@ -20,12 +20,17 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
 from clients.certs import DEFAULT_CLIENTS, make_certs, openssl_available
+from clients.health import query
+from clients.sim import RobotPublisher
 from service import schema
 from service.config import ZenohOptions
+from solver.kinematics import forward_kinematics
+from solver.params import RobotParams
 from tests.conftest import ROOT, Client, free_port
 from tests.test_service_node import command, drain
 
@@ -117,6 +122,54 @@ def test_only_authenticated_clients_reach_the_estimator(secure, service_factory)
         sub.undeclare()
         robot.close()
         viewer.close()
+    assert svc.stop() == 0
+
+
+def test_only_operators_capture_or_reload_and_only_estimators_stand_for_election(
+        secure, service_factory) -> None:
+    """Access control on the control surface: a viewer's (or robot's) candidate token never
+    reaches the estimator, nor do its capture and reload queries, while status answers it;
+    the operator's capture and reload act."""
+    tmp, ep = secure
+    (tmp / "models").mkdir()
+    (tmp / "models" / "robot.toml").write_text(RobotParams().to_toml())
+    svc = service_factory("--mode", "client", "--connect", ep, "--zenoh-config", "estimator.json5",
+                          "--stale-timeout", "10", "--model", "models/robot.toml",
+                          "--model-dir", "models", "--capture-dir", "captures",
+                          robot=ROBOT, listen=False, cwd=tmp)
+    robot, viewer, operator = (Client(ep, ROBOT, role(n, ep)) for n in ("robot", "viewer", "operator"))
+    tokens = []
+    try:
+        robot.wait_ready()
+        pub = RobotPublisher(robot.session, ROBOT)
+        tip = forward_kinematics(RobotParams(), np.zeros(10)).tip
+        for _ in range(30):  # commands with paired measurements, so a capture has rows
+            t = time.time()
+            pub.lengths(command(30.0), t=t)
+            pub.markers(tip, None, t=t)
+            time.sleep(0.02)
+        prefix = f"hrm/{ROBOT}/estimator/candidate"
+        for c in (viewer, robot):
+            tokens.append(c.session.liveliness().declare_token(f"{prefix}/0"))
+        for c in (viewer, robot):
+            for key in (c.keys.capture, c.keys.reload):
+                assert query(c.session, key, {"seconds": 1.0}, 2.0) is None, (key, "answered")
+            assert c.status() is not None  # status stays discoverable
+        st = operator.status()
+        assert st["role"] == "active" and st["ignored_candidates"] == {}  # never saw the tokens
+        assert st["reloads"] == 0 and st["health"]["captures"] == []
+        assert not (tmp / "captures").exists()
+        cap = query(operator.session, operator.keys.capture, {"seconds": 5.0}, 10.0)
+        assert cap["ok"] and Path(cap["path"]).parent == (tmp / "captures").resolve(), cap
+        rel = query(operator.session, operator.keys.reload, {"model": "robot"}, 10.0)
+        assert rel["ok"] and rel["reloads"] == 1, rel
+        seq = robot.send_lengths(command(40.0), seq=1000)  # past the publisher's seqs
+        assert robot.next_shape()["input_seq"]["cable_lengths"] == seq
+    finally:
+        for tok in tokens:
+            tok.undeclare()
+        for c in (robot, viewer, operator):
+            c.close()
     assert svc.stop() == 0
 
 
