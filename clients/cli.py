@@ -55,8 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
+    except ValueError as exc:
         print(f"hrm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file the command was given: name it, no traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"hrm {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
 
 

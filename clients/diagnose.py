@@ -21,6 +21,7 @@ from solver.diagnosis.fit import Fit
 from solver.diagnosis.noise import served_accuracy
 from solver.diagnosis.pipeline import Diagnosis, diagnose
 from solver.diagnosis.registration import as_registration
+from solver.diagnosis.usable import check_diagnosable
 from solver.identify import SPECS, report_parameters
 from solver.measurement import Measurement, NoiseLevels
 from solver.model_file import model_toml
@@ -234,7 +235,8 @@ def run(args: argparse.Namespace) -> int:
         from clients.bag import bag_topics, read_bag  # rosbags only when there is a bag to read
         data, alignment = read_bag(args.recording, bag_topics(args), args.align)
     else:
-        data, alignment = read_recording(args.recording), None
+        data, alignment = read_recording(args.recording, progress=not args.quiet), None
+    check_diagnosable(p, data, args.recording)
     diag = run_diagnosis(p, data, not args.quiet)
     report = build_report(data, diag)
     if alignment is not None:

@@ -183,6 +183,7 @@ class Service:
         self._marker_lock = threading.Lock()  # the same for the markers ring
         self._markers_missed = 0  # seq gaps on sensor/markers: lost, or overwritten in the ring
         self._health_seq = 0  # seq of the published estimator/health messages (SPEC §5)
+        self._health_lock = threading.Lock()
         self._force: TipForce | None = None
         self._force_used = True
         self._seq = schema.SeqGuard(config.seq_timeout)  # markers (the rings have their own)
@@ -635,10 +636,13 @@ class Service:
 
     # -- model health, capture, reload ------------------------------------------------------
     def _publish_health(self, report: dict[str, Any]) -> None:
-        """One estimator/health message: the report with the SPEC §5 `t` and `seq`."""
-        if self.active and self._session is not None:
-            self._health_pub.put(schema.encode_map({"t": time.time(), "seq": self._health_seq, **report}))
-            self._health_seq += 1
+        """One estimator/health message: the report with the SPEC §5 `t` and `seq` (the
+        health thread and a reload's caller both publish: one at a time, seq increasing)."""
+        with self._health_lock:
+            if self.active and self._session is not None:
+                self._health_pub.put(schema.encode_map(
+                    {"t": time.time(), "seq": self._health_seq, **report}))
+                self._health_seq += 1
 
     def _show_health(self, seq: int, t: float, report: dict[str, Any]) -> None:
         """Rerun: the residual / noise, the level above which the CUSUM gathers evidence

@@ -30,6 +30,7 @@ from .noise import Noise, estimate_noise, robust_sigma
 from .outliers import point_outliers
 from .select import Selection, friction_law, select_effects
 from .stages import Stages
+from .usable import check_diagnosable
 from .workers import run_all
 
 #: smallest position noise (m) the outlier test assumes: no tracker resolves better
@@ -144,7 +145,9 @@ def diagnose(
     max_fit_samples: int = 140,
     progress: Callable[[int], None] | None = None,
 ) -> Diagnosis:
-    """Baseline, location, attribution, registration and the fitted model for `data`."""
+    """Baseline, location, attribution, registration and the fitted model for `data`;
+    ValueError (`check_diagnosable`) for a recording it cannot judge."""
+    check_diagnosable(p, data)
     stages = Stages()
     N = len(data)
     every = np.arange(N)
