@@ -163,6 +163,7 @@ def test_only_operators_capture_or_reload_and_only_estimators_stand_for_election
         assert cap["ok"] and Path(cap["path"]).parent == (tmp / "captures").resolve(), cap
         rel = query(operator.session, operator.keys.reload, {"model": "robot"}, 10.0)
         assert rel["ok"] and rel["reloads"] == 1, rel
+        drain(robot.shapes)
         seq = robot.send_lengths(command(40.0), seq=1000)  # past the publisher's seqs
         assert robot.next_shape()["input_seq"]["cable_lengths"] == seq
     finally:
