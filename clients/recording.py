@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from service.recording import REQUIRED, TENSIONS, marker_columns, write_recording
+from solver.files import open_user_file
 from solver.recording import Recording
 
 __all__ = ["REQUIRED", "TENSIONS", "marker_columns", "read_recording", "write_recording"]
@@ -59,22 +60,6 @@ def _cell(path: str | Path, row: int, column: str, text: str) -> float:
     return v
 
 
-def _open_text(path: str | Path):
-    """The file opened for csv reading; ValueError naming it if it cannot be."""
-    p = Path(path)
-    if p.is_dir():
-        raise ValueError(f"{p}: is a directory, not a SPEC §6 CSV recording (a rosbag2 bag "
-                         "directory holds a metadata.yaml)")
-    try:
-        return open(p, newline="", encoding="utf-8")
-    except FileNotFoundError:
-        raise ValueError(f"{p}: no such file") from None
-    except PermissionError:
-        raise ValueError(f"{p}: permission denied") from None
-    except OSError as exc:
-        raise ValueError(f"{p}: cannot be read: {exc.strerror or exc}") from None
-
-
 def _lines(fh, path: str | Path, size: int, progress: bool):
     """The file's lines, with a progress bar (stderr, bytes) for a large file."""
     if not progress or size < PROGRESS_BYTES:
@@ -99,7 +84,8 @@ def read_recording(path: str | Path, progress: bool = False) -> Recording:
     blocks into arrays (8 bytes a cell); at most MAX_ROWS of them, a larger file refused
     up front from its size.  `progress`: a progress bar on stderr for a large file.
     """
-    with _open_text(path) as fh:
+    with open_user_file(path, "a SPEC §6 CSV recording (a rosbag2 bag directory holds a "
+                        "metadata.yaml)", "r", newline="", encoding="utf-8") as fh:
         size = os.fstat(fh.fileno()).st_size
         reader = csv.reader(_lines(fh, path, size, progress))
         try:

@@ -14,6 +14,8 @@ import threading
 from types import FrameType
 from typing import Any
 
+import zenoh
+
 from solver.effects import NOMINAL
 from solver.measurement import NO_MEASUREMENT
 from solver.model_file import load_measurement, load_model
@@ -173,7 +175,13 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGHUP, lambda signum, frame: hup.set())
-    service.start()
+    try:
+        service.start()
+    except zenoh.ZError as exc:  # a port taken, a router not there: said, no traceback
+        service.close()
+        z = service.config.zenoh
+        raise ValueError(f"cannot open the Zenoh session (listen {list(z.listen)}, connect "
+                         f"{list(z.connect)}): {str(exc).split('  at ')[0]}") from None
     if service.realtime is not None:
         print(service.realtime.summary(), flush=True)
     z = service.config.zenoh
@@ -200,7 +208,11 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m service", description=__doc__)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    try:
+        return run(parser.parse_args(argv))
+    except ValueError as exc:  # a bad file or option: the message names it (as `hrm serve`)
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -8,10 +8,13 @@ error is about, so "rolling_radius must be ... got 1e300" reads as
 
 from __future__ import annotations
 
+import os
 import re
 import tomllib
 from pathlib import Path
 from typing import Any
+
+from .files import open_user_file
 
 #: largest TOML file read (bytes): a model file is a few kB
 MAX_TOML_BYTES = 1 << 20
@@ -22,21 +25,15 @@ def read_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     the line of a syntax error) if it is missing, a directory, unreadable, too large,
     not UTF-8 or not TOML."""
     p = Path(path)
-    try:
-        if p.is_dir():
-            raise ValueError(f"{p}: is a directory, not a TOML file")
-        size = p.stat().st_size
+    with open_user_file(p, "a TOML file") as fh:
+        size = os.fstat(fh.fileno()).st_size
         if size > MAX_TOML_BYTES:
             raise ValueError(f"{p}: {size} bytes; a model file is at most {MAX_TOML_BYTES} bytes")
-        text = p.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise ValueError(f"{p}: no such file") from None
-    except PermissionError:
-        raise ValueError(f"{p}: permission denied") from None
+        data = fh.read()
+    try:
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ValueError(f"{p}: not a text (UTF-8) file: {exc.reason} at byte {exc.start}") from None
-    except OSError as exc:
-        raise ValueError(f"{p}: cannot be read: {exc.strerror or exc}") from None
     try:
         return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as exc:
