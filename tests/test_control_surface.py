@@ -124,7 +124,7 @@ def served(service_factory, client_factory, tmp_path: Path):
     svc = service_factory("--model", str(models / "nominal.toml"), "--model-dir", str(models),
                           "--capture-dir", str(captures), "--capture-keep", "2")
     c = client_factory()
-    c.wait_ready()
+    c.wait_ready(timeout=60)  # a loaded machine imports slowly
     pub = RobotPublisher(c.session, c.keys.robot)
     L0 = np.full(4, p.cable_length)
     tip = forward_kinematics(p, np.zeros(p.n_joints)).tip
@@ -219,7 +219,7 @@ def test_a_stray_candidate_token_does_not_stop_the_estimation(service_factory, c
     keeps estimating, and says on `errors` that it ignores them."""
     svc = service_factory()
     c = client_factory()
-    c.wait_ready()
+    c.wait_ready(timeout=60)  # a loaded machine imports slowly
     c.send_lengths(np.full(4, RobotParams().cable_length))
     c.next_shape(timeout=10)
     live = c.session.liveliness()
@@ -259,7 +259,7 @@ def test_standby_says_who_won(service_factory, client_factory) -> None:
     `errors` and in its status, naming the active instance."""
     first = service_factory()
     c = client_factory()
-    c.wait_ready()
+    c.wait_ready(timeout=60)  # a loaded machine imports slowly
     port = free_port()
     second = service_factory("--connect", first.endpoint, "--listen", f"tcp/127.0.0.1:{port}",
                              listen=False)

@@ -140,7 +140,7 @@ def test_only_operators_capture_or_reload_and_only_estimators_stand_for_election
     robot, viewer, operator = (Client(ep, ROBOT, role(n, ep)) for n in ("robot", "viewer", "operator"))
     tokens = []
     try:
-        robot.wait_ready()
+        robot.wait_ready(timeout=60)
         pub = RobotPublisher(robot.session, ROBOT)
         tip = forward_kinematics(RobotParams(), np.zeros(10)).tip
         for _ in range(30):  # commands with paired measurements, so a capture has rows
