@@ -342,30 +342,49 @@ _SHAPE_ARRAYS = (("joint_angles", 1), ("tip_position", 0), ("tip_quaternion", 0)
 _FLOAT64 = struct.Struct(">Bd")
 
 
+#: one msgpack float 64 (0xcb, big-endian value), and one [x, y, z] point of them
+_F64 = np.dtype([("tag", "u1"), ("value", ">f8")])
+_POINT = np.dtype([("tag", "u1"), ("xyz", _F64, (3,))])
+
+
 @functools.lru_cache(maxsize=8)
-def _shape_layout(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The msgpack bytes of the shape's array fields for n joints with every float zero
-    (each a float 64: 0xcb and 8 bytes), and the index of each float's 8 bytes in them."""
+def _shape_layout(n: int) -> tuple[bytes, tuple[tuple[int, int, bool], ...]]:
+    """The msgpack bytes of the shape's array fields for n joints with every float zero,
+    and per array (in `_SHAPE_ARRAYS` order) where its entries start, how many there are
+    and whether they are [x, y, z] points (`_POINT`) rather than floats (`_F64`)."""
     parts: list[bytes] = []
-    where: list[int] = []
+    spans = []
     size = 0
-
-    def put(raw: bytes, floats: int = 0) -> None:
-        nonlocal size
-        parts.append(raw)
-        size += len(raw)
-        for _ in range(floats):
-            parts.append(b"\xcb" + bytes(8))
-            where.append(size + 1)
-            size += 9
-
     for name, per in _SHAPE_ARRAYS:
         count = {"tip_position": 3, "tip_quaternion": 4, "tensions": 4}.get(name, n)
-        put(_SHAPE_KEYS[name] + _array_header(count), 0 if per == 3 else count)
-        for _ in range(count if per == 3 else 0):
-            put(b"\x93", 3)  # a point [x, y, z]
-    template = np.frombuffer(b"".join(parts), np.uint8).copy()
-    return template, (np.array(where)[:, None] + np.arange(8)).ravel()
+        head = _SHAPE_KEYS[name] + _array_header(count)
+        item = b"\x93" + (b"\xcb" + bytes(8)) * 3 if per == 3 else b"\xcb" + bytes(8)
+        parts += [head, item * count]
+        spans.append((size + len(head), count, per == 3))
+        size += len(head) + len(item) * count
+    return b"".join(parts), tuple(spans)
+
+
+@functools.lru_cache(maxsize=64)
+def _packed(value: str) -> bytes:
+    """msgpack of a status or model name (a handful of distinct strings)."""
+    return _pack(value)
+
+
+def _packed_int(v: int) -> bytes:
+    """msgpack of an int, as `msgpack.packb` packs it (the smallest form)."""
+    if 0 <= v < 0x80:
+        return _FIXINT[v]
+    if v >= 0:
+        for tag, width in _UINTS:
+            if v < 1 << (8 * width):
+                return tag + v.to_bytes(width, "big")
+    return _pack(v)
+
+
+_FIXINT = tuple(bytes((v,)) for v in range(0x80))
+_UINTS = ((b"\xcc", 1), (b"\xcd", 2), (b"\xce", 4), (b"\xcf", 8))
+_INPUT_SEQ = (_pack("cable_lengths"), _pack("tip_force"))
 
 
 def encode_shape(
@@ -380,28 +399,31 @@ def encode_shape(
 
     input_seq = (cable_lengths seq, tip_force seq or -1 when no force has arrived);
     input_t is the t of the newest input used (s).  The same bytes as `msgpack.packb` of
-    the map of SHAPE_FIELDS in order; the arrays are packed by numpy into a template
-    (`_shape_layout`), no Python float per entry.
+    the map of SHAPE_FIELDS in order; the arrays are written by numpy into a template
+    (`_shape_layout`) through views of msgpack's float layout, no Python float per entry,
+    and the scalars by `struct` (it runs on the estimator thread between solve and publish).
     """
     k, f = _SHAPE_KEYS, _FLOAT64.pack
-    template, where = _shape_layout(len(estimate.joint_angles))
-    arrays = template.copy()
-    arrays[where] = np.concatenate((
-        estimate.joint_angles, estimate.tip, estimate.tip_quaternion, estimate.markers.ravel(),
-        np.asarray(estimate.tensions, dtype=float))).astype(">f8").view(np.uint8)
+    template, spans = _shape_layout(len(estimate.joint_angles))
+    buf = bytearray(template)
+    values = (estimate.joint_angles, estimate.tip, estimate.tip_quaternion, estimate.markers,
+              estimate.tensions)
+    for (start, count, points), v in zip(spans, values, strict=True):
+        view = np.frombuffer(buf, _POINT if points else _F64, count, start)
+        (view["xyz"]["value"] if points else view["value"])[...] = v
     return b"".join((
         _SHAPE_MAP,
         k["t"], f(0xCB, t),
-        k["seq"], _pack(int(seq)),
-        k["input_seq"], _pack({"cable_lengths": int(input_seq[0]),
-                               "tip_force": int(input_seq[1])}),
+        k["seq"], _packed_int(seq),
+        k["input_seq"], b"\x82", _INPUT_SEQ[0], _packed_int(input_seq[0]),
+        _INPUT_SEQ[1], _packed_int(input_seq[1]),
         k["input_t"], f(0xCB, input_t),
-        arrays.tobytes(),
+        buf,
         k["moment_residual"], f(0xCB, estimate.moment_residual),
-        k["iterations"], _pack(int(estimate.iterations)),
+        k["iterations"], _packed_int(estimate.iterations),
         k["solve_time"], f(0xCB, estimate.solve_time),
-        k["status"], _pack(estimate.status),
-        k["model"], _pack(model),
+        k["status"], _packed(estimate.status),
+        k["model"], _packed(model),
     ))
 
 
