@@ -465,6 +465,27 @@ def robot_params(args: argparse.Namespace) -> RobotParams:
     return load_model(args.robot_toml)[0] if args.robot_toml else RobotParams()
 
 
+def machine_summary() -> str:
+    """The machine in one line: CPU model, cores, and a numpy micro-benchmark (median of a
+    10×10 and a 256×256 float64 matrix product: interpreter overhead and arithmetic), so
+    that figures from two machines can be told apart."""
+    model = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
+                  if ln.startswith("model name")), "unknown CPU")
+
+    def median_us(a: np.ndarray, reps: int) -> float:
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            a @ a
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts)) * 1e6
+
+    rng = np.random.default_rng(0)
+    small, big = median_us(rng.random((10, 10)), 2000), median_us(rng.random((256, 256)), 20)
+    return (f"{model}, {os.cpu_count()} cores; numpy 10x10 @ {small:.2f} µs, 256x256 @ "
+            f"{big:.0f} µs (median)")
+
+
 def condition_label(qp: str, priority: int | None, phase: Phase) -> str:
     """"structured QP, SCHED_FIFO 40, load 2": what one measurement ran under."""
     if priority is None:
@@ -527,10 +548,11 @@ def run(args: argparse.Namespace) -> int:
     spin += "" if args.rerun is None else f", Rerun to {args.rerun}"
     spin += "" if not args.measure else ", a measured tip + markers with every command"
     robot = "" if args.robot_toml is None else f"{args.robot_toml}: "
+    machine, load_at_start = machine_summary(), os.getloadavg()
     print(f"hrm bench latency: service in its own process at {endpoint}, {robot}"
           f"{robot_params(args).n_joints} joints, "
-          f"{args.iterations} SQP iterations per tick{spin}, {os.cpu_count()} cores, "
-          f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
+          f"{args.iterations} SQP iterations per tick{spin}; load average "
+          f"{' '.join(f'{x:.2f}' for x in load_at_start)}\nmachine: {machine}", flush=True)
     loads = (0, args.load) if args.load else (0,)
     priorities = [None] if args.realtime is None else [None, args.realtime]
     results: list[dict[str, Any]] = []
@@ -548,11 +570,13 @@ def run(args: argparse.Namespace) -> int:
                         for r in phase.rows))
                 results.append({"label": label, "qp": qp, "realtime": priority, "load": phase.load,
                                 "granted": phase.realtime, "ping": phase.ping, "rates": phase.rows})
+    print(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if len(results) > 1:
         print("\nside by side (same invocation):")
         print(format_comparison(results))
     out: dict[str, Any] = {"ping": results[0]["ping"], "rates": results[0]["rates"],
-                           "conditions": results, "load_average_at_start": os.getloadavg()}
+                           "conditions": results, "load_average_at_start": load_at_start,
+                           "machine": machine}
     if args.ros2:
         ros = measure(args, endpoint, [*service_args, "--qp", args.qp[0]], ros=True)[0]
         print("\nthe same with --ros2 (every ROS output subscribed):")
