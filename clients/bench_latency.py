@@ -22,8 +22,8 @@ A busy computer and real-time scheduling, in the same invocation: `--load N` mea
 against the same service, with N CPU-bound processes of the benchmark's own beside it
 (normal priority, stopped at the end, each ending by itself should the benchmark die);
 `--realtime[=P]` does all of it twice, the service as it is and under `hrm serve
---realtime=P` (with this benchmark's own publisher and Zenoh threads on SCHED_FIFO P too, as
-a real-time controller's would be); `--qp structured osqp` does all of it per step QP
+--realtime=P` (with `--realtime-client`, this benchmark's own threads on SCHED_FIFO P too,
+as a real-time controller's would be); `--qp structured osqp` does all of it per step QP
 solver.  A last table puts every condition side by side: the share estimated, p50 and p99
 against the quiet run of the same service, and what the path adds beyond ping + solve.
 
@@ -123,7 +123,8 @@ def realtime_client(priority: int | None) -> Iterator[None]:
     if priority is None:
         yield
         return
-    state = realtime.RealtimeState(realtime.RealtimeOptions(priority))
+    state = realtime.RealtimeState(realtime.RealtimeOptions(priority),
+                                   thread_id=threading.get_native_id())
     try:
         realtime.set_fifo(0, priority)
     except PermissionError:
@@ -132,11 +133,11 @@ def realtime_client(priority: int | None) -> Iterator[None]:
         yield
         return
     state.fifo = True
-    realtime.raise_io_threads(state)
+    realtime.raise_threads(state)
     try:
         yield
     finally:
-        for tid in (0, *state.io_threads):
+        for tid in (0, *state.io_threads, *state.python_threads):
             with suppress(ProcessLookupError):
                 os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
 
@@ -313,8 +314,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    default=None, metavar="PRIORITY",
                    help="measure twice: the service as it is and under `hrm serve "
                         "--realtime=PRIORITY` (default priority "
-                        f"{realtime.DEFAULT_PRIORITY}), this benchmark's own publisher and Zenoh "
-                        "threads then on SCHED_FIFO too, as a real-time controller's would be")
+                        f"{realtime.DEFAULT_PRIORITY}); this benchmark's own threads stay at "
+                        "normal priority unless --realtime-client")
+    p.add_argument("--realtime-client", action="store_true",
+                   help="with --realtime: this benchmark's publisher, Zenoh I/O and other Python "
+                        "threads on SCHED_FIFO too while it measures the real-time service, as a "
+                        "real-time controller's would be")
     p.add_argument("--spin", type=float, default=None, metavar="S",
                    help="the service's hot-poll time after an estimate (`hrm serve --spin`; "
                         "default: the service's own)")
@@ -532,6 +537,8 @@ def run(args: argparse.Namespace) -> int:
     if args.connect and (len(args.qp) > 1 or args.realtime is not None):
         raise SystemExit("hrm bench latency: --qp with two solvers and --realtime start the "
                          "service per condition; they cannot go with --connect")
+    if args.realtime_client and args.realtime is None:
+        raise SystemExit("hrm bench latency: --realtime-client goes with --realtime")
     if args.load < 0:
         raise SystemExit("hrm bench latency: --load must be >= 0")
     endpoint = args.connect or f"tcp/127.0.0.1:{args.port}"
@@ -559,7 +566,8 @@ def run(args: argparse.Namespace) -> int:
     for qp in args.qp:
         for priority in priorities:
             rt = [] if priority is None else [f"--realtime={priority}"]
-            for phase in measure(args, endpoint, [*service_args, "--qp", qp, *rt], False, loads, priority):
+            client = priority if args.realtime_client else None
+            for phase in measure(args, endpoint, [*service_args, "--qp", qp, *rt], False, loads, client):
                 label = condition_label(qp, priority, phase)
                 if len(args.qp) > 1 or len(loads) > 1 or priority is not None:
                     print(f"\n{label}:")

@@ -488,7 +488,7 @@ class Service:
         try:
             if self.config.realtime is not None:
                 self.realtime = realtime.enter(self.config.realtime)
-                realtime.raise_io_threads(self.realtime)
+                realtime.raise_threads(self.realtime)
         finally:
             self._entered.set()
         return self.realtime is not None and self.realtime.fifo
@@ -500,7 +500,7 @@ class Service:
             self._take_force(validate=WATCH_VALIDATE)
             self._check_stale()
             if self.realtime is not None:  # Zenoh starts I/O threads as links come up
-                realtime.raise_io_threads(self.realtime)
+                realtime.raise_threads(self.realtime)
 
     def input_state(self) -> dict[str, Any]:
         """Freshness of the command stream: "waiting" (none yet), "fresh" or "stale".

@@ -5,8 +5,10 @@ policy: no ordinary (SCHED_OTHER) task can preempt it, so a busy computer no lon
 costs estimates or a multi-millisecond tail.  The Zenoh threads that carry its input and
 output (`rx-N`, `tx-N`) go to the same priority, so that a command is read off the
 socket, and an estimate written to it, without waiting behind ordinary tasks either;
-everything else (the health monitor, the watchdog, the election, the Rerun logger's
-process, Zenoh's other runtimes) stays below, at the normal policy.  The process's
+the service's other Python threads (the health monitor, the watchdog, the election, the
+main thread) run one priority below it (`raise_threads`: the GIL has no priority
+inheritance); the Rerun logger's process and Zenoh's other runtimes stay at the normal
+policy.  The process's
 memory is locked (`mlockall`), so a page-out never stalls a tick, and `--cpu N` pins
 the estimator thread to one core (an isolated one, ideally; docs/service.md).
 
@@ -75,6 +77,7 @@ class RealtimeState:
     cpu: int | None = None  # the CPU the estimator thread is pinned to
     thread_id: int | None = None  # the estimator thread's native id (as `ps -L` shows it)
     io_threads: list[int] = field(default_factory=list)  # Zenoh threads raised to FIFO
+    python_threads: list[int] = field(default_factory=list)  # the other Python threads, one below
     problems: list[str] = field(default_factory=list)
     _seen: set[int] = field(default_factory=set, repr=False)  # threads looked at already
 
@@ -84,7 +87,8 @@ class RealtimeState:
                 "policy": "fifo" if self.fifo else "other",
                 "priority": o.priority if self.fifo else 0, "cpu": self.cpu,
                 "memory_locked": self.memory_locked, "thread_id": self.thread_id,
-                "io_threads": list(self.io_threads), "problems": list(self.problems)}
+                "io_threads": list(self.io_threads), "python_threads": list(self.python_threads),
+                "problems": list(self.problems)}
 
     def summary(self) -> str:
         """The one line `hrm serve` prints about it."""
@@ -158,28 +162,44 @@ def enter(options: RealtimeOptions) -> RealtimeState:
     return state
 
 
-def raise_io_threads(state: RealtimeState) -> list[int]:
-    """Put this process's Zenoh rx/tx threads not yet raised on the estimator's FIFO
-    priority (Zenoh starts them with its first link, so this is called again as links come
-    up); the thread ids raised now."""
-    if not (state.fifo and state.options.io):
+def raise_threads(state: RealtimeState) -> list[int]:
+    """Raise this process's threads not yet raised: the Zenoh rx/tx threads to the
+    estimator's FIFO priority, every other thread that runs Python (the health monitor,
+    watchdog, election, main thread) to FIFO one below it.  The GIL has no priority
+    inheritance: an ordinary thread preempted by a busy machine while it holds the GIL
+    would stall the estimator for a scheduler period (tens of ms); one priority below,
+    it is preempted by the estimator only.  Zenoh starts its I/O threads with its first
+    link, so this is called again as links come up; the thread ids raised now."""
+    if not state.fifo:
         return []
+    own = {state.thread_id}
+    python = {t.native_id for t in threading.enumerate()} - own
+    below = max(state.options.priority - 1, 1)
     raised = []
     unnamed = Path("/proc/self/comm").read_text()  # a new thread's name until it sets its own
     for task in Path("/proc/self/task").iterdir():
         tid = int(task.name)
-        if tid in state._seen:
+        if tid in state._seen or tid in own:
             continue
         try:
             comm = (task / "comm").read_text()
-            if IO_THREAD.fullmatch(comm.strip()):
-                set_fifo(tid, state.options.priority)
-                raised.append(tid)
         except OSError:  # the thread ended meanwhile
             continue
-        if comm != unnamed:
-            state._seen.add(tid)
-    state.io_threads.extend(raised)
+        if state.options.io and IO_THREAD.fullmatch(comm.strip()):
+            priority, group = state.options.priority, state.io_threads
+        elif tid in python:
+            priority, group = below, state.python_threads
+        else:  # Zenoh's other runtimes, a library's workers: left alone, once it has a name
+            if comm != unnamed:
+                state._seen.add(tid)
+            continue
+        try:
+            set_fifo(tid, priority)
+        except OSError:
+            continue
+        state._seen.add(tid)
+        group.append(tid)
+        raised.append(tid)
     return raised
 
 

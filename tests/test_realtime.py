@@ -135,8 +135,14 @@ def test_granted_the_estimator_thread_runs_fifo_pinned_and_the_rest_below(
     for io in rt["io_threads"]:
         assert realtime.IO_THREAD.fullmatch(Path(f"/proc/{pid}/task/{io}/comm").read_text().strip())
         assert policy(io) == os.SCHED_FIFO and os.sched_getparam(io).sched_priority == 21
-    others = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) not in {tid, *rt["io_threads"]}]
-    assert len(others) >= 4  # main, watchdog, health monitor, election, Zenoh's other runtimes
+    # the other Python threads (main, watchdog, health monitor, election) one below: never
+    # preempted by ordinary tasks while they hold the GIL, never ahead of the estimator
+    assert len(rt["python_threads"]) >= 4
+    for t in rt["python_threads"]:
+        assert policy(t) == os.SCHED_FIFO and os.sched_getparam(t).sched_priority == 20
+    raised = {tid, *rt["io_threads"], *rt["python_threads"]}
+    others = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) not in raised]
+    assert len(others) >= 2  # Zenoh's other runtimes, native workers
     assert all(policy(t) == os.SCHED_OTHER for t in others)
     if rt["memory_locked"]:
         vmlck = next(ln for ln in Path(f"/proc/{pid}/status").read_text().splitlines()
