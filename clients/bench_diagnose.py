@@ -7,6 +7,12 @@ off (`--clean` for none of the tracker's faults).  Prints the elapsed time of th
 outliers / noise / held-out blocks, the search (LM fits on the fit subsample), the friction
 slide rule, the stiffness per joint, the full replays of the accepted models, the location
 and verdict, and building the report.
+
+`--suite` runs the look-alike suite instead (`clients.diagnose_suite`): it writes every case
+(a recording, its robot file and its truth) into `--cases DIR` (reused if present), runs
+`hrm diagnose` on each as a subprocess (`--hrm` to judge another checkout on the same files)
+and prints per case the truth, verdict, findings, spurious findings, parameters within
+20 %, held-out error against the noise and time, and the totals last.
 """
 
 from __future__ import annotations
@@ -27,9 +33,30 @@ MESSY = TrackerFaults(
     dropout=0.02, outliers=0.01)
 
 
+def run_suite(args: argparse.Namespace) -> int:
+    """The look-alike suite: write the cases, diagnose each, print the table and totals."""
+    from pathlib import Path
+
+    from clients import diagnose_suite as suite
+
+    cases = suite.select(suite.all_cases(), args.only)
+    t0 = time.perf_counter()
+    scores = suite.run_suite(cases, Path(args.cases), args.hrm, args.label, args.timeout,
+                             jobs=args.jobs)
+    text = suite.table(scores)
+    print(text)
+    print(f"wall time {time.perf_counter() - t0:.0f} s for {len(scores)} cases")
+    if args.table:
+        Path(args.table).write_text(text + "\n")
+    return 1 if any(s.error for s in scores) else 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Generate the recording, diagnose it, print the time and what was found."""
     from clients.diagnose import build_report, run_diagnosis
+
+    if args.suite:
+        return run_suite(args)
 
     p = RobotParams()
     sched = paper_protocol()
@@ -67,4 +94,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sp.add_argument("--seed", type=int, default=0)
     sp.add_argument("--clean", action="store_true",
                     help="no tracker faults (registered, no gaps, no outliers)")
+    suite = sp.add_argument_group("the look-alike suite (--suite)")
+    suite.add_argument("--suite", action="store_true",
+                       help="run the look-alike suite and print its confusion table")
+    suite.add_argument("--cases", default="diagnose-suite",
+                       help="cache directory of the cases (written if missing, reused if present)")
+    suite.add_argument("--hrm", help="command that runs hrm, e.g. \"PYTHONPATH=/other/tree hrm\" "
+                                     "(default: this Python's clients.cli)")
+    suite.add_argument("--only", help="comma-separated words: cases whose name contains one, "
+                                      "or an engine (hrm, mujoco)")
+    suite.add_argument("--label", default="run",
+                       help="name of this run: its reports are <case>/report-LABEL.json")
+    suite.add_argument("--timeout", type=float, default=900.0, help="seconds per diagnosis")
+    suite.add_argument("--table", help="also write the table to this file")
+    suite.add_argument("--jobs", type=int, default=2, help="cases simulated side by side when writing")
     sp.set_defaults(func=run)

@@ -14,7 +14,15 @@ from __future__ import annotations
 import argparse
 
 from clients.recording import write_recording
-from solver.generate import options_help, paper_protocol, simulate, truth_from_effects
+from solver.generate import (
+    Schedule,
+    Simulated,
+    Truth,
+    options_help,
+    paper_protocol,
+    simulate,
+    truth_from_effects,
+)
 from solver.measurement import Registration
 from solver.params import RobotParams
 from solver.tracking import TrackerFaults, track
@@ -50,17 +58,35 @@ def tracker_faults(args: argparse.Namespace) -> TrackerFaults:
                          args.dropout, args.outliers, size or (3e-3, 8e-3))
 
 
+#: the simulators `hrm generate --engine` can run
+ENGINES = ("hrm",)
+
+
+def simulate_engine(
+    engine: str, p: RobotParams, truth: Truth, schedule: Schedule, dt: float = 0.05,
+    noise: float = 1e-4, tension_noise: float = 0.02, seed: int = 0,
+) -> Simulated:
+    """Record the true robot on `engine`: this project's generator (`solver.generate`)."""
+    if engine == "hrm":
+        return simulate(p, truth, schedule, dt=dt, noise=noise, tension_noise=tension_noise, seed=seed)
+    raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
+
+
+def write_simulated(path: str, sim: Simulated, tip_only: bool = False) -> None:
+    """Write a simulated recording as a SPEC §6 CSV (`tip_only`: no tensions or markers)."""
+    write_recording(path, sim.t, sim.L, sim.F, sim.tip,
+                    None if tip_only else sim.T, None if tip_only else sim.markers)
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of `hrm generate`."""
     p = RobotParams.from_toml(args.robot) if args.robot else RobotParams()
     truth = truth_from_effects(parse_effects(args.effect or []))
     sched = paper_protocol(sweep_time=args.sweep_time, step_time=args.step_time)
-    sim = simulate(p, truth, sched, dt=args.dt, noise=args.noise,
-                   tension_noise=args.tension_noise, seed=args.seed)
+    sim = simulate_engine(args.engine, p, truth, sched, dt=args.dt, noise=args.noise,
+                          tension_noise=args.tension_noise, seed=args.seed)
     sim = track(sim, tracker_faults(args), seed=args.seed)
-    tip_only = args.tip_only
-    write_recording(args.out, sim.t, sim.L, sim.F, sim.tip,
-                    None if tip_only else sim.T, None if tip_only else sim.markers)
+    write_simulated(args.out, sim, args.tip_only)
     print(f"wrote {len(sim.t)} samples to {args.out}")
     return 0
 
@@ -73,6 +99,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     "tip loads 0-100 g) on a robot with hidden effects and write a SPEC §6 CSV.")
     sp.add_argument("out", help="output CSV")
     sp.add_argument("--robot", help="nominal robot TOML (default: SPEC §1 defaults)")
+    sp.add_argument("--engine", choices=ENGINES, default="hrm",
+                    help="simulator: hrm (this project's, every option)")
     sp.add_argument("--effect", action="append", metavar="NAME=VALUE",
                     help="hidden effect, repeatable; vectors comma-separated. " + options_help())
     sp.add_argument("--noise", type=float, default=1e-4, help="position noise std (m)")

@@ -34,6 +34,8 @@ its own code rather than the fit's:
 - a kinked joint (outside the fitted library, for "unexplained"): joint i alone is pushed
   by a constant moment m_i, whatever its angle (a bent flexure, or a cable snagged at that
   joint): no unit has a moment that does not vanish on the straight robot at one joint;
+- a load cell off (outside the fitted library, a measurement fault): cable j's recorded
+  tension is the true one plus a constant o_j (a load cell whose zero drifted);
 - force bias, joint stiffness, cable stiffness, pretension and hole radius are
   values of the true robot that the nominal robot file does not know.
 
@@ -129,7 +131,8 @@ class Truth:
     stiff_joints {joint (from 1): κ} extra restoring moments of single joints;
     force_bias (3,) N (recorded minus true); time_delay τ (s); cable_offset (4,) m (what
     cable j really gets minus its command); stiffening {cable (from 0): u_0 (m)};
-    joint_moments {joint (from 1): m (N·m)} constant moments of single joints.
+    joint_moments {joint (from 1): m (N·m)} constant moments of single joints;
+    load_cell_offset {cable (from 0): o (N)} recorded minus true tension of single cables.
     """
 
     mu: float = 0.0
@@ -150,6 +153,7 @@ class Truth:
     cable_offset: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     stiffening: dict[int, float] = field(default_factory=dict)
     joint_moments: dict[int, float] = field(default_factory=dict)
+    load_cell_offset: dict[int, float] = field(default_factory=dict)
 
     @property
     def has_friction(self) -> bool:
@@ -168,6 +172,15 @@ class Truth:
     def joint_stiffnesses(self, n: int) -> np.ndarray:
         """κ_i of every joint (n,), N·m/rad."""
         return per_joint(np.full(n, self.joint_stiffness), self.stiff_joints, "stiff joint")
+
+    def tension_offsets(self) -> np.ndarray:
+        """Recorded minus true tension of every cable (4,), N."""
+        out = np.zeros(4)
+        for j, value in self.load_cell_offset.items():
+            if not 0 <= j < 4:
+                raise ValueError(f"load cell {j} is not one of cables 0..3")
+            out[j] += value
+        return out
 
     def constant_moments(self, n: int) -> np.ndarray:
         """The constant moments m_i of the kinked joints (n,), N·m."""
@@ -415,8 +428,9 @@ def simulate(
     """Record the true robot along `schedule` (default `paper_protocol()`).
 
     Commands are kinematic commands of the *nominal* robot, L = l(θ_kin); recorded
-    forces are the true load plus `truth.force_bias`; tip, markers (m) and tensions
-    (N) get seeded Gaussian noise of std `noise` and `tension_noise`.
+    forces are the true load plus `truth.force_bias`, recorded tensions the true ones plus
+    `truth.load_cell_offset`; tip, markers (m) and tensions (N) get seeded Gaussian noise of
+    std `noise` and `tension_noise`.
     """
     sched = paper_protocol() if schedule is None else schedule
     t = np.arange(0.0, sched.times[-1] + 1e-12, dt)
@@ -430,6 +444,7 @@ def simulate(
     L_rec = command(bend_cmd)
     L_true = command(bend_true) + np.asarray(truth.cable_offset)
     robot = TrueRobot(p_nominal, truth)
+    offsets = truth.tension_offsets()
     N = t.shape[0]
     tip, T, markers = np.empty((N, 3)), np.empty((N, 4)), np.empty((N, n, 3))
     theta = np.zeros(n)
@@ -439,7 +454,7 @@ def simulate(
     rng = np.random.default_rng(seed)
     return Simulated(
         t, L_rec, load_cmd + np.asarray(truth.force_bias),
-        tip + rng.normal(0, noise, tip.shape), T + rng.normal(0, tension_noise, T.shape),
+        tip + rng.normal(0, noise, tip.shape), T + offsets + rng.normal(0, tension_noise, T.shape),
         markers + rng.normal(0, noise, markers.shape),
     )
 
@@ -524,6 +539,9 @@ OPTIONS: dict[str, Option] = {
     "kinked_joint": Option("not in the fitted library: joint i (from 1) pushed by a constant moment "
                            "m N·m at every angle, a bent flexure (kinked_joint=5,2e-3)",
                            _keyed("joint_moments")),
+    "load_cell_offset": Option("not in the fitted library, a measurement fault: cable j's (from 0) "
+                               "load cell reads o N high (load_cell_offset=1,1.0)",
+                               _keyed("load_cell_offset")),
 }
 
 

@@ -196,6 +196,18 @@ def test_stiffening_cable_is_outside_the_library():
     assert np.abs(stiff.tip - plain.tip).max() > 2e-4
 
 
+def test_a_load_cell_off_shifts_only_its_recorded_tension():
+    """A load cell whose zero drifted: cable 1's recorded tension is 1 N high, the physics
+    (shape, other cables) untouched; a cable that does not exist is refused."""
+    sched = paper_protocol(planes_deg=(0.0,), load_planes_deg=(0.0,), sweep_time=2.0)
+    plain = simulate(P, Truth(), sched, dt=0.3, seed=4)
+    off = simulate(P, truth_from_effects({"load_cell_offset": [1, 1.0]}), sched, dt=0.3, seed=4)
+    assert np.allclose(off.T - plain.T, [0.0, 1.0, 0.0, 0.0], atol=1e-12)
+    assert np.array_equal(off.tip, plain.tip) and np.array_equal(off.markers, plain.markers)
+    with pytest.raises(ValueError, match="load cell 4"):
+        simulate(P, truth_from_effects({"load_cell_offset": [4, 1.0]}), sched, dt=0.3)
+
+
 def fitted(effects: dict, names: tuple[str, ...], dt: float = 0.15):
     """The diagnosis's fit of candidates `names` (with the registration) on a generated
     recording, all channels: the fit and the noise levels."""
