@@ -20,8 +20,6 @@ from dataclasses import dataclass
 
 import zenoh
 
-from solver.effects import Effects
-
 #: where the service listens, and clients connect, when nothing else is said.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7450"
 #: link lease (s) every session advertises unless told otherwise (Zenoh's default: 10 s)
@@ -110,8 +108,3 @@ def zenoh_options(args: argparse.Namespace, role: str) -> ZenohOptions:
         mode = "peer"
     return ZenohOptions(mode, listen, connect, args.zenoh_config, args.multicast, args.lease)
 
-
-def model_name(effects: Effects) -> str:
-    """Name of the physics model: "nominal", or the SPEC §7 names of the effects switched on."""
-    on = sorted(unit.name for unit in effects.units)
-    return "nominal" if not on else "nominal+" + "+".join(on)

@@ -1,5 +1,11 @@
 """The Zenoh estimator service: one session, latest-wins inputs, one estimator thread.
 
+The service wires Zenoh to its parts: the input stage (`service.inputs`: rings, decoding,
+seq and freshness checks), the model slot (`service.model_slot`: the estimator, its robot
+and effects, the rated-tension rule, reloads), the counters (`service.counters`), the live
+health (`service.monitor`), the election (`service.election`) and, with --ros2, the ROS 2
+bridge (`service.ros2`).
+
 Data flow per cable-length message:
 
     Zenoh ring channels (cable_lengths, tip_force; Rust side, no Python on arrival)
@@ -10,7 +16,7 @@ Data flow per cable-length message:
                     │ validated while the estimator waits (one per tick under a flood);
                     │ good ones count as dropped, bad ones get their error
                     ▼
-    Estimator.update(L, newest tip force)
+    ModelSlot.estimate(L, newest tip force)
                     ├─ needs > rated tension at equilibrium ──► errors, warm start restored
                     ├─► estimate/shape  (express, REAL_TIME, DROP)
                     ├─► Rerun logger process, via a shared-memory ring (never blocks;
@@ -30,8 +36,8 @@ Between commands the thread polls the command ring busily (yielding the core on 
 poll) for `spin` s after an estimate, so the core stays hot while commands stream; then it
 blocks in the ring's `recv` (no CPU, the GIL released) until the next command wakes it.
 A watchdog thread validates tip forces that arrive while no command does and flags stale
-input.  Nothing queues without bound: the rings are fixed (`INPUT_RING`), the statistics
-fixed buffers.
+input.  Nothing queues without bound: the rings are fixed (`service.inputs.INPUT_RING`),
+the statistics fixed buffers.
 """
 
 from __future__ import annotations
@@ -48,20 +54,21 @@ import zenoh
 
 from solver.effects import NOMINAL, Effects
 from solver.measurement import NO_MEASUREMENT, Measurement
-from solver.model_file import load_measurement, load_model
 from solver.params import RobotParams
-from solver.sqp import Estimate, Estimator, solve_equilibrium
+from solver.sqp import Estimator
 
 from . import realtime, schema
 from .capture_store import DEFAULT_KEEP, DEFAULT_MAX_MB, CaptureStore
-from .config import ZenohOptions, model_name
-from .conflation import LatestWins
+from .config import ZenohOptions
+from .counters import Counters
 from .election import Election, candidate_prefix, make_instance, robot_hash
 from .health import RESIDUAL_THRESHOLD
+from .inputs import INPUT_RING, InputStage
 from .model_files import ModelFiles
+from .model_slot import ModelSlot
 from .monitor import LiveHealth
 from .realtime import RealtimeOptions, RealtimeState
-from .schema import CableCommand, Keys, MarkerObservation, SchemaError, TipForce
+from .schema import CableCommand, Keys, MarkerObservation, SchemaError
 
 if TYPE_CHECKING:
     from .ros2 import Ros2Options  # imported (with rosbags) only when --ros2 is given
@@ -69,7 +76,7 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    """Everything `hrm serve` configures; see `clients.cli` for the options."""
+    """Everything `hrm serve` configures, with its defaults (the options' help in `service.serve`)."""
 
     robot: str = schema.DEFAULT_ROBOT
     params: RobotParams = field(default_factory=RobotParams)
@@ -127,8 +134,6 @@ class ServiceConfig:
 #: `hrm serve --qp` names -> `Estimator(step=...)`: the structured O(n) step (numba, the
 #: default: the faster, docs/benchmarks.md) or the lifted O(n) step on OSQP (`solver.lifted`)
 QP_SOLVERS = {"structured": "structured", "osqp": "lifted"}
-#: samples each input ring holds (over a second at 1 kHz); only a stalled estimator fills it
-INPUT_RING = 2048
 #: period of the watchdog: idle tip forces validated, stale input flagged (s)
 WATCH_PERIOD = 0.1
 #: conflated inputs validated after each estimate when the estimator never waits (a flood)
@@ -137,69 +142,26 @@ VALIDATE_PER_TICK = 1
 WATCH_VALIDATE = 256
 
 
-class RollingStats:
-    """The last `size` samples of a quantity, for percentiles (fixed memory)."""
-
-    def __init__(self, size: int = 4096) -> None:
-        self._buf = np.zeros(size)
-        self._n = 0
-
-    def add(self, x: float) -> None:
-        self._buf[self._n % self._buf.size] = x
-        self._n += 1
-
-    def summary(self) -> dict[str, float | int]:
-        """count, mean, p50, p90, p99 and max (same unit as the samples)."""
-        v = self._buf[: min(self._n, self._buf.size)]
-        if v.size == 0:
-            return {"count": 0}
-        p50, p90, p99 = np.percentile(v, [50, 90, 99])
-        return {"count": self._n, "mean": float(v.mean()), "p50": float(p50),
-                "p90": float(p90), "p99": float(p99), "max": float(v.max())}
-
-
 class Service:
     """The running estimator node.  `start()`, then `close()` (idempotent) to shut down."""
 
     def __init__(self, config: ServiceConfig) -> None:
         self.config = config
         self.keys = Keys(config.robot)
-        self.params = config.params
-        self.effects = config.effects
-        self.model = model_name(config.effects)
-        self.model_path = config.model_path
+        self.slot = ModelSlot(config.params, config.effects, config.estimator, config.model_path)
         self.model_files = ModelFiles(config.model_dir)
-        self.estimator = config.estimator(config.params, config.effects)
-        self._model_lock = threading.Lock()  # held by a tick; a reload swaps between ticks
-        self.reloads = 0
+        self.counters = Counters()
         self.health = LiveHealth(
             config.params.n_joints, config.measurement, config.effects.time_delay,
             self._publish_health, self._health_error,
             CaptureStore(config.capture_dir, config.capture_keep, config.capture_max_mb),
             config.capture_seconds, config.capture_on_drift, self._show_health,
-            lambda: self._take_markers(None, wait=True))
-        self._lock = threading.Lock()  # guards the force, the seq guard and the counters
-        self._force_lock = threading.Lock()  # one drainer of the force ring at a time, in order
-        self._marker_lock = threading.Lock()  # the same for the markers ring
-        self._markers_missed = 0  # seq gaps on sensor/markers: lost, or overwritten in the ring
+            lambda: self.inputs.take_markers(None, wait=True))
+        self.inputs = InputStage(self.keys, config.params.n_joints, config.seq_timeout,
+                                 config.stale_timeout, self.counters, self._report_error,
+                                 self._measured)
         self._health_seq = 0  # seq of the published estimator/health messages (SPEC §5)
         self._health_lock = threading.Lock()
-        self._force: TipForce | None = None
-        self._force_used = True
-        self._seq = schema.SeqGuard(config.seq_timeout)  # markers (the rings have their own)
-        self._commands: LatestWins | None = None
-        self._forces: LatestWins | None = None
-        self._last_command: tuple[float, int] | None = None  # (monotonic arrival, seq)
-        self._stale = False
-        self._stale_events = 0
-        self._received = {"markers": 0}  # the rings count their own
-        self._rejected = {"cable_lengths": 0, "tip_force": 0, "markers": 0}
-        self._forces_dropped = 0
-        self._estimated = 0
-        self._statuses = dict.fromkeys(schema.STATUSES, 0)
-        self.latency = RollingStats()
-        self.service_time = RollingStats()
-        self.solve_time = RollingStats()
         self._stop = threading.Event()
         self._started = time.time()
         self._thread: threading.Thread | None = None
@@ -223,7 +185,7 @@ class Service:
         if self.config.rerun:
             from .viz_process import VizProcess  # rerun is imported only for a sink
 
-            self.viz = VizProcess(self.params, self.config.rerun, self.config.viz_rate,
+            self.viz = VizProcess(self.slot.params, self.config.rerun, self.config.viz_rate,
                                   app_id=f"hrm_{self.config.robot}")
         s = self._session = self.config.zenoh.open()
         self._instance = make_instance(s, self.robot_hash)  # answered by status before the token
@@ -239,12 +201,8 @@ class Service:
         self._command_ring = s.declare_subscriber(k.cable_lengths, zenoh.handlers.RingChannel(INPUT_RING))
         self._force_ring = s.declare_subscriber(k.tip_force, zenoh.handlers.RingChannel(INPUT_RING))
         self._marker_ring = s.declare_subscriber(k.markers, zenoh.handlers.RingChannel(INPUT_RING))
-        self._commands = LatestWins(
-            self._command_ring.handler, k.cable_lengths, schema.decode_cable_lengths,
-            lambda exc: self._reject("cable_lengths", k.cable_lengths, exc), self.config.seq_timeout)
-        self._forces = LatestWins(
-            self._force_ring.handler, k.tip_force, schema.decode_tip_force,
-            lambda exc: self._reject("tip_force", k.tip_force, exc), self.config.seq_timeout)
+        self.inputs.attach(self._command_ring.handler, self._force_ring.handler,
+                           self._marker_ring.handler)
         self._thread = threading.Thread(target=self._run, name="estimator", daemon=True)
         self._thread.start()
         self._entered.wait(5.0)  # the estimator thread's scheduling settled (--realtime)
@@ -263,8 +221,8 @@ class Service:
         if self.config.ros2 is not None:
             from .ros2 import RosBridge
 
-            self.ros = RosBridge(s, self.config.ros2, self.params, k, self.model,
-                                 self.config.seq_timeout, self._reject).start()
+            self.ros = RosBridge(s, self.config.ros2, self.slot.params, k, self.slot.model_name,
+                                 self.config.seq_timeout, self.inputs.reject).start()
         self._election = Election(s, self.config.robot, self._instance, self._set_role,
                                   self._candidate_ignored)
         return self
@@ -340,100 +298,26 @@ class Service:
         """Ask `wait()` to return; safe from a signal handler."""
         self._stop.set()
 
-    # -- input callbacks (Zenoh threads) -------------------------------------------------------
-    def _reject(self, name: str, key: str, exc: SchemaError | ValueError) -> None:
-        with self._lock:
-            self._rejected[name] += 1
-        seq = exc.seq if isinstance(exc, SchemaError) else None
-        if self.active:
-            self._error_pub.put(schema.encode_error(time.time(), str(exc), key, seq))
+    # -- inputs ---------------------------------------------------------------------------
+    def _report_error(self, text: str, key: str, seq: int | None) -> None:
+        """One message on `errors` (an active estimator only: a standby stays silent)."""
+        if self.active and self._session is not None:
+            self._error_pub.put(schema.encode_error(time.time(), text, key, seq))
 
-    def _admit_marker(self, payload: bytes) -> MarkerObservation | None:
-        """Decode, validate and seq-check one measurement; None (and an error) if bad."""
-        key = self.keys.markers
-        try:
-            obs = schema.decode_markers(payload, self.params.n_joints)
-            with self._lock:
-                prev = self._seq.check(key, obs.seq, time.monotonic())
-        except SchemaError as exc:
-            self._reject("markers", key, exc)
-            obs = None
-        else:
-            if prev is not None and obs.seq > prev + 1:
-                self._markers_missed += obs.seq - prev - 1
-        # counted once judged, so that a status showing it also shows its outcome
-        self._received["markers"] += 1
-        return obs
-
-    def _take_force(self, validate: int = 0) -> None:
-        """Keep the newest good tip force waiting in its ring (a good force replaced before an
-        estimate used it counts as dropped), then validate up to `validate` conflated ones."""
-        assert self._forces is not None
-        with self._force_lock:
-            force = self._forces.take()
-            if force is not None:
-                with self._lock:
-                    if not self._force_used:
-                        self._forces_dropped += 1
-                    self._force, self._force_used = force, False
-            self._forces.validate(validate)
-
-    def _take_command(self, sample: zenoh.Sample | None) -> tuple[CableCommand, float] | None:
-        """The newest good command (`sample` or a later one in the ring) and when it was taken,
-        or None; the newest tip force is taken too.  The older commands are queued for
-        `_validate_conflated`, so this costs the same whatever the backlog."""
-        assert self._commands is not None
-        self._take_force()
-        cmd = self._commands.take(sample)
-        if cmd is None:
-            return None
-        with self._lock:
-            self._last_command = (time.monotonic(), cmd.seq)
-        return cmd, time.perf_counter()
-
-    def _validate_conflated(self, budget: int) -> bool:
-        """Validate up to `budget` queued conflated commands, else tip forces (skipped while
-        the watchdog holds them); True if there was any to validate."""
-        assert self._commands is not None and self._forces is not None
-        done = self._commands.validate(budget)
-        if done < budget and self._forces.pending and self._force_lock.acquire(blocking=False):
-            try:
-                done += self._forces.validate(budget - done)
-            finally:
-                self._force_lock.release()
-        return done > 0
+    def _measured(self, obs: MarkerObservation) -> None:
+        """A good measurement: to the health monitor and Rerun."""
+        self.health.measured(obs)
+        if self.viz is not None:
+            self.viz.submit_measurement(obs)
 
     def _on_ping(self, sample: zenoh.Sample) -> None:
         """Bare Zenoh round trip for `hrm bench latency`: echo the payload on `pong`."""
         self._pong_pub.put(sample.payload)
 
-    def _take_markers(self, budget: int | None, wait: bool) -> int:
-        """Take up to `budget` (None: all) measurements out of their ring, validated, to the
-        health monitor and Rerun; how many were taken (0 if another thread is at it and not
-        `wait`)."""
-        if not self._marker_lock.acquire(blocking=wait):
-            return 0
-        ring = self._marker_ring.handler
-        taken = 0
-        try:
-            while budget is None or taken < budget:
-                sample = ring.try_recv()
-                if sample is None:
-                    break
-                taken += 1
-                obs = self._admit_marker(sample.payload.to_bytes())
-                if obs is not None:
-                    self.health.measured(obs)
-                    if self.viz is not None:
-                        self.viz.submit_measurement(obs)
-        finally:
-            self._marker_lock.release()
-        return taken
-
     def _monitor_step(self) -> bool:
         """Between ticks: one measurement paired, else one taken out of its ring (one piece of
         work per look at the command ring); True if it did either."""
-        return self.health.pair(1, wait=False) > 0 or self._take_markers(1, wait=False) > 0
+        return self.health.pair(1, wait=False) > 0 or self.inputs.take_markers(1, wait=False) > 0
 
     # -- estimation (its own thread) ----------------------------------------------------------
     def _run(self) -> None:
@@ -465,7 +349,7 @@ class Service:
             if sample is None:
                 self.health.idle_at = time.monotonic()  # every input so far is estimated
                 # waiting: one conflated input or one measurement, then look again
-                if self._validate_conflated(1) or self._monitor_step():
+                if self.inputs.validate_conflated(1) or self._monitor_step():
                     continue
                 if time.perf_counter() < hot_until:
                     os.sched_yield()  # hot, yet any runnable thread on this core goes first
@@ -475,11 +359,11 @@ class Service:
                 except zenoh.ZError:  # the ring was undeclared: shutting down
                     return
                 awake_since = time.perf_counter()
-            item = self._take_command(sample)
+            item = self.inputs.take_command(sample)
             if item is not None:
-                with self._model_lock:
+                with self.slot.lock:
                     self._estimate(*item)
-                self._validate_conflated(VALIDATE_PER_TICK)  # a flood never lets it wait
+                self.inputs.validate_conflated(VALIDATE_PER_TICK)  # a flood never lets it wait
                 hot_until = time.perf_counter() + spin
 
     def _enter_realtime(self) -> bool:
@@ -497,136 +381,66 @@ class Service:
         """Every WATCH_PERIOD s: take and validate tip forces sent while no command comes (so
         their errors are not held back) and flag stale input."""
         while not self._stop.wait(WATCH_PERIOD):
-            self._take_force(validate=WATCH_VALIDATE)
+            self.inputs.take_force(validate=WATCH_VALIDATE)
             self._check_stale()
             if self.realtime is not None:  # Zenoh starts I/O threads as links come up
                 realtime.raise_threads(self.realtime)
 
-    def input_state(self) -> dict[str, Any]:
-        """Freshness of the command stream: "waiting" (none yet), "fresh" or "stale".
-
-        Stale: no command for more than `config.stale_timeout` s (a lost publisher).  The
-        service then publishes nothing (it never repeats an old estimate as a new one);
-        the last estimate's `input_t` tells its age, and this state says so explicitly.
-        """
-        with self._lock:
-            last = self._last_command
-        if last is None:
-            return {"state": "waiting", "stale": False, "age": None, "last_seq": None,
-                    "stale_timeout": self.config.stale_timeout, "stale_events": self._stale_events}
-        age = time.monotonic() - last[0]
-        stale = age > self.config.stale_timeout
-        return {"state": "stale" if stale else "fresh", "stale": stale, "age": age,
-                "last_seq": last[1], "stale_timeout": self.config.stale_timeout,
-                "stale_events": self._stale_events}
-
     def _check_stale(self) -> None:
-        """On the fresh -> stale transition, count it and say so once on `errors`."""
-        st = self.input_state()
-        if st["stale"] and not self._stale:
-            self._stale_events += 1
-        if st["stale"] and not self._stale and self.active:
-            self._error_pub.put(schema.encode_error(
-                time.time(), f"input stale: no cable command for {st['age']:.2f} s (timeout "
+        """On the fresh -> stale transition, say so once on `errors`."""
+        st = self.inputs.went_stale()
+        if st is not None:
+            self._report_error(
+                f"input stale: no cable command for {st['age']:.2f} s (timeout "
                 f"{self.config.stale_timeout} s); no estimates until one arrives",
-                self.keys.cable_lengths, st["last_seq"]))
-        self._stale = st["stale"]
+                self.keys.cable_lengths, st["last_seq"])
 
     def _estimate(self, cmd: CableCommand, arrived: float) -> None:
-        with self._lock:
-            force, self._force_used = self._force, True
+        """Estimate one command with the newest tip force, publish it and hand it on."""
+        force = self.inputs.use_force()
         F = np.zeros(3) if force is None else force.force
         frame = "base" if force is None else force.frame
-        saved = self.estimator.joint_angles
         try:
-            est = self.estimator.update(cmd.lengths, F, frame=frame)
-            self._check_rated_tension(est, cmd, F, frame, saved)
+            est = self.slot.estimate(cmd.lengths, F, frame)
         except ValueError as exc:
-            self.estimator.reset(theta0=saved)
-            self._reject("cable_lengths", self.keys.cable_lengths,
-                         SchemaError(str(exc), cmd.seq))
+            self.inputs.reject("cable_lengths", self.keys.cable_lengths,
+                               SchemaError(str(exc), cmd.seq))
             return
+        seq = self.counters.estimated
         input_seq = (cmd.seq, -1 if force is None else force.seq)
         input_t = cmd.t if force is None else max(cmd.t, force.t)
         now = time.time()
         if self.active:  # a standby keeps its state warm but never double-publishes
-            self._shape_pub.put(schema.encode_shape(now, self._estimated, est, input_seq,
-                                                    input_t, self.model))
+            self._shape_pub.put(schema.encode_shape(now, seq, est, input_seq, input_t,
+                                                    self.slot.model_name))
             if self.ros is not None:
-                self.ros.submit(self._estimated, est, input_seq, input_t)
+                self.ros.submit(seq, est, input_seq, input_t)
         done = time.perf_counter()
-        self._estimated += 1
-        self._statuses[est.status] += 1
         latency = now - cmd.t
-        self.latency.add(latency)
-        self.service_time.add(done - arrived)
-        self.solve_time.add(est.solve_time)
-        self.health.estimated(input_t, est, cmd.lengths, F, frame, cmd.tensions, self._estimated - 1)
+        self.counters.estimate(est.status, latency, done - arrived, est.solve_time)
+        self.health.estimated(input_t, est, cmd.lengths, F, frame, cmd.tensions, seq)
         if self.viz is not None:
             self.viz.submit(cmd, est, latency)
-
-    def _check_rated_tension(
-        self, est: Estimate, cmd: CableCommand, F: np.ndarray, frame: str,
-        saved: np.ndarray | None,
-    ) -> None:
-        """ValueError if the command's equilibrium needs more than the rated tension.
-
-        The tick estimate is a cheap first test; only when it exceeds the rating is the
-        equilibrium solved to convergence (from the previous state) to confirm.
-        """
-        rated = self.params.cable_rated_tension
-        if float(np.max(est.tensions)) <= rated:
-            return
-        ref = solve_equilibrium(self.params, cmd.lengths, F, theta0=saved, frame=frame,
-                                effects=self.effects)
-        worst = float(np.max(ref.tensions))
-        if worst > rated:
-            j = int(np.argmax(ref.tensions))
-            raise ValueError(f"command needs {worst:.1f} N in cable {j} at equilibrium, more "
-                             f"than the rated {rated:.1f} N; rejected, state kept")
 
     # -- status queryable -----------------------------------------------------------------
     def status(self) -> dict[str, Any]:
         """Configuration, parameters, model, counters and latency statistics (SI units)."""
-        rings = {"cable_lengths": self._commands, "tip_force": self._forces}
-        ring = {name: r.counters() if r is not None else dict.fromkeys(
-            ("received", "conflated", "unvalidated", "pending"), 0) for name, r in rings.items()}
-        with self._lock:
-            received = dict(self._received)
-            rejected = dict(self._rejected)
-            forces_dropped = self._forces_dropped
-        for name, c in ring.items():
-            received[name] = c["received"]
-        dropped = {name: c["conflated"] + c["unvalidated"] for name, c in ring.items()}
-        dropped["tip_force"] += forces_dropped
         return {
             "t": time.time(), "pid": os.getpid(), "uptime": time.time() - self._started,
             "keys": {name: getattr(self.keys, name) for name in (
                 "cable_lengths", "tip_force", "markers", "shape", "status", "errors", "alive",
                 "ping", "pong")},
             "config": self.config.describe(),
-            "params": self.params.to_dict(),
-            "model": self.model, "effects": self.effects.to_dict(),
-            "model_path": self.model_path, "reloads": self.reloads,
+            **self.slot.describe(),
             "health": self.health.status(),
             "role": "active" if self.active else "standby",
             "instance": self._instance, "robot_hash": self.robot_hash,
             "active_instance": self._winner,
             "candidates": [] if self._election is None else self._election.candidates(),
             "ignored_candidates": {} if self._election is None else self._election.ignored(),
-            "input": self.input_state(),
-            "counters": {
-                "received": sum(received.values()), "estimated": self._estimated,
-                "dropped": sum(dropped.values()), "rejected": sum(rejected.values()),
-                "received_by_key": received, "dropped_by_key": dropped,
-                "rejected_by_key": rejected, "statuses": dict(self._statuses),
-                "unvalidated_by_key": {n: c["unvalidated"] for n, c in ring.items()},
-                "markers_missed": self._markers_missed,
-                "pending_by_key": {n: c["pending"] for n, c in ring.items()},
-            },
-            "latency": self.latency.summary(),
-            "service_time": self.service_time.summary(),
-            "solve_time": self.solve_time.summary(),
+            "input": self.inputs.freshness(),
+            "counters": self.counters.report(self.inputs.ring_counters()),
+            **self.counters.timing(),
             "ros2": None if self.ros is None else self.ros.status(),
             "realtime": None if self.realtime is None else self.realtime.describe(),
         }
@@ -653,8 +467,7 @@ class Service:
                                    RESIDUAL_THRESHOLD, report["state"])
 
     def _health_error(self, text: str) -> None:
-        if self.active and self._session is not None:
-            self._error_pub.put(schema.encode_error(time.time(), text, self.keys.health, None))
+        self._report_error(text, self.keys.health, None)
 
     def _on_health(self, query: zenoh.Query) -> None:
         query.reply(self.keys.health, schema.encode_map(
@@ -709,25 +522,11 @@ class Service:
         """Load model file `path` (default: the current one, re-read) and swap it in between
         ticks, warm-started from the current angles; the health monitor settles again.
         ValueError (the model kept) if the file is bad or has another number of joints."""
-        path = path or self.model_path
-        if not path:
-            raise ValueError("no model file to reload: the service runs the default model "
-                             "(start it with --model FILE, or name one)")
-        params, effects = load_model(path)
-        measurement = load_measurement(path)
-        if params.n_joints != self.params.n_joints:
-            raise ValueError(f"{path}: {params.n_joints} joints, the running model has "
-                             f"{self.params.n_joints}; restart the service for another robot")
-        est = self.config.estimator(params, effects)
-        with self._model_lock:
-            theta = self.estimator.joint_angles
-            if theta is not None:
-                est.reset(theta0=theta)
-            self.estimator, self.params, self.effects = est, params, effects
-            self.model, self.model_path = model_name(effects), str(path)
-            self.reloads += 1
+        new = self.slot.load(path)
+        with self.slot.lock:
+            self.slot.swap(new)
             if self.ros is not None:
-                self.ros.set_model(params, self.model)
-        self.health.new_model(measurement, effects.time_delay)
-        print(f"hrm serve: reloaded {path}: model {self.model}", flush=True)
-        return {"model": self.model, "model_path": str(path), "reloads": self.reloads}
+                self.ros.set_model(new.params, self.slot.model_name)
+        self.health.new_model(new.measurement, new.effects.time_delay)
+        print(f"hrm serve: reloaded {new.path}: model {self.slot.model_name}", flush=True)
+        return {"model": self.slot.model_name, "model_path": new.path, "reloads": self.slot.reloads}

@@ -219,11 +219,11 @@ class RosBridge:
     tokens while active (`set_active`), `submit` each published estimate, `close()`."""
 
     def __init__(self, session: zenoh.Session, options: Ros2Options, params: RobotParams,
-                 keys: Keys, model: str, seq_timeout: float,
+                 keys: Keys, model_name: str, seq_timeout: float,
                  reject: Callable[[str, str, SchemaError], None]) -> None:
         self.options = options
         #: the robot (the messages' geometry) and model name of the estimates, swapped whole on a reload
-        self.model: tuple[RobotParams, str] = (params, model)
+        self.robot_and_model_name: tuple[RobotParams, str] = (params, model_name)
         self.topics = rt.RosTopics(options.namespace)
         self._session = session
         self._keys = keys
@@ -313,9 +313,9 @@ class RosBridge:
                            for name, i in self.inputs.items()}}
 
     # -- outputs ------------------------------------------------------------------------------
-    def set_model(self, params: RobotParams, model: str) -> None:
+    def set_model(self, params: RobotParams, model_name: str) -> None:
         """A reloaded model: its robot and name label the estimates from now on."""
-        self.model = (params, model)
+        self.robot_and_model_name = (params, model_name)
 
     def submit(self, seq: int, est: Any, input_seq: tuple[int, int], input_t: float) -> None:
         """Hand over an estimate just published on msgpack: nothing when no output is due,
@@ -343,8 +343,8 @@ class RosBridge:
         due = frozenset(name for name, o in self.outputs.items() if now >= o.next_t)
         if not due:
             return
-        params, model = self.model
-        shape = rt.ShapeFields.from_estimate(input_t, seq, est, input_seq, model)
+        params, model_name = self.robot_and_model_name
+        shape = rt.ShapeFields.from_estimate(input_t, seq, est, input_seq, model_name)
         t_ns = time.time_ns()
         for name, msg in rt.estimate_messages(params, shape, due).items():
             out = self.outputs[name]

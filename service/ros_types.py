@@ -227,16 +227,16 @@ class ShapeFields:
     iterations: int
     solve_time: float
     status: str
-    model: str
+    model_name: str  # the wire field `model`
 
     @classmethod
     def from_estimate(cls, input_t: float, seq: int, est: Any, input_seq: tuple[int, int],
-                      model: str) -> ShapeFields:
+                      model_name: str) -> ShapeFields:
         """From a `solver.sqp.Estimate` of the inputs `input_seq` (newest t `input_t`)."""
         return cls(input_t, seq, input_seq, est.joint_angles, est.tip, est.tip_quaternion,
                    np.asarray(est.tensions, dtype=float),
                    float(est.moment_residual), int(est.iterations), float(est.solve_time),
-                   est.status, model)
+                   est.status, model_name)
 
     @classmethod
     def from_shape(cls, shape: dict[str, Any]) -> ShapeFields:
@@ -347,7 +347,7 @@ def diagnostics(shape: ShapeFields, hardware_id: str = "") -> Any:
               "moment_residual": repr(shape.moment_residual), "iterations": shape.iterations,
               "solve_time": repr(shape.solve_time),
               **{f"tension_{j}": repr(float(x)) for j, x in enumerate(shape.tensions)},
-              "model": shape.model}
+              "model": shape.model_name}
     status = DiagnosticStatus(
         level=STATUS_LEVELS[shape.status], name="hrm_estimator", message=shape.status,
         hardware_id=hardware_id, values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])

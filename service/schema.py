@@ -393,7 +393,7 @@ def encode_shape(
     estimate: Any,
     input_seq: tuple[int, int],
     input_t: float,
-    model: str,
+    model_name: str,
 ) -> bytes:
     """An `estimate/shape` payload from a `solver.sqp.Estimate`.
 
@@ -423,7 +423,7 @@ def encode_shape(
         k["iterations"], _packed_int(estimate.iterations),
         k["solve_time"], f(0xCB, estimate.solve_time),
         k["status"], _packed(estimate.status),
-        k["model"], _packed(model),
+        k["model"], _packed(model_name),
     ))
 
 

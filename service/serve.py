@@ -16,15 +16,14 @@ from typing import Any
 
 import zenoh
 
-from solver.effects import NOMINAL
-from solver.measurement import NO_MEASUREMENT
 from solver.model_file import load_measurement, load_model
-from solver.params import RobotParams
 
-from . import realtime, schema
-from .capture_store import DEFAULT_KEEP, DEFAULT_MAX_MB
+from . import realtime
 from .config import add_zenoh_arguments, zenoh_options
 from .node import QP_SOLVERS, Service, ServiceConfig
+
+#: the defaults of every option (defined once, in ServiceConfig)
+DEFAULTS = ServiceConfig()
 
 RERUN_HELP = (
     "Rerun sink for live visualisation: FILE.rrd (save to a file), 'spawn' (start a "
@@ -37,29 +36,29 @@ RERUN_HELP = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of `hrm serve`."""
-    parser.add_argument("--model", "--robot-toml", dest="model", metavar="FILE", default=None,
+    parser.add_argument("--model", "--robot-toml", dest="model_path", metavar="FILE", default=None,
                         help="the model to run: a robot TOML (SPEC §1 keys) or a fitted model "
                              "from `hrm diagnose --model-out` (plus an [effects] table, and "
                              "[measurement] tables: the tracker's registration and noise, for "
                              "the live health); re-read on SIGHUP or an estimator/reload "
                              "query; default: the paper's prototype")
-    parser.add_argument("--robot", default=schema.DEFAULT_ROBOT,
+    parser.add_argument("--robot", default=DEFAULTS.robot,
                         help="robot id in the key expressions hrm/{robot}/... (default: %(default)s)")
-    parser.add_argument("--iterations", type=int, default=2, metavar="N",
+    parser.add_argument("--iterations", type=int, default=DEFAULTS.max_iterations, metavar="N",
                         help="SQP iterations per tick, the real-time budget (default: %(default)s)")
     parser.add_argument("--rerun", default="off", metavar="SINK", help=RERUN_HELP)
-    parser.add_argument("--viz-rate", type=float, default=30.0, metavar="HZ",
+    parser.add_argument("--viz-rate", type=float, default=DEFAULTS.viz_rate, metavar="HZ",
                         help="most 3-D Rerun frames per second; time series keep every "
                              "estimate (default: %(default)s)")
-    parser.add_argument("--seq-timeout", type=float, default=1.0, metavar="S",
+    parser.add_argument("--seq-timeout", type=float, default=DEFAULTS.seq_timeout, metavar="S",
                         help="after this many seconds without input on a key, a seq may start "
                              "again from any value (a restarted publisher) (default: %(default)s)")
-    parser.add_argument("--spin", type=float, default=0.002, metavar="S",
+    parser.add_argument("--spin", type=float, default=DEFAULTS.spin, metavar="S",
                         help="after an estimate, poll for the next command this long (yielding "
                              "the core to any other runnable thread) before blocking until one "
                              "arrives: keeps the core hot while commands stream in, at the price "
                              "of a busy core; 0 = always block (default: %(default)s)")
-    parser.add_argument("--qp", choices=sorted(QP_SOLVERS), default="structured",
+    parser.add_argument("--qp", choices=sorted(QP_SOLVERS), default=DEFAULTS.qp,
                         help="the solver of each SQP step's QP: 'structured' (O(n), numba "
                              "kernels; the faster) or 'osqp' (the same QP on OSQP in a lifted "
                              "O(n) form); same statuses, limits and health "
@@ -80,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="pin the estimator thread to CPU N (an isolated core, ideally)")
     rt.add_argument("--no-realtime-io", dest="realtime_io", action="store_false",
                     help="with --realtime, leave Zenoh's I/O threads at normal priority")
-    parser.add_argument("--stale-timeout", type=float, default=0.5, metavar="S",
+    parser.add_argument("--stale-timeout", type=float, default=DEFAULTS.stale_timeout, metavar="S",
                         help="after this many seconds without a cable command the input is "
                              "flagged stale (status `input.state`, one message on errors) "
                              "(default: %(default)s)")
@@ -103,21 +102,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ros.add_argument("--ros-viz-rate", type=float, default=30.0, metavar="HZ",
                      help="most messages per second on backbone, shape_markers and diagnostics "
                           "(default: %(default)s)")
-    parser.add_argument("--model-dir", default=None, metavar="DIR",
+    parser.add_argument("--model-dir", default=DEFAULTS.model_dir, metavar="DIR",
                         help="models an estimator/reload query may name (`hrm health --reload "
                              "NAME` loads DIR/NAME.toml); a client never passes a path, so "
                              "without this a reload only re-reads the --model file")
-    parser.add_argument("--capture-dir", default=None, metavar="DIR",
+    parser.add_argument("--capture-dir", default=DEFAULTS.capture_dir, metavar="DIR",
                         help="where health captures (SPEC §6 recordings of the last seconds of "
                              "inputs and measurements) are written, as capture-*.csv (default: "
                              "$XDG_STATE_HOME/hrm/captures, else ~/.local/state/hrm/captures)")
-    parser.add_argument("--capture-keep", type=int, default=DEFAULT_KEEP, metavar="N",
+    parser.add_argument("--capture-keep", type=int, default=DEFAULTS.capture_keep, metavar="N",
                         help="captures kept in --capture-dir; the oldest capture-*.csv are "
                              "deleted beyond it (default: %(default)s)")
-    parser.add_argument("--capture-max-mb", type=float, default=DEFAULT_MAX_MB, metavar="MB",
+    parser.add_argument("--capture-max-mb", type=float, default=DEFAULTS.capture_max_mb, metavar="MB",
                         help="most megabytes the captures in --capture-dir take; the oldest "
                              "are deleted beyond it, the newest always kept (default: %(default)s)")
-    parser.add_argument("--capture-seconds", type=float, default=30.0, metavar="S",
+    parser.add_argument("--capture-seconds", type=float, default=DEFAULTS.capture_seconds, metavar="S",
                         help="seconds a capture holds, on drift and by default on request "
                              "(at most the 30,000 newest measurements) (default: %(default)s)")
     parser.add_argument("--no-capture-on-drift", dest="capture_on_drift", action="store_false",
@@ -139,8 +138,9 @@ def ros2_options(args: argparse.Namespace) -> Any:
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     """ServiceConfig from parsed `hrm serve` options."""
-    params, effects = load_model(args.model) if args.model else (RobotParams(), NOMINAL)
-    measurement = load_measurement(args.model) if args.model else NO_MEASUREMENT
+    path = args.model_path
+    params, effects = load_model(path) if path else (DEFAULTS.params, DEFAULTS.effects)
+    measurement = load_measurement(path) if path else DEFAULTS.measurement
     if args.iterations < 1:
         raise ValueError("--iterations must be >= 1")
     if not args.capture_seconds > 0:
@@ -155,7 +155,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         rerun=None if args.rerun == "off" else args.rerun,
         viz_rate=args.viz_rate, seq_timeout=args.seq_timeout, spin=args.spin,
         stale_timeout=args.stale_timeout, ros2=ros2_options(args),
-        measurement=measurement, model_path=args.model,
+        measurement=measurement, model_path=path,
         capture_dir=args.capture_dir, capture_keep=args.capture_keep,
         capture_max_mb=args.capture_max_mb, model_dir=args.model_dir,
         capture_seconds=args.capture_seconds, capture_on_drift=args.capture_on_drift,
@@ -185,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
     if service.realtime is not None:
         print(service.realtime.summary(), flush=True)
     z = service.config.zenoh
-    print(f"hrm serve: robot {args.robot!r}, model {service.model}, "
+    print(f"hrm serve: robot {args.robot!r}, model {service.slot.model_name}, "
           f"QP {args.qp}, listen {list(z.listen)}, connect {list(z.connect)}, rerun {args.rerun}, "
           f"ros2 {'off' if service.ros is None else service.ros.topics.namespace or '/'}; "
           "ready (Ctrl-C to stop)", flush=True)
