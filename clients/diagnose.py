@@ -1,7 +1,7 @@
 """`hrm diagnose RECORDING`: find the physics the model left out (SPEC §6, §7).
 
 Baseline (nominal model replayed by continuation), location of the mismatch, a
-search over the effect library (`solver.identify`), the fitted model as a model file
+search over the effect library (`solver.diagnosis`), the fitted model as a model file
 (`solver.model_file`), a JSON report, PNG plots and optionally a Rerun file.
 """
 
@@ -17,12 +17,13 @@ import numpy as np
 
 from clients.bag_options import add_bag_arguments, is_bag
 from clients.recording import read_recording
+from solver.diagnosis.candidates import CANDIDATES
 from solver.diagnosis.fit import Fit
 from solver.diagnosis.noise import served_accuracy
+from solver.diagnosis.parameters import report_parameters
 from solver.diagnosis.pipeline import Diagnosis, diagnose
 from solver.diagnosis.registration import as_registration
 from solver.diagnosis.usable import check_diagnosable
-from solver.identify import SPECS, report_parameters
 from solver.measurement import Measurement, NoiseLevels
 from solver.model_file import model_toml
 from solver.params import RobotParams
@@ -86,19 +87,20 @@ def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
     prev = sel.baseline
     for k, (step, alternatives) in enumerate(zip(sel.steps, sel.alternatives, strict=True)):
         name = step.names[-1]
-        effect = SPECS[name].effect
+        effect = CANDIDATES[name].effect
         alternatives = [*alternatives, *(["registration"] if name in step.confounded else [])]
         rival = f" {', '.join(alternatives)} explain(s) the data equally well." if alternatives else ""
         evidence = (
-            f"Adding {SPECS[name].meaning} lowers the held-out residual from {prev.held_rms:.2f} "
+            f"Adding {CANDIDATES[name].meaning} lowers the held-out residual from {prev.held_rms:.2f} "
             f"to {step.held_rms:.2f} times the noise (fit samples) and the held-out mean tip "
             f"error from {chain[k] * 1e3:.3f} to {chain[k + 1] * 1e3:.3f} mm (all samples; "
             f"ΔBIC {step.bic - prev.bic:.0f}).{rival}")
         improvement = float((chain[k] - chain[k + 1]) / max(chain[0], 1e-12))
         prev = step
         # the final model's values; two candidates of one unit (both friction laws) are one finding
+        key = CANDIDATES[name].slide_key
         parameters = effect_parameters(sel.final, name) | (
-            {"slide": diag.effects.cable_friction_slide} if effect == "cable_friction" else {})
+            {"slide": getattr(diag.effects, key)} if key else {})
         same = next((f for f in findings if f["effect"] == effect), None)
         if same is not None:
             same["parameters"] |= parameters | ({"law": "both"} if "law" in parameters else {})

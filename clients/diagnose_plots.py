@@ -10,7 +10,7 @@ import numpy as np
 from solver.diagnosis.locate import bend_of
 from solver.diagnosis.pipeline import Diagnosis
 from solver.diagnosis.registration import as_registration
-from solver.identify import Channels
+from solver.diagnosis.replay import Channels
 from solver.params import RobotParams
 from solver.recording import Recording
 from solver.sqp import kinematic_guess

@@ -7,7 +7,7 @@ the two estimates whose `input_t` bracket t_m - τ (τ the model's time delay), 
 interpolated (`bracket`, `interpolate`).  Per channel c (the tip, each marker i = 1..n) the residual
 r_c = measured - estimated (3,) m is normalised by the channel's noise σ_c (m per
 coordinate, from the model file's `[measurement.noise]`, else learned during settling
-as the robust σ of white noise on a slowly varying signal, `solver.diagnosis.noise.robust_sigma`).
+as the robust σ of white noise on a slowly varying signal, `solver.robust.robust_sigma`).
 
 Detector.  With the model right, z_c = |r_c|²/σ_c² is χ² with 3 degrees of freedom (mean
 3).  A one-sided CUSUM per channel,
@@ -43,8 +43,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from solver.diagnosis.noise import robust_sigma
 from solver.measurement import NoiseLevels, Registration
+from solver.robust import robust_sigma
 
 #: degrees of freedom of one channel's residual (x, y, z)
 DOF = 3

@@ -51,8 +51,8 @@ from typing import Any
 import numpy as np
 
 from .cables import cable_lengths, span_terms
+from .diagnosis.replay import MOMENT_TOLERANCE
 from .effects import Effects
-from .identify import MOMENT_TOLERANCE
 from .kinematics import Frames, cross, kinematic_angles
 from .model import Model
 from .params import RobotParams

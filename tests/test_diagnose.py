@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from clients.diagnose import build_report
-from solver import identify
 from solver.cables import cable_lengths
 from solver.diagnosis.pipeline import diagnose as run_diagnose
+from solver.diagnosis.replay import slide_directions
 from solver.effects import Effects
 from solver.generate import paper_protocol, simulate, truth_from_effects
 from solver.kinematics import kinematic_angles
@@ -131,7 +131,7 @@ def plain_capstan_recording(mu: float, dt: float = 0.15, seed: int = 3) -> Recor
     t = np.arange(0.0, SCHEDULE.times[-1], dt)
     bend, F = SCHEDULE.at(t)
     L = np.array([cable_lengths(P, kinematic_angles(P, bx, by)) for bx, by in bend])
-    slides = identify.slide_directions(L)
+    slides = slide_directions(L)
     est = Estimator(P, Effects(cable_friction=mu), max_iterations=60, tolerance=1e-10)
     tip = np.array([est.update(L[k], F[k], slide=slides[k]).tip for k in range(t.size)])
     tip += np.random.default_rng(seed).normal(0.0, 1e-4, tip.shape)

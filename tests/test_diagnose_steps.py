@@ -8,14 +8,17 @@ import pytest
 
 from solver.diagnosis.fit import Fit
 from solver.diagnosis.heldout import heldout_blocks, strata
-from solver.diagnosis.noise import robust_sigma
+from solver.diagnosis.holds import delay_contradicted, held_samples
+from solver.diagnosis.noise import Noise
 from solver.diagnosis.outliers import point_outliers
+from solver.diagnosis.problem import FitProblem
 from solver.diagnosis.registration import kabsch, left_jacobian, map_points, registration_jacobian
-from solver.diagnosis.select import _delay_contradicted, held_samples
+from solver.diagnosis.select import contradiction
 from solver.generate import paper_protocol
 from solver.measurement import Registration, rotation_matrix
 from solver.params import RobotParams
 from solver.recording import Recording
+from solver.robust import robust_sigma
 
 P = RobotParams()
 RNG = np.random.default_rng(0)
@@ -102,9 +105,13 @@ def test_a_delay_is_judged_on_the_holds():
         return Fit(("time_delay",), np.array([0.05]), np.zeros(1), np.zeros(6), np.zeros(6),
                    0.0, 1, 0.0, 1, 0.0, 1, None, r)
 
-    assert _delay_contradicted(fit_with(1.0), data, idx) is None
-    why = _delay_contradicted(fit_with(5.0), data, idx)
+    # the time delay's own test (its candidate's hook), as the search asks it
+    problem = FitProblem(RobotParams(), data, idx, np.ones(t.size, dtype=bool), np.zeros((t.size, 4)),
+                         Noise(1e-4, None, None))
+    assert contradiction(fit_with(1.0), problem) is None
+    why = contradiction(fit_with(5.0), problem)
     assert why and "held" in why
+    assert why == delay_contradicted(0.05, fit_with(5.0), problem)
 
 
 def _fit_with_residual(r: np.ndarray) -> Fit:
@@ -116,20 +123,21 @@ def test_no_channel_is_bought_with_another():
     """Tip (3), markers (3 per marker) and tensions (4) are judged apart on held-out samples:
     a fit that halves the tension residual while the tip residual doubles is refused; one
     that lowers every channel is admissible."""
-    from solver.diagnosis.noise import Noise
     from solver.diagnosis.select import _channel_worsened, channel_sse
     noise = Noise(1e-4, 1e-4, 0.1)
     train = np.r_[np.ones(6, dtype=bool), np.zeros(4, dtype=bool)]
+    empty = Recording(np.arange(10.0), np.zeros((10, 4)), np.zeros((10, 3)), np.zeros((10, 3)))
+    problem = FitProblem(RobotParams(), empty, np.arange(10), train, np.zeros((10, 4)), noise)
     before = np.ones((10, 3 + 6 + 4))
     before[:, 9:] = 10.0  # one load cell off: the tensions far from the model
-    sse = channel_sse(_fit_with_residual(before), train, noise)
+    sse = channel_sse(_fit_with_residual(before), problem)
     assert sse == {"tip": 12.0, "markers": 24.0, "tensions": 1600.0}
     bought = before.copy()
     bought[:, :3], bought[:, 9:] = 2.0, 5.0
-    why = _channel_worsened(_fit_with_residual(bought), _fit_with_residual(before), train, noise)
+    why = _channel_worsened(_fit_with_residual(bought), _fit_with_residual(before), problem)
     assert why and "tip" in why
     better = before * 0.9
-    assert _channel_worsened(_fit_with_residual(better), _fit_with_residual(before), train, noise) is None
+    assert _channel_worsened(_fit_with_residual(better), _fit_with_residual(before), problem) is None
 
 
 def test_the_location_takes_the_joint_the_inverse_statics_name():
@@ -144,3 +152,27 @@ def test_the_location_takes_the_joint_the_inverse_statics_name():
     assert alone["joint"] == 1
     where = unexplained_location(loc, noise, 5e-4, {"tip": 3.0}, [term])
     assert where["joint"] == 5 and "Joint 5" in where["text"] and "constant moment" in where["text"]
+
+
+def test_no_diagnosis_code_tests_an_effect_by_its_name():
+    """What the search does with an effect it learns from the effect's candidates' hooks
+    (solver/diagnosis/candidates/): no other module of the diagnosis names an effect unit."""
+    import ast
+    from pathlib import Path
+
+    from solver.effects import UNITS
+    names = {u.name for u in UNITS}
+    root = Path(__file__).resolve().parents[1] / "solver" / "diagnosis"
+    for path in root.glob("*.py"):
+        literals = {node.value for node in ast.walk(ast.parse(path.read_text()))
+                    if isinstance(node, ast.Constant) and isinstance(node.value, str)}
+        assert not literals & names, (path.name, literals & names)
+
+
+def test_the_service_imports_nothing_of_the_diagnosis():
+    import subprocess
+    import sys
+    code = ("import sys, service.node, service.serve, service.health; "
+            "print(sorted(m for m in sys.modules if m.startswith('solver.diagnosis')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

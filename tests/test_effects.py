@@ -8,12 +8,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solver import Effects, Estimator, Model, RobotParams, State, identify, solve_equilibrium
+from solver import Effects, Estimator, Model, RobotParams, State, solve_equilibrium
 from solver.cables import cable_lengths, span_terms
+from solver.diagnosis.candidates import CANDIDATES
+from solver.diagnosis.parameters import build, physical_model, sizes_of
+from solver.diagnosis.replay import replay, slide_directions
 from solver.effects import (
     UNITS,
     ZERO_MEAN_OFFSETS,
-    candidates,
     coulomb_shares,
     friction_law,
     hole_count,
@@ -66,8 +68,8 @@ def test_every_key_and_candidate_belongs_to_one_unit():
     keys = [k for u in UNITS for k in u.keys]
     assert len(keys) == len(set(keys))
     assert all(unit_of_key(k).keys[k] is not None for k in keys)
-    cands = candidates()
-    assert {c.effect for c in cands.values()} <= {u.name for u in UNITS}
+    cands = CANDIDATES
+    assert {c.effect for c in cands.values()} == {u.name for u in UNITS}  # every unit can be fitted
     assert {"cable_offset", "cable_friction_constant", "joint_stiffness_per_joint"} <= set(cands)
     # the SPEC §7 names of the library
     assert {u.name for u in UNITS} == {
@@ -279,11 +281,11 @@ def test_replay_is_the_dense_reference_solve_with_friction(name, values):
     the step (it did while live and replay paired the slides differently)."""
     data = short_recording()
     idx = np.arange(len(data))
-    nominal = identify.replay(P, (), np.zeros(0), data, idx, identify.slide_directions(data.L)).channels
-    slide = identify.slide_directions(data.L, P, nominal.theta, nominal.tensions)
+    nominal = replay(P, (), np.zeros(0), data, idx, slide_directions(data.L)).channels
+    slide = slide_directions(data.L, P, nominal.theta, nominal.tensions)
     assert np.ptp(slide[:, 0], axis=0).max() > 1.5  # a reversal at the base holes
-    got = identify.replay(P, (name,), np.array([values]), data, idx, slide).channels
-    model = identify.build(P, (name,), np.array([values]))
+    got = replay(P, (name,), np.array([values]), data, idx, slide).channels
+    model = build(P, (name,), np.array([values]))
     ref = Estimator(model.params, model.effects, max_iterations=200, tolerance=1e-11,
                     ok_tolerance=1e-11, step="dense", tip_tolerance=np.inf, predict=False)
     tips = np.array([ref.update(data.L[k], data.F[k], slide=slide[k]).tip for k in idx])
@@ -302,14 +304,14 @@ def test_replay_sensitivities_match_finite_differences(name, values):
     ∂M/∂π, ∂T/∂π) against central differences of two replays."""
     data = short_recording()
     idx = np.arange(len(data))
-    slide = identify.slide_directions(data.L)
-    rep = identify.replay(P, (name,), values, data, idx, slide, True, True)
-    steps = identify.SPECS[name].steps_for(N) * 10
+    slide = slide_directions(data.L)
+    rep = replay(P, (name,), values, data, idx, slide, True, True)
+    steps = CANDIDATES[name].steps_for(N) * 10
     for a in range(values.size):
         e = np.zeros_like(values)
         e[a] = steps[a]
-        hi = identify.replay(P, (name,), values + e, data, idx, slide, False, True).channels
-        lo = identify.replay(P, (name,), values - e, data, idx, slide, False, True).channels
+        hi = replay(P, (name,), values + e, data, idx, slide, False, True).channels
+        lo = replay(P, (name,), values - e, data, idx, slide, False, True).channels
         for got, up, down in [(rep.d_tip[..., a], hi.tip, lo.tip),
                               (rep.d_tensions[..., a], hi.tensions, lo.tensions),
                               (rep.d_markers[..., a], hi.markers, lo.markers)]:
@@ -318,7 +320,7 @@ def test_replay_sensitivities_match_finite_differences(name, values):
 
 
 def test_candidate_reports_and_degrees_of_freedom():
-    specs = identify.SPECS
+    specs = CANDIDATES
     v = np.array([1e-4, 0.0, 0.0])
     par = specs["cable_offset"].parameters(v, np.full(3, 1e-6))
     assert np.isclose(sum(par["cable_offset"]), 0.0) and len(par["cable_offset"]) == 4
@@ -328,11 +330,11 @@ def test_candidate_reports_and_degrees_of_freedom():
     assert const["law"] == "constant" and const["friction_force"] == 0.3
     lumped = specs["cable_friction_lumped"].parameters(np.array([0.3]), np.array([0.01]))
     assert lumped == {"friction_force": 0.3, "friction_force_std": 0.01, "law": "lumped"}
-    eff = identify.physical_model(P, ("cable_friction", "cable_friction_lumped"), np.array([0.1, 0.3]))[1]
+    eff = physical_model(P, ("cable_friction", "cable_friction_lumped"), np.array([0.1, 0.3]))[1]
     assert (eff.cable_friction, eff.cable_friction_force, eff.cable_friction_law) == (0.1, 0.3, "lumped")
-    assert identify.sizes_of(("gravity", "joint_stiffness_per_joint", "pretension"), 6 + N + 1) == [6, N, 1]
-    robot, eff = identify.physical_model(P, ("joint_stiffness_per_joint", "cable_offset"),
-                                         np.concatenate([PER_JOINT, v]))
+    assert sizes_of(("gravity", "joint_stiffness_per_joint", "pretension"), 6 + N + 1) == [6, N, 1]
+    robot, eff = physical_model(P, ("joint_stiffness_per_joint", "cable_offset"),
+                                np.concatenate([PER_JOINT, v]))
     assert robot == P and np.allclose(eff.joint_stiffness, PER_JOINT)
     assert np.allclose(eff.cable_offset, ZERO_MEAN_OFFSETS @ v)
 

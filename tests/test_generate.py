@@ -12,12 +12,16 @@ from rrd import read_entities
 from clients import diagnose as diagnose_cli
 from clients import generate as generate_cli
 from clients.recording import read_recording
-from solver import Effects, identify, solve_equilibrium
+from solver import Effects, solve_equilibrium
 from solver.cables import cable_lengths
+from solver.diagnosis.candidates import CANDIDATES
 from solver.diagnosis.fit import fit as fit_effects
 from solver.diagnosis.heldout import heldout_blocks, strata
 from solver.diagnosis.noise import estimate_noise
+from solver.diagnosis.parameters import values_of
 from solver.diagnosis.pipeline import fit_subsample
+from solver.diagnosis.problem import FitProblem
+from solver.diagnosis.replay import replay, slide_directions
 from solver.generate import OPTIONS, TrueRobot, Truth, paper_protocol, simulate, truth_from_effects
 from solver.kinematics import kinematic_angles
 from solver.model_file import load_model
@@ -214,13 +218,14 @@ def fitted(effects: dict, names: tuple[str, ...], dt: float = 0.15):
     sim = simulate(P, truth_from_effects(effects), FIT_SCHEDULE, dt=dt, seed=2)
     data = Recording.of(sim)
     every = np.arange(len(data))
-    slide0 = identify.slide_directions(data.L)
-    nominal = identify.replay(P, (), np.zeros(0), data, every, slide0, False, True).channels
-    slide = identify.slide_directions(data.L, P, nominal.theta, nominal.tensions)
+    slide0 = slide_directions(data.L)
+    nominal = replay(P, (), np.zeros(0), data, every, slide0, False, True).channels
+    slide = slide_directions(data.L, P, nominal.theta, nominal.tensions)
     noise = estimate_noise(data, nominal, True, True)
     held = heldout_blocks(strata(nominal.theta, data.F))
     idx = fit_subsample(len(data), 120)
-    fit = fit_effects(P, names, data, idx, ~held[idx], slide, noise, theta_start=nominal.theta[idx])
+    problem = FitProblem(P, data, idx, ~held[idx], slide, noise)
+    fit = fit_effects(problem, names, theta_start=nominal.theta[idx])
     return fit, noise
 
 
@@ -230,11 +235,11 @@ FIT_SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
 def test_fit_recovers_cable_offsets_with_the_common_mode_in_the_pretension():
     offset = np.array([2.5e-4, 0.0, 0.0, 0.0])
     fit, noise = fitted({"cable_offset": offset.tolist()}, ("cable_offset", "pretension"))
-    got = identify.values_of(fit.names, fit.values, "cable_offset")
+    got = values_of(fit.names, fit.values, "cable_offset")
     zero_mean = offset - offset.mean()
-    par = identify.SPECS["cable_offset"].parameters(got, np.zeros(3))
+    par = CANDIDATES["cable_offset"].parameters(got, np.zeros(3))
     assert np.linalg.norm(np.asarray(par["cable_offset"]) - zero_mean) <= 0.2 * np.linalg.norm(zero_mean)
-    pretension = identify.values_of(fit.names, fit.values, "pretension")[0]
+    pretension = values_of(fit.names, fit.values, "pretension")[0]
     assert abs((P.pretension - pretension) - P.k * offset.mean()) <= 0.2 * P.k * offset.mean()
     assert fit.heldout_tip_error <= 2 * noise.tip_floor
 

@@ -118,21 +118,21 @@ def test_estimator_reports_not_converged_within_a_tight_budget():
 
 
 def test_friction_slide_rules_of_the_live_estimator():
-    """The live estimator's slides follow the replay's rule (`identify.slide_directions` on
+    """The live estimator's slides follow the replay's rule (`replay.slide_directions` on
     the converged friction-free equilibria) along a sweep and back; hauling a cable in
     turns its slide to +1 over a few slip lengths (a reversal is gradual, not a flip); the
     holes near the tip anchor barely slide; with the command still, a rising load makes
     the stretched cable slide at the base hole under the per-hole rule, while the command
     rule holds its direction."""
-    from solver import identify
+    from solver.diagnosis.replay import slide_directions
 
     sweep = np.concatenate([np.linspace(30, 60, 11), np.linspace(58, 50, 5)])
     L = np.array([kinematic_command(P, b) for b in sweep])
     exact = Estimator(P, max_iterations=40, tolerance=1e-10, ok_tolerance=1e-10)
     free = [exact.update(x) for x in L]
-    replayed = {"holes": identify.slide_directions(L, P, np.array([e.joint_angles for e in free]),
+    replayed = {"holes": slide_directions(L, P, np.array([e.joint_angles for e in free]),
                                                    np.array([e.tensions for e in free])),
-                "command": identify.slide_directions(L)}
+                "command": slide_directions(L)}
     loaded = {}
     for rule in ("holes", "command"):
         eff = Effects(cable_friction=0.1, cable_friction_slide=rule)

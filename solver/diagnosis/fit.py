@@ -1,6 +1,6 @@
 """Levenberg-Marquardt on the physics parameters π and the tracker registration ν together.
 
-One replay of the model (solver.identify.replay) gives the base-frame predictions and
+One replay of the model (`replay.replay`) gives the base-frame predictions and
 dp/dπ from the implicit-function sensitivities; the registration maps them into the
 tracker frame, y = R·p + t, with its analytic Jacobian (`registration`).  Residuals are
 (measured - y)/σ per channel; a missing measurement (gap or outlier, `nan`) contributes
@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..identify import SPECS, Channels, Replay, lower_bounds, nominal_values, replay, sizes_of
-from ..params import RobotParams
 from ..recording import Recording
+from .candidates import CANDIDATES
 from .noise import Noise
+from .parameters import lower_bounds, nominal_values, sizes_of
+from .problem import FitProblem
 from .registration import kabsch, map_derivatives, map_points, registration_jacobian
+from .replay import Channels, Replay, replay
 from .workers import run_all
 
 #: registration parameters
@@ -116,7 +118,7 @@ class Fit:
         """Number of physical degrees of freedom (gravity: direction and two masses); the
         registration is in every model and not counted."""
         sizes = sizes_of(self.names, self.values.size)
-        return sum(SPECS[n].degrees_of_freedom(size) for n, size in zip(self.names, sizes, strict=True))
+        return sum(CANDIDATES[n].degrees_of_freedom(size) for n, size in zip(self.names, sizes, strict=True))
 
     @property
     def bic(self) -> float:
@@ -147,28 +149,26 @@ def _confounded(names: Sequence[str], A: np.ndarray) -> tuple[str, ...]:
 
 
 def fit(
-    p: RobotParams,
+    problem: FitProblem,
     names: Sequence[str],
-    data: Recording,
-    idx: np.ndarray,
-    train: np.ndarray,
-    slide: np.ndarray,
-    noise: Noise,
     start: np.ndarray | None = None,
     registration: np.ndarray | None = None,
     max_iter: int = 8,
     progress: Callable[[int], None] | None = None,
     theta_start: np.ndarray | None = None,
 ) -> Fit:
-    """Levenberg-Marquardt on (π, ν) of effects `names`, residuals of samples `idx[train]`.
+    """Levenberg-Marquardt on (π, ν) of effects `names`, residuals of the problem's training
+    samples.
 
     Every iteration is one replay (residual and IFT Jacobian); without effects the replay
     is done once and ν is its weighted Kabsch fit refined by Gauss-Newton.  The std of
     (π, ν) is √diag((JᵀJ)⁻¹·SSE/(n-P)) at the optimum.
     """
     names = tuple(names)
+    p, data, idx, train, slide, noise = (problem.robot, problem.recording, problem.samples,
+                                         problem.train, problem.slide, problem.noise)
     want_m = noise.markers is not None
-    P = sum(SPECS[n].size_for(p.n_joints) for n in names)
+    P = sum(CANDIDATES[n].size_for(p.n_joints) for n in names)
     pi = nominal_values(p, names) if start is None else np.asarray(start, dtype=float).copy()
     rep = replay(p, names, pi, data, idx, slide, bool(names), want_m, progress, theta_start)
     nu = (initial_registration(data, idx, train, rep.channels, noise) if registration is None
@@ -231,10 +231,8 @@ class Job:
 
 
 def fit_all(
-    p: RobotParams, jobs: Sequence[Job], data: Recording, idx: np.ndarray, train: np.ndarray,
-    slide: np.ndarray, noise: Noise, progress: Callable[[int], None] | None = None,
+    problem: FitProblem, jobs: Sequence[Job], progress: Callable[[int], None] | None = None,
 ) -> list[Fit]:
     """`fit` of every job, in the jobs' order, side by side in `workers.run_all`."""
-    return run_all(fit, [((p, j.names, data, idx, train, slide if j.slide is None else j.slide, noise,
-                           j.start, j.registration), {"theta_start": j.theta_start}) for j in jobs],
-                   progress)
+    return run_all(fit, [((problem.with_slide(j.slide), j.names, j.start, j.registration),
+                          {"theta_start": j.theta_start}) for j in jobs], progress)

@@ -25,16 +25,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..identify import build, inputs_at, slide_directions
 from ..kinematics import cross
 from ..model import State
-from ..params import RobotParams
-from ..recording import Recording
 from ..sqp import joints_on_stops
 from ..statics import combine_terms, configuration_terms
 from .fit import Fit
-from .noise import Noise
+from .parameters import build
+from .problem import FitProblem
 from .registration import map_derivatives
+from .replay import inputs_at, slide_directions
 
 MAX_TERMS = 4
 BIC_STEP = 10.0
@@ -90,12 +89,12 @@ def _patterns(
     return Phi, direct
 
 
-def explain_residual(
-    p: RobotParams, data: Recording, idx: np.ndarray, final: Fit, slide: np.ndarray, noise: Noise,
-) -> list[dict[str, object]]:
-    """The few dictionary terms that explain the residual the final fit leaves on samples
-    idx (its fitting subsample), with their coefficients and the fraction of the residual
-    (normalised SSE) each removes."""
+def explain_residual(problem: FitProblem, final: Fit) -> list[dict[str, object]]:
+    """The few dictionary terms that explain the residual the final fit leaves on the
+    problem's samples (its fitting subsample), with their coefficients and the fraction of
+    the residual (normalised SSE) each removes."""
+    p, data, idx, slide, noise = (problem.robot, problem.recording, problem.samples, problem.slide,
+                                  problem.noise)
     var = build(p, final.names, final.values)
     q = var.params
     n = q.n_joints

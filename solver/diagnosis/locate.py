@@ -14,10 +14,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..identify import Channels
 from ..params import RobotParams
 from ..recording import Recording
 from .noise import Noise
+from .replay import Channels
 
 BEND_EDGES = np.array([0, 15, 30, 45, 60, 75, 180.0])
 LOAD_EDGES = np.array([0, 0.05, 0.3, 0.6, 0.9, 10.0])

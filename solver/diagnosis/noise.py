@@ -8,20 +8,17 @@ model gets wrong.  Gaps (`nan`) are skipped.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.stats import chi2
 
 from ..effects import Effects
-from ..identify import inputs_at
 from ..params import RobotParams
 from ..recording import Recording
+from ..robust import robust_sigma
 from ..sqp import Estimator
 from .registration import map_points
-
-if TYPE_CHECKING:
-    from ..identify import Channels
+from .replay import Channels, inputs_at
 
 #: smallest tension error (N) the fit trusts: the tension change of the path change
 #: that moves the tip by about 0.1 mm (k·Δl ≈ 22.5e3 N/m · 4 µm).
@@ -42,14 +39,6 @@ class Noise:
     def tip_floor(self) -> float:
         """Expected mean 3-D tip error of pure noise, σ·2·√(2/π) (m)."""
         return self.tip * 2 * np.sqrt(2 / np.pi)
-
-
-def robust_sigma(residual: np.ndarray) -> float:
-    """σ of white noise on a slowly varying signal: median |Δ²r| / (0.6745·√6) (axis 0),
-    second differences touching a gap (`nan`) left out."""
-    d2 = np.diff(residual, n=2, axis=0).ravel()
-    d2 = d2[np.isfinite(d2)]
-    return float(np.median(np.abs(d2)) / (0.6745 * np.sqrt(6.0))) if d2.size else 0.0
 
 
 def estimate_noise(data: Recording, pred: Channels, use_markers: bool, use_tensions: bool) -> Noise:

@@ -18,17 +18,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..effects import SLIDE_RULES, Effects
-from ..identify import Channels, physical_model, replay, slide_directions, uses_friction, warm_starts
 from ..params import RobotParams
 from ..recording import Recording
+from ..robust import robust_sigma
 from ..sqp import kinematic_guess
 from .fit import initial_registration, mapped
 from .heldout import heldout_blocks, strata
 from .inverse_statics import explain_residual
 from .locate import locate, unexplained_location
-from .noise import Noise, estimate_noise, robust_sigma
+from .noise import Noise, estimate_noise
 from .outliers import point_outliers
-from .select import Selection, friction_law, select_effects
+from .parameters import physical_model, slide_keys
+from .problem import FitProblem
+from .replay import Channels, replay, slide_directions, warm_starts
+from .select import Selection, choose_law, select_effects
 from .stages import Stages
 from .usable import check_diagnosable
 from .workers import run_all
@@ -171,18 +174,19 @@ def diagnose(
     idx = fit_subsample(N, max_fit_samples)
     train = ~held[idx]
     stages.done("outliers, noise, held-out blocks")
-    sel = select_effects(p, clean, idx, train, slide, noise, progress=progress,
-                         theta_start=nominal.theta[idx])
+    problem = FitProblem(p, clean, idx, train, slide, noise)
+    sel = select_effects(problem, progress=progress, theta_start=nominal.theta[idx])
     stages.done("search")
     slides = dict(zip(SLIDE_RULES, (slide, slide0), strict=True))
-    sel, rule = friction_law(p, clean, idx, train, noise, sel, slides, progress)
-    slide = slides[rule]
-    if uses_friction(sel.final.names):
-        stages.done("friction law and slide rule")
+    sel, rule = choose_law(problem, sel, slides, progress)
+    problem = problem.with_slide(slides[rule])
+    slide = problem.slide
     final = sel.final
+    keys = slide_keys(final.names)
+    if keys:
+        stages.done("friction law and slide rule")
     robot, effects = physical_model(p, final.names, final.values)
-    if uses_friction(final.names):
-        effects = effects.replace(cable_friction_slide=rule)
+    effects = effects.replace(**dict.fromkeys(keys, rule))
     base_nu = sel.baseline.registration
     chain_held = [heldout_tip_error(clean, mapped(nominal, base_nu), held)]
     fitted = nominal
@@ -199,7 +203,7 @@ def diagnose(
     diag.excess = heldout_excess(clean, diag.fitted_tracker, held, noise)
     if max(diag.excess.values()) > EXPLAINED:
         diag.unexplained = True
-        diag.candidates = explain_residual(p, clean, idx, final, slide, noise)
+        diag.candidates = explain_residual(problem, final)
         where = unexplained_location(locate(p, clean, diag.fitted_tracker), noise, chain_held[-1],
                                      diag.excess, diag.candidates)
         where["candidates"] = diag.candidates

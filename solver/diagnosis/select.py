@@ -5,9 +5,9 @@ Every model carries the tracker registration, so an effect is credited only with
 rigid change of the tracker frame cannot explain, and the registration with nothing a
 physical effect explains better.  An effect of one cable or one joint is tried where the
 residual points there (`located`); no fit may lower one measured channel's error by
-raising another's (`_channel_worsened`); a time delay is judged on the holds, where a lag
-predicts no error (`_delay_contradicted`); the friction law and slide rule are chosen
-together once friction is found (`friction_law`).
+raising another's (`_channel_worsened`); a candidate's own test may contradict its fit
+(`Candidate.contradiction`: a time delay is judged on the holds, where a lag predicts no
+error); an effect's law and slide rule are chosen together once it is found (`choose_law`).
 """
 
 from __future__ import annotations
@@ -18,13 +18,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..identify import SPECS, nominal_values, values_of
-from ..params import RobotParams
-from ..recording import Recording
+from .candidates import CANDIDATES
 from .fit import Fit, Job, fit, fit_all
 from .inverse_statics import explain_residual
 from .locate import diverging_joint, offset_cable
-from .noise import Noise
+from .parameters import nominal_values, values_of
+from .problem import FitProblem
 from .registration import map_points
 
 #: ΔBIC below which two explanations count as equally good.
@@ -37,18 +36,9 @@ HELD_TIE = 0.05
 #: an effect is accepted when it lowers the held-out SSE by more than this fraction; no
 #: measured channel's held-out SSE may rise by more
 HELD_GAIN = 0.05
-#: a held command whose residual RMS stays above this (× noise) contradicts a time delay
-HOLD_RMS = 2.0
 #: the candidates of the search: the effect units' searched candidates; those `located`
 #: at a cable or a joint only where the current model's residual points there (`located`)
-SEARCHED = tuple(n for n, c in SPECS.items() if c.searched)
-#: units whose candidates may be fitted together (friction: capstan and constant = `both`);
-#: of any other unit a model holds one candidate (uniform or per-joint stiffness)
-COMBINABLE = ("cable_friction",)
-#: fewest held samples that can judge a delay
-MIN_HOLDS = 10
-#: input changes smaller than these count as held: commands (m), forces (N)
-HELD_L, HELD_F = 1e-7, 1e-3
+SEARCHED = tuple(n for n, c in CANDIDATES.items() if c.searched)
 
 
 @dataclass
@@ -80,30 +70,11 @@ class Selection:
         return self.steps[-1] if self.steps else self.baseline
 
 
-def held_samples(data: Recording, idx: np.ndarray, delay: float) -> np.ndarray:
-    """(len(idx),) True where every input has been constant for at least 2τ + one sample
-    interval: a measurement lag τ predicts no error there."""
-    dL = np.abs(np.diff(data.L, axis=0)).max(axis=1) > HELD_L
-    dF = np.abs(np.diff(data.F, axis=0)).max(axis=1) > HELD_F
-    change = np.r_[True, dL | dF]
-    last = np.maximum.accumulate(np.where(change, np.arange(len(data)), 0))
-    dt = float(np.median(np.diff(data.t))) if len(data) > 1 else 0.0
-    return (data.t[idx] - data.t[last[idx]]) >= 2 * delay + dt
-
-
-def hold_rms(f: Fit, holds: np.ndarray) -> float | None:
-    """RMS of the normalised residuals of fit `f` on held samples (None: too few)."""
-    if holds.sum() < MIN_HOLDS or f.residual is None:
-        return None
-    r = f.residual[holds]
-    n = np.count_nonzero(r)
-    return float(np.sqrt(np.sum(r**2) / max(n, 1)))
-
-
-def channel_sse(f: Fit, train: np.ndarray, noise: Noise) -> dict[str, float]:
+def channel_sse(f: Fit, problem: FitProblem) -> dict[str, float]:
     """Held-out SSE of the normalised residuals of fit `f` per measured channel (the
     residual's columns: tip 3, markers 3 per marker, tensions 4)."""
-    r = f.residual[~train]
+    noise = problem.noise
+    r = f.residual[problem.held]
     out = {"tip": 3}
     if noise.markers is not None:
         out["markers"] = r.shape[1] - 3 - (4 if noise.tensions is not None else 0)
@@ -116,13 +87,13 @@ def channel_sse(f: Fit, train: np.ndarray, noise: Noise) -> dict[str, float]:
     return sse
 
 
-def _channel_worsened(f: Fit, current: Fit, train: np.ndarray, noise: Noise) -> str | None:
+def _channel_worsened(f: Fit, current: Fit, problem: FitProblem) -> str | None:
     """Why fit `f` explains one measured channel at the expense of another, or None: the
     channels are separate measurements of one physics, so an effect may not raise any
     channel's held-out SSE by more than `HELD_GAIN` (the margin an effect must win by)."""
     if f.residual is None or current.residual is None:
         return None
-    before, after = channel_sse(current, train, noise), channel_sse(f, train, noise)
+    before, after = channel_sse(current, problem), channel_sse(f, problem)
     worse = {k: after[k] / max(before[k], 1e-300) - 1.0 for k in before}
     k = max(worse, key=worse.get)
     if len(worse) > 1 and worse[k] > HELD_GAIN:
@@ -131,18 +102,16 @@ def _channel_worsened(f: Fit, current: Fit, train: np.ndarray, noise: Noise) -> 
     return None
 
 
-def _delay_contradicted(f: Fit, data: Recording, idx: np.ndarray) -> str | None:
-    """Why a fit whose newest effect is a time delay contradicts the holds, or None."""
-    tau = float(values_of(f.names, f.values, "time_delay")[0])
-    rms = hold_rms(f, held_samples(data, idx, tau))
-    if rms is not None and rms > HOLD_RMS:
-        return (f"a delay of {tau * 1e3:.1f} ms predicts no error once a command is held, but the "
-                f"held samples keep {rms:.1f}× the noise")
-    return None
+def contradiction(f: Fit, problem: FitProblem) -> str | None:
+    """Why the newest effect of fit `f` contradicts the data by its own test
+    (`Candidate.contradiction`), or None."""
+    c = CANDIDATES[f.names[-1]]
+    if c.contradiction is None:
+        return None
+    return c.contradiction(values_of(f.names, f.values, c.name), f, problem)
 
 
-def located(p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, f: Fit,
-            slide: np.ndarray, noise: Noise) -> set[str]:
+def located(problem: FitProblem, f: Fit) -> set[str]:
     """Where the residual of fit `f` points: "cable" when one cable's tension is off, "joint"
     when one joint is unlike the others.  A cable's zeroing error shows in that cable's
     tension residual, the same at every pose: the mean tension residual of one cable over
@@ -155,6 +124,7 @@ def located(p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray,
     ch = f.channels
     if ch is None:
         return out
+    data, idx, train, noise = problem.recording, problem.samples, problem.train, problem.noise
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         if noise.tensions is not None:
@@ -166,7 +136,7 @@ def located(p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray,
                                  axis=2)
             if diverging_joint(np.nan_to_num(np.nanmean(err, axis=0)), noise.markers) is not None:
                 out.add("joint")
-    for term in explain_residual(p, data, idx, f, slide, noise):
+    for term in explain_residual(problem, f):
         if term["term"].endswith("_tension"):
             out.add("cable")
         elif term["joint"] is not None:
@@ -176,18 +146,13 @@ def located(p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray,
 
 def _excluded(name: str, names: Sequence[str]) -> bool:
     """True when a model with `names` cannot take candidate `name`: it is in, or another
-    candidate of its unit is (unless the unit's candidates combine, `COMBINABLE`)."""
-    unit = SPECS[name].effect
-    return name in names or (unit not in COMBINABLE and any(SPECS[n].effect == unit for n in names))
+    candidate of its unit is (unless the unit's candidates combine, `Candidate.combinable`)."""
+    c = CANDIDATES[name]
+    return name in names or (not c.combinable and any(CANDIDATES[n].effect == c.effect for n in names))
 
 
 def select_effects(
-    p: RobotParams,
-    data: Recording,
-    idx: np.ndarray,
-    train: np.ndarray,
-    slide: np.ndarray,
-    noise: Noise,
+    problem: FitProblem,
     candidates: Sequence[str] = SEARCHED,
     max_effects: int = 3,
     explained_rms: float = 1.03,
@@ -199,15 +164,15 @@ def select_effects(
 
     Each round fits every remaining candidate together with the effects accepted so far
     (after the first round only the `shortlist` best of the previous round, and the
-    located candidates where the residual now points at them, `located`).  A time
-    delay whose held samples keep the error is not admissible (`_delay_contradicted`).
+    located candidates where the residual now points at them, `located`).  A fit its
+    candidate's own test contradicts is not admissible (`contradiction`).
     The winner is the simplest admissible fit tied with the lowest BIC (within `BIC_TIE`)
     or the lowest held-out SSE (within `HELD_SSE_TIE` of it and `HELD_TIE` of its
     improvement); it is accepted when
     it lowers the BIC by more than `BIC_TIE` and the held-out SSE by more than 5 %.  The
     search stops when the held-out RMS falls below `explained_rms`.
     """
-    current = fit(p, (), data, idx, train, slide, noise, progress=progress, theta_start=theta_start)
+    current = fit(problem, (), progress=progress, theta_start=theta_start)
     baseline = current
     steps: list[Fit] = []
     rounds: list[list[Fit]] = []
@@ -215,13 +180,12 @@ def select_effects(
     last_try: dict[str, Rejected] = {}
     pool = list(candidates)
     while len(steps) < max_effects and current.held_rms > explained_rms:
-        where = located(p, data, idx, train, current, slide, noise) if any(
-            SPECS[n].located for n in candidates) else set()
-        trials = fit_all(p, [
-            refit_job(p, (*current.names, name), current)
+        where = located(problem, current) if any(CANDIDATES[n].located for n in candidates) else set()
+        trials = fit_all(problem, [
+            refit_job(problem, (*current.names, name), current)
             for name in pool
-            if not _excluded(name, current.names) and SPECS[name].located in (None, *where)],
-            data, idx, train, slide, noise, progress)
+            if not _excluded(name, current.names) and CANDIDATES[name].located in (None, *where)],
+            progress)
         if not trials:
             break
         trials.sort(key=lambda f: f.bic)
@@ -235,8 +199,7 @@ def select_effects(
 
         admissible = []
         for f in trials:
-            why = _delay_contradicted(f, data, idx) if f.names[-1] == "time_delay" else None
-            why = why or _channel_worsened(f, current, train, noise)
+            why = contradiction(f, problem) or _channel_worsened(f, current, problem)
             if why:
                 record(f, why)
             else:
@@ -265,49 +228,43 @@ def select_effects(
         steps.append(best)
         current = best
         pool = [f.names[-1] for f in trials if f is not best][:shortlist]
-        pool += [n for n in candidates if SPECS[n].located and n not in pool]
+        pool += [n for n in candidates if CANDIDATES[n].located and n not in pool]
     if len(steps) >= 2:
-        steps, alternatives = _prune(p, data, idx, train, slide, noise, steps, alternatives, progress)
+        steps, alternatives = _prune(problem, steps, alternatives, progress)
         # rivals: first-round fits that would have been accepted alone
         runners_up = [f.names[-1] for f in rounds[0][:4] if f.bic < baseline.bic - BIC_TIE]
-        steps, alternatives = _swap(p, data, idx, train, slide, noise, steps, alternatives,
-                                    runners_up, progress)
+        steps, alternatives = _swap(problem, steps, alternatives, runners_up, progress)
     chosen = set(steps[-1].names) if steps else set()
     rejected = [r for name, r in last_try.items() if name not in chosen]
     return Selection(baseline, steps, rounds, alternatives, rejected)
 
 
 def refit(
-    p: RobotParams, names: Sequence[str], data: Recording, idx: np.ndarray, train: np.ndarray,
-    slide: np.ndarray, noise: Noise, like: Fit, progress: Callable[[int], None] | None,
+    problem: FitProblem, names: Sequence[str], like: Fit, progress: Callable[[int], None] | None,
 ) -> Fit:
     """Fit `names`, starting from the values `like` has for them (nominal otherwise), its
     registration and its equilibria."""
-    job = refit_job(p, names, like)
-    return fit(p, job.names, data, idx, train, slide, noise, job.start, job.registration,
-               progress=progress, theta_start=job.theta_start)
+    job = refit_job(problem, names, like)
+    return fit(problem, job.names, job.start, job.registration, progress=progress,
+               theta_start=job.theta_start)
 
 
-def refit_job(p: RobotParams, names: Sequence[str], like: Fit, slide: np.ndarray | None = None) -> Job:
+def refit_job(problem: FitProblem, names: Sequence[str], like: Fit, slide: np.ndarray | None = None) -> Job:
     """The `refit` of `names` like `like` as a `Job` (for `fit_all`), with its own `slide`."""
     start = np.concatenate([
-        values_of(like.names, like.values, n) if n in like.names else nominal_values(p, [n])
+        values_of(like.names, like.values, n) if n in like.names else nominal_values(problem.robot, [n])
         for n in names]) if names else np.zeros(0)
     return Job(tuple(names), start, like.registration, like.channels.theta, slide)
 
 
-def chain(
-    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
-    noise: Noise, final: Fit, progress: Callable[[int], None] | None,
-) -> list[Fit]:
+def chain(problem: FitProblem, final: Fit, progress: Callable[[int], None] | None) -> list[Fit]:
     """The nested fits names[:1], names[:2], ... ending in `final` (for the evidence)."""
-    return [*fit_all(p, [refit_job(p, final.names[:i], final) for i in range(1, len(final.names))],
-                     data, idx, train, slide, noise, progress), final]
+    return [*fit_all(problem, [refit_job(problem, final.names[:i], final)
+                               for i in range(1, len(final.names))], progress), final]
 
 
 def _prune(
-    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
-    noise: Noise, steps: list[Fit], alternatives: list[list[str]],
+    problem: FitProblem, steps: list[Fit], alternatives: list[list[str]],
     progress: Callable[[int], None] | None,
 ) -> tuple[list[Fit], list[list[str]]]:
     """Drop an effect that the others made redundant: refit without it and keep the
@@ -319,10 +276,10 @@ def _prune(
     loss = {}
     for k, name in enumerate(final.names):
         keep = tuple(n for n in final.names if n != name)
-        smaller = refit(p, keep, data, idx, train, slide, noise, final, progress)
+        smaller = refit(problem, keep, final, progress)
         if smaller.bic <= final.bic + BIC_TIE:
             alts = [a for i, a in enumerate(alternatives) if i != k]
-            return chain(p, data, idx, train, slide, noise, smaller, progress), alts
+            return chain(problem, smaller, progress), alts
         loss[name] = smaller.bic - final.bic
     order = sorted(final.names, key=lambda n: -loss[n])
     if tuple(order) == final.names:
@@ -331,104 +288,116 @@ def _prune(
     ordered = replace(final, names=tuple(order),
                       values=np.concatenate([values_of(final.names, final.values, n) for n in order]),
                       std=np.concatenate([values_of(final.names, final.std, n) for n in order]))
-    return chain(p, data, idx, train, slide, noise, ordered, progress), [alt_of[n] for n in order]
+    return chain(problem, ordered, progress), [alt_of[n] for n in order]
 
 
 def _swap(
-    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, slide: np.ndarray,
-    noise: Noise, steps: list[Fit], alternatives: list[list[str]], rivals: list[str],
+    problem: FitProblem, steps: list[Fit], alternatives: list[list[str]], rivals: list[str],
     progress: Callable[[int], None] | None,
 ) -> tuple[list[Fit], list[list[str]]]:
     """Replace an accepted effect by a simpler rival (one of the first round's best) when
     the model with the rival is no more than `BIC_TIE` worse: the simplest explanation."""
     final = steps[-1]
+    n_joints = problem.robot.n_joints
     for k, name in enumerate(final.names):
         for rival in rivals:
-            if rival in final.names or (SPECS[rival].size_for(p.n_joints)
-                                        >= SPECS[name].size_for(p.n_joints)):
+            if rival in final.names or (CANDIDATES[rival].size_for(n_joints)
+                                        >= CANDIDATES[name].size_for(n_joints)):
                 continue
             names = tuple(rival if n == name else n for n in final.names)
-            other = refit(p, names, data, idx, train, slide, noise, final, progress)
-            if rival == "time_delay" and _delay_contradicted(other, data, idx):
+            other = refit(problem, names, final, progress)
+            c = CANDIDATES[rival]
+            if c.contradiction is not None and c.contradiction(
+                    values_of(other.names, other.values, rival), other, problem):
                 continue
             if other.bic <= final.bic + BIC_TIE:
                 alts = [list(a) for a in alternatives]
                 alts[k] = sorted({*alts[k], name} - {rival})
-                return chain(p, data, idx, train, slide, noise, other, progress), alts
+                return chain(problem, other, progress), alts
     return steps, alternatives
 
 
-#: the friction laws (SPEC §7 `law`), each with the candidates it fits
-FRICTION_LAWS = {"capstan": ("cable_friction",), "constant": ("cable_friction_constant",),
-                 "both": ("cable_friction", "cable_friction_constant")}
+def laws_of(effect: str) -> dict[str, str]:
+    """The laws of `effect` the diagnosis chooses among (SPEC §7 `law`; its `searched`
+    candidates), each with the candidate that fits it."""
+    return {c.law: c.name for c in CANDIDATES.values()
+            if c.effect == effect and c.law is not None and c.searched}
 
 
-def friction_law(
-    p: RobotParams, data: Recording, idx: np.ndarray, train: np.ndarray, noise: Noise,
-    sel: Selection, slides: dict[str, np.ndarray], progress: Callable[[int], None] | None,
+def choose_law(
+    problem: FitProblem, sel: Selection, slides: dict[str, np.ndarray],
+    progress: Callable[[int], None] | None,
 ) -> tuple[Selection, str]:
-    """The friction law and slide rule of a selection that found friction, decided by the
-    data: the model is refitted with each law (capstan, constant) under each slide rule
-    (`slides`, the first the default).  A law takes another slide rule when that lowers
-    its BIC by more than `BIC_TIE` (same parameters, so the BIC compares SSE); the law of
-    the lower BIC wins, the other is an alternative when within `BIC_TIE` of it (where
-    tensions and loads barely vary the two hysteresis laws look alike: the capstan's grows
-    with the tension and the wrap, the constant one does not).  Both laws together are
-    kept by the rule of every effect added to a model (ΔBIC < -`BIC_TIE`, held-out SSE 5 %
-    lower).  Returns the selection ending in the chosen model and its slide rule."""
+    """The law and slide rule of an effect with several laws (`Candidate.law`: friction's
+    capstan and constant) in a selection that found it, decided by the data: the model is
+    refitted with each law under each slide rule (`slides`, the first the default).  A law
+    takes another slide rule when that lowers its BIC by more than `BIC_TIE` (same
+    parameters, so the BIC compares SSE); the law of the lowest BIC wins, another is an
+    alternative when within `BIC_TIE` of it (where tensions and loads barely vary the two
+    hysteresis laws look alike: the capstan's grows with the tension and the wrap, the
+    constant one does not).  The winner and the best other law together (when the laws
+    are `combinable`) are kept by the rule of every effect added to a model (ΔBIC <
+    -`BIC_TIE`, held-out SSE 5 % lower).  Returns the selection ending in the chosen model
+    and its slide rule."""
     rules = list(slides)
     final = sel.final
-    family = [n for n in final.names if SPECS[n].effect == "cable_friction"]
+    family = [n for n in final.names if CANDIDATES[n].law is not None]
     if not family:
         return sel, rules[0]
+    effect = CANDIDATES[family[0]].effect
+    laws = laws_of(effect)
+    family = [n for n in final.names if CANDIDATES[n].effect == effect]
     k = final.names.index(family[0])
     rest = [n for n in final.names if n not in family]
 
-    def names_of(law: str) -> tuple[str, ...]:
-        return (*rest[:k], *FRICTION_LAWS[law], *rest[k:])
+    def names_of(*chosen: str) -> tuple[str, ...]:
+        return (*rest[:k], *(laws[law] for law in chosen), *rest[k:])
 
-    combos = [(law, rule) for law in ("capstan", "constant") for rule in rules]
+    combos = [(law, rule) for law in laws for rule in rules]
     todo = [c for c in combos if not (names_of(c[0]) == final.names and c[1] == rules[0])]
-    done = dict(zip(todo, fit_all(p, [refit_job(p, names_of(law), final, slides[rule]) for law, rule in todo],
-                                  data, idx, train, slides[rules[0]], noise, progress), strict=True))
+    done = dict(zip(todo, fit_all(problem, [refit_job(problem, names_of(law), final, slides[rule])
+                                            for law, rule in todo], progress), strict=True))
     fits = {c: done.get(c, final) for c in combos}
 
     def rule_of(law: str) -> str:
         other = min(rules[1:], key=lambda r: fits[law, r].bic, default=rules[0])
         return other if fits[law, other].bic < fits[law, rules[0]].bic - BIC_TIE else rules[0]
 
-    by_law = {law: fits[law, rule_of(law)] for law in ("capstan", "constant")}
+    by_law = {law: fits[law, rule_of(law)] for law in laws}
     law = min(by_law, key=lambda name: by_law[name].bic)
-    other = "constant" if law == "capstan" else "capstan"
     chosen, rule = by_law[law], rule_of(law)
-    rejected = [r for r in sel.rejected if r.effect not in FRICTION_LAWS["both"]]
-    tied = by_law[other].bic < chosen.bic + BIC_TIE
+    others = sorted((o for o in laws if o != law), key=lambda o: by_law[o].bic)
+    rejected = [r for r in sel.rejected if r.effect not in laws.values()]
+    tied = [o for o in others if by_law[o].bic < chosen.bic + BIC_TIE]
 
     def reject(name: str, f: Fit, reason: str) -> None:
         rejected.append(Rejected(
             name, len(sel.rounds) + 1, float(f.bic - chosen.bic),
             float(f.sse_held / max(chosen.sse_held, 1e-300) - 1.0), reason))
 
-    if not tied:
-        reject(FRICTION_LAWS[other][0], by_law[other],
-               f"the {other} friction law explains the data worse than the {law} law")
-    names = names_of("both")
-    start = np.concatenate([
-        values_of(by_law[law].names, by_law[law].values, n) if n in by_law[law].names
-        else values_of(by_law[other].names, by_law[other].values, n) for n in names])
-    both = fit(p, names, data, idx, train, slides[rule], noise, start, chosen.registration,
-               progress=progress, theta_start=chosen.channels.theta)
-    if both.bic < chosen.bic - BIC_TIE and both.sse_held < (1 - HELD_GAIN) * chosen.sse_held:
-        chosen, tied = both, False
-    else:
-        reject(FRICTION_LAWS[other][0] + " (with " + FRICTION_LAWS[law][0] + ")", both,
-               "both friction laws together do not explain the data better than one")
+    for other in others:
+        if other not in tied:
+            reject(laws[other], by_law[other], f"the {other} law of {effect} explains the data worse "
+                   f"than the {law} law")
+    other = others[0] if others else None
+    if other is not None and CANDIDATES[laws[law]].combinable:
+        names = names_of(*(o for o in laws if o in (law, other)))
+        start = np.concatenate([
+            values_of(by_law[law].names, by_law[law].values, n) if n in by_law[law].names
+            else values_of(by_law[other].names, by_law[other].values, n) for n in names])
+        both = fit(problem.with_slide(slides[rule]), names, start, chosen.registration,
+                   progress=progress, theta_start=chosen.channels.theta)
+        if both.bic < chosen.bic - BIC_TIE and both.sse_held < (1 - HELD_GAIN) * chosen.sse_held:
+            chosen, tied = both, []
+        else:
+            reject(f"{laws[other]} (with {laws[law]})", both,
+                   f"the {law} and {other} laws of {effect} together do not explain the data "
+                   "better than one")
     if chosen is final:
         return replace(sel, rejected=rejected), rule
-    steps = chain(p, data, idx, train, slides[rule], noise, chosen, progress)
+    steps = chain(problem.with_slide(slides[rule]), chosen, progress)
     alt_of = {s.names[-1]: a for s, a in zip(sel.steps, sel.alternatives, strict=True)}
-    friction_alt = sorted(set(alt_of.get(family[0], [])) - set(FRICTION_LAWS["both"])
-                          | ({FRICTION_LAWS[other][0]} if tied else set()))
-    alternatives = [friction_alt if s.names[-1] == chosen.names[k] else list(alt_of.get(s.names[-1], []))
+    law_alt = sorted(set(alt_of.get(family[0], [])) - set(laws.values()) | {laws[o] for o in tied})
+    alternatives = [law_alt if s.names[-1] == chosen.names[k] else list(alt_of.get(s.names[-1], []))
                     for s in steps]
     return replace(sel, steps=steps, alternatives=alternatives, rejected=rejected), rule

@@ -9,11 +9,11 @@ registry `UNITS`; each other module is one unit (or a few small ones):
 - `joint_stiffness`: uniform or per joint;
 - `inputs`: `force_bias`, `time_delay`, `cable_offset`.
 
-Adding an effect is adding a unit module, registering it here, and its tests.
-The order of registration is the order `hrm diagnose` tries the candidates.
+Adding an effect is adding a unit module, registering it here, and its tests; its fit
+candidates are the diagnosis' (`solver.diagnosis.candidates`).
 """
 
-from .base import UNITS, Candidate, Change, CompiledForm, Effect, Effects, SpanLaw, register, unit_of_key
+from .base import UNITS, CompiledForm, Effect, Effects, SpanLaw, register, unit_of_key
 from .friction import (
     FORCE_LAWS,
     FRICTION,
@@ -48,16 +48,11 @@ for _unit in (FRICTION, GRAVITY, CABLE_STIFFNESS, PRETENSION, HOLE_RADIUS, JOINT
 NOMINAL = Effects()
 
 
-def candidates() -> dict[str, Candidate]:
-    """Every fit candidate of the registered units, by name, in registration order."""
-    return {c.name: c for unit in UNITS for c in unit.candidates()}
-
-
 __all__ = [
     "FORCE_LAWS", "G0", "LAWS", "NOMINAL", "SLIDE_RULES", "SLIP_LENGTH", "UNITS", "WRAP_SMOOTHING",
     "ZERO_MEAN_OFFSETS",
-    "CableFriction", "Candidate", "Change", "CompiledForm", "Effect", "Effects", "FrictionState", "SpanLaw",
-    "advance_slide", "candidates", "coulomb_shares", "entry_slide", "friction_factors", "friction_law",
+    "CableFriction", "CompiledForm", "Effect", "Effects", "FrictionState", "SpanLaw",
+    "advance_slide", "coulomb_shares", "entry_slide", "friction_factors", "friction_law",
     "gravity_from_weights",
     "hole_count", "hole_hauls", "hole_paths", "lumped_friction_shift", "new_slide_state", "offsets_of",
     "register", "slide_after",

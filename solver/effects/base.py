@@ -15,9 +15,10 @@ A unit (`Effect`) owns everything about its effect:
 - its state, when it has one (`new_state`, `advance`, `settle`): kept in a per-tick
   state object beside the immutable model (`solver.model.State`), never in the solver;
 - what the compiled tick can take of it (`compiled_form`: a uniform joint spring, a
-  tension factor along the cables; None: the numpy tick runs the model);
-- its fit candidates (`candidates`): parameters, bounds, finite-difference steps, how
-  fitted values change the robot and the effects, and the SPEC §7 report names.
+  tension factor along the cables; None: the numpy tick runs the model).
+
+How the diagnosis fits a unit (parameters, bounds, the SPEC §7 report) is the
+diagnosis' own: `solver.diagnosis.candidates`.
 
 `Effects` is the immutable set of effect values a model runs (what a model file's
 `[effects]` table holds), keyed by the units' keys; `UNITS` lists the registered units.
@@ -26,8 +27,7 @@ See docs/solver.md, "How to write an effect unit".
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -36,19 +36,6 @@ from ..params import RobotParams
 
 if TYPE_CHECKING:
     from ..geometry import Geometry
-
-
-@dataclass
-class Change:
-    """What a set of fitted parameters does: SPEC §1 changes of the robot file and values
-    of `[effects]` keys, built up candidate by candidate."""
-
-    robot: dict[str, Any] = field(default_factory=dict)
-    effects: dict[str, Any] = field(default_factory=dict)
-
-    def add(self, key: str, value: np.ndarray) -> None:
-        """Add a vector to an `[effects]` value (two candidates acting on one input)."""
-        self.effects[key] = np.asarray(self.effects.get(key, 0.0), dtype=float) + value
 
 
 @dataclass(frozen=True)
@@ -80,70 +67,6 @@ class CompiledForm:
     joint_spring: float = 0.0
     tension_factor: bool = False
     tension_offset: bool = False
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """One way to fit a unit: parameters π (SI), their labels, finite-difference steps and
-    lower bounds; `realise(π, p, change)` says what they do to robot file `p`;
-    `physical(π, p, change)` the same for the model that is served (default `realise`);
-    `report(π, std)` gives the SPEC §7 parameters; `dof` counts the physical degrees of
-    freedom for the BIC (default: the parameters).  `per_joint`: labels, steps and bounds
-    are one joint's, repeated n times.  `searched`: tried by default by `hrm diagnose`;
-    `located`: tried only where the current model's residual points at one part, "cable"
-    (one cable's tension off, the common mode removed) or "joint" (the markers diverging
-    after one joint), see `solver.diagnosis.select.located`."""
-
-    name: str
-    effect: str
-    labels: tuple[str, ...]
-    steps: tuple[float, ...]
-    lower: tuple[float, ...]
-    meaning: str
-    realise: Callable[[np.ndarray, RobotParams, Change], None]
-    nominal: Callable[[RobotParams], np.ndarray] | None = None
-    report: Callable[[np.ndarray, np.ndarray], dict[str, Any]] | None = None
-    physical: Callable[[np.ndarray, RobotParams, Change], None] | None = None
-    dof: int | None = None
-    per_joint: bool = False
-    searched: bool = True
-    located: str | None = None
-
-    @property
-    def size(self) -> int:
-        """Number of parameters (per joint when `per_joint`)."""
-        return len(self.labels)
-
-    def size_for(self, n_joints: int) -> int:
-        """Number of parameters for a robot of `n_joints` joints."""
-        return self.size * (n_joints if self.per_joint else 1)
-
-    def steps_for(self, n_joints: int) -> np.ndarray:
-        """Finite-difference steps of the parameters."""
-        return np.tile(self.steps, n_joints if self.per_joint else 1)
-
-    def lower_for(self, n_joints: int) -> np.ndarray:
-        """Lower bounds of the parameters."""
-        return np.tile(self.lower, n_joints if self.per_joint else 1)
-
-    def nominal_for(self, p: RobotParams) -> np.ndarray:
-        """Parameters at which the model is the robot file `p`."""
-        if self.nominal is not None:
-            return np.asarray(self.nominal(p), dtype=float)
-        return np.zeros(self.size_for(p.n_joints))
-
-    def parameters(self, values: np.ndarray, std: np.ndarray) -> dict[str, Any]:
-        """SPEC §7 parameters with `<name>_std` uncertainties."""
-        if self.report is not None:
-            return self.report(values, std)
-        label = self.labels[0]
-        if self.size == 1 and not self.per_joint:
-            return {label: float(values[0]), f"{label}_std": float(std[0])}
-        return {label: values.tolist(), f"{label}_std": std.tolist()}
-
-    def degrees_of_freedom(self, size: int) -> int:
-        """Physical degrees of freedom of `size` fitted parameters."""
-        return size if self.dof is None else self.dof
 
 
 class Effect:
@@ -236,10 +159,6 @@ class Effect:
         """An independent copy of `state` (what a snapshot of the tick holds)."""
         return state
 
-    # -- fitting ---------------------------------------------------------------------------
-    def candidates(self) -> tuple[Candidate, ...]:
-        """The ways `hrm diagnose` can fit this unit."""
-        return ()
 
 
 def _non_negative(key: str, value: Any) -> float:
@@ -264,7 +183,7 @@ def finite_vector(key: str, value: Any, size: int) -> tuple[float, ...]:
     return vec
 
 
-#: the registered units, in the order `hrm diagnose` tries their candidates
+#: the registered units
 UNITS: list[Effect] = []
 
 

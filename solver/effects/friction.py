@@ -55,7 +55,7 @@ import numpy as np
 
 from ..cables import span_lengths
 from ..params import RobotParams
-from .base import Candidate, Change, CompiledForm, Effect, Effects, SpanLaw
+from .base import CompiledForm, Effect, Effects, SpanLaw
 
 if TYPE_CHECKING:
     from ..geometry import Geometry
@@ -320,35 +320,6 @@ class CableFriction(Effect):
 
     def copy_state(self, state: FrictionState) -> FrictionState:
         return state.copy()
-
-    # -- fitting ---------------------------------------------------------------------------
-    def candidates(self) -> tuple[Candidate, ...]:
-        def mu(v: np.ndarray, p: RobotParams, change: Change) -> None:
-            change.effects["cable_friction"] = max(float(v[0]), 0.0)
-
-        def force(v: np.ndarray, p: RobotParams, change: Change) -> None:
-            change.effects["cable_friction_force"] = max(float(v[0]), 0.0)
-
-        def lumped(v: np.ndarray, p: RobotParams, change: Change) -> None:
-            force(v, p, change)
-            change.effects["cable_friction_law"] = "lumped"
-
-        return (
-            Candidate("cable_friction", self.name, ("mu",), (1e-4,), (0.0,),
-                      "capstan friction at the holes (hauling and paying out differ)", mu,
-                      report=lambda v, s: {"mu": float(v[0]), "mu_std": float(s[0]), "law": "capstan"}),
-            Candidate("cable_friction_constant", self.name, ("friction_force",), (1e-4,), (0.0,),
-                      "a constant (Coulomb) friction force per cable at the holes (hauling and "
-                      "paying out differ by a fixed force)", force,
-                      report=lambda v, s: {"friction_force": float(v[0]),
-                                           "friction_force_std": float(s[0]), "law": "constant"}),
-            Candidate("cable_friction_lumped", self.name, ("friction_force",), (1e-4,), (0.0,),
-                      "a friction force per cable at its entry, on its whole length (the robot sees "
-                      "the cable's spring tension minus f hauling in, plus f paying out)", lumped,
-                      report=lambda v, s: {"friction_force": float(v[0]),
-                                           "friction_force_std": float(s[0]), "law": "lumped"},
-                      searched=False),
-        )
 
 
 FRICTION = CableFriction()

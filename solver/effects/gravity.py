@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..params import RobotParams
-from .base import Candidate, Change, Effect
+from .base import Effect
 
 #: standard gravity (m/s²): the magnitude of the unknown gravity vector.
 G0 = 9.81
@@ -37,25 +36,6 @@ class Gravity(Effect):
     """Masses under gravity, direction unknown."""
 
     name = "gravity"
-
-    def candidates(self) -> tuple[Candidate, ...]:
-        def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
-            change.add("force_bias", -v[:3])  # the tip weight is a tip force: F_read - b
-            if np.any(v[3:]):
-                change.robot.update(gravity=tuple(v[3:]), segment_mass=1.0, tip_mass=0.0)
-
-        def physical(v: np.ndarray, p: RobotParams, change: Change) -> None:
-            g = gravity_from_weights(v)
-            change.robot.update(gravity=tuple(g["gravity"]), tip_mass=g["tip_mass"],
-                                segment_mass=g["segment_mass"])
-
-        def report(v: np.ndarray, s: np.ndarray) -> dict[str, object]:
-            return gravity_from_weights(v) | {"weights_std": s.tolist()}
-
-        return (Candidate("gravity", self.name,
-                          ("w_tip_x", "w_tip_y", "w_tip_z", "w_seg_x", "w_seg_y", "w_seg_z"),
-                          (1e-4,) * 6, (-np.inf,) * 6, "segment and tip masses under gravity",
-                          realise, report=report, physical=physical, dof=4),)
 
 
 GRAVITY = Gravity()

@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..params import RobotParams
-from .base import Candidate, Change, Effect, Effects, finite_vector
+from .base import Effect, Effects, finite_vector
 
 #: an orthonormal basis (4, 3) of cable offsets with zero mean (orthogonal to (1,1,1,1))
 ZERO_MEAN_OFFSETS = np.linalg.qr(np.vstack([np.ones(4), np.eye(4)[:3]]).T)[0][:, 1:]
@@ -43,21 +43,6 @@ class CableOffset(Effect):
     ) -> tuple[np.ndarray, np.ndarray]:
         return L + np.asarray(values.cable_offset), F
 
-    def candidates(self) -> tuple[Candidate, ...]:
-        def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
-            change.add("cable_offset", offsets_of(v))
-
-        def report(v: np.ndarray, s: np.ndarray) -> dict[str, Any]:
-            # std of o = B·c is √diag(B·diag(s²)·Bᵀ) (the coordinates' covariance taken diagonal)
-            std = np.sqrt((ZERO_MEAN_OFFSETS**2) @ (s**2))
-            return {"cable_offset": offsets_of(v).tolist(), "cable_offset_std": std.tolist(),
-                    "common_mode": "in pretension"}
-
-        return (Candidate("cable_offset", self.name, ("offset_a", "offset_b", "offset_c"),
-                          (1e-7,) * 3, (-np.inf,) * 3,
-                          "actuator zeroing errors that differ between the cables", realise,
-                          report=report, located="cable"),)
-
 
 class ForceBias(Effect):
     """A constant offset of the tip force sensor."""
@@ -74,28 +59,12 @@ class ForceBias(Effect):
     ) -> tuple[np.ndarray, np.ndarray]:
         return L, F - np.asarray(values.force_bias)
 
-    def candidates(self) -> tuple[Candidate, ...]:
-        def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
-            change.add("force_bias", v)
-
-        return (Candidate("force_bias", self.name, ("force_bias_x", "force_bias_y", "force_bias_z"),
-                          (1e-4,) * 3, (-np.inf,) * 3, "a constant offset of the force sensor",
-                          realise,
-                          report=lambda v, s: {"force_bias": v.tolist(), "force_bias_std": s.tolist()}),)
-
 
 class TimeDelay(Effect):
     """Measurements lagging the commands (applied where a recording is replayed)."""
 
     name = "time_delay"
     keys: ClassVar[dict[str, Any]] = {"time_delay": 0.0}
-
-    def candidates(self) -> tuple[Candidate, ...]:
-        def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
-            change.effects["time_delay"] = max(float(v[0]), 0.0)
-
-        return (Candidate("time_delay", self.name, ("time_delay",), (1e-4,), (0.0,),
-                          "measurements lagging the commands", realise),)
 
 
 FORCE_BIAS = ForceBias()

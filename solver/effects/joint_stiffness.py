@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from ..params import RobotParams
-from .base import Candidate, Change, CompiledForm, Effect, Effects, _non_negative
+from .base import CompiledForm, Effect, Effects, _non_negative
 
 if TYPE_CHECKING:
     from ..geometry import Geometry
@@ -62,21 +62,6 @@ class JointStiffness(Effect):
         """One κ for every joint is the kernels' joint spring; one per joint is not compiled."""
         kappa = values.joint_stiffness
         return None if isinstance(kappa, tuple) else CompiledForm(joint_spring=float(kappa))
-
-    def candidates(self) -> tuple[Candidate, ...]:
-        def realise(v: np.ndarray, p: RobotParams, change: Change) -> None:
-            change.add("joint_stiffness", np.maximum(v, 0.0) if v.size > 1 else max(float(v[0]), 0.0))
-
-        def per_joint(v: np.ndarray, s: np.ndarray) -> dict[str, Any]:
-            return {"joint_stiffness": v.tolist(), "joint_stiffness_std": s.tolist()}
-
-        return (
-            Candidate("joint_stiffness", self.name, ("joint_stiffness",), (1e-6,), (0.0,),
-                      "a restoring moment at every joint", realise),
-            Candidate("joint_stiffness_per_joint", self.name, ("joint_stiffness",), (1e-6,), (0.0,),
-                      "a restoring moment at every joint, its own at each", realise,
-                      report=per_joint, per_joint=True, located="joint"),
-        )
 
 
 JOINT_STIFFNESS = JointStiffness()

@@ -1,10 +1,11 @@
-"""Fitting physical effects to a recording and choosing among them (SPEC §7 names).
+"""One replay of a recording through a model with fitted effects, and its parameter
+sensitivities.
 
 A *model* is the robot file plus a set of effects, each a real term of the statics
-with a few parameters π (SI units).  For one value of π the recording is replayed by
-continuation: every sample's equilibrium M(θ; L, F, π) = 0 is solved by a projected
-Newton iteration warm-started from the previous sample.  At the equilibrium the
-implicit function theorem gives the parameter sensitivity
+with a few parameters π (SI units; `parameters`).  For one value of π the recording is
+replayed by continuation: every sample's equilibrium M(θ; L, F, π) = 0 is solved by a
+projected Newton iteration warm-started from the previous sample.  At the equilibrium
+the implicit function theorem gives the parameter sensitivity
 
     dθ*/dπ = -K_ff⁻¹ · ∂M_f/∂π      (free joints f; joints resting on a limit stay put)
 
@@ -13,9 +14,6 @@ tensions k·∂l/∂θ·dθ*/dπ + ∂T/∂π), so one replay gives the residual
 Jacobian and a Levenberg-Marquardt step on π costs one pass.  ∂M/∂π and ∂T/∂π come
 from finite differences of the cheap per-input part of the statics
 (`statics.combine_terms`), never from a second copy of the physics.
-
-The rest of the diagnosis (noise, outliers, registration, fits, selection, location)
-is `solver.diagnosis`, one module per step.
 """
 
 from __future__ import annotations
@@ -25,24 +23,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernels
-from .effects import (
-    SLIDE_RULES,
-    SLIP_LENGTH,
-    Candidate,
-    Change,
-    Effects,
-    advance_slide,
-    candidates,
-    new_slide_state,
-    unit_of_key,
-)
-from .kinematics import cross
-from .model import Model, State
-from .params import RobotParams
-from .recording import Recording
-from .sqp import Estimator, joints_on_stops, moment_residual
-from .statics import (
+from .. import kernels
+from ..effects import SLIDE_RULES, SLIP_LENGTH, advance_slide, new_slide_state, unit_of_key
+from ..kinematics import cross
+from ..model import Model, State
+from ..params import RobotParams
+from ..recording import Recording
+from ..sqp import Estimator, joints_on_stops, moment_residual
+from ..statics import (
     Geometry,
     StaticsTerms,
     combine_terms,
@@ -51,6 +39,7 @@ from .statics import (
     shares_geometry,
     with_stiffness_terms,
 )
+from .parameters import CANDIDATES, build
 
 #: moment tolerance of the continuation solves (N·m).
 MOMENT_TOLERANCE = 1e-10
@@ -84,87 +73,8 @@ def slide_directions(
     return out
 
 
-# ---------------------------------------------------------------------------------------
-# effects as parameterised changes of the model: the registered units' fit candidates
-# ---------------------------------------------------------------------------------------
-#: every fit candidate of the registered effect units (`solver.effects`), by name
-SPECS: dict[str, Candidate] = candidates()
-#: the candidates `hrm diagnose` tries by default, in the registry's order
-EFFECT_NAMES = tuple(name for name, c in SPECS.items() if c.searched)
 
 
-def sizes_of(names: Sequence[str], total: int) -> list[int]:
-    """Parameter count of each of `names` in a vector of `total` values (a per-joint
-    candidate takes what the others leave)."""
-    fixed = [0 if SPECS[n].per_joint else SPECS[n].size for n in names]
-    rest = total - sum(fixed)
-    return [rest if SPECS[n].per_joint else f for n, f in zip(names, fixed, strict=True)]
-
-
-def nominal_values(p: RobotParams, names: Sequence[str]) -> np.ndarray:
-    """Parameter vector π of effects `names` at which the model is the robot file `p`."""
-    return np.concatenate([SPECS[n].nominal_for(p) for n in names]) if names else np.zeros(0)
-
-
-def lower_bounds(p: RobotParams, names: Sequence[str]) -> np.ndarray:
-    """Lower bounds of π."""
-    return np.concatenate([SPECS[n].lower_for(p.n_joints) for n in names]) if names else np.zeros(0)
-
-
-def _change(p: RobotParams, names: Sequence[str], values: np.ndarray, physical: bool) -> Model:
-    change = Change()
-    i = 0
-    for name, size in zip(names, sizes_of(names, values.size), strict=True):
-        c = SPECS[name]
-        realise = c.physical if physical and c.physical is not None else c.realise
-        realise(values[i:i + size], p, change)
-        i += size
-    q = p.replace(**change.robot) if change.robot else p
-    return Model(q, Effects(**change.effects))
-
-
-def build(p: RobotParams, names: Sequence[str], values: np.ndarray) -> Model:
-    """The model of robot `p` with effects `names` at parameters `values`, as fitted (gravity
-    as weights: a segment weight and a tip force)."""
-    return _change(p, names, values, physical=False)
-
-
-def physical_model(p: RobotParams, names: Sequence[str], values: np.ndarray) -> tuple[RobotParams, Effects]:
-    """The fitted model as a robot file and `Effects` (what `hrm serve --model` runs).
-
-    Gravity becomes SPEC §1 gravity and masses; a time delay is kept in `Effects` (the
-    live estimator cannot undo it, a replay can).
-    """
-    model = _change(p, names, values, physical=True)
-    return model.params, model.effects
-
-
-def values_of(names: Sequence[str], values: np.ndarray, name: str) -> np.ndarray:
-    """The slice of π that belongs to effect `name`."""
-    i = 0
-    for n, size in zip(names, sizes_of(names, values.size), strict=True):
-        if n == name:
-            return values[i:i + size]
-        i += size
-    raise KeyError(name)
-
-
-def uses_friction(names: Sequence[str]) -> bool:
-    """True when one of the candidates `names` is a law of cable friction (which needs the
-    slide rule chosen)."""
-    return any(SPECS[n].effect == "cable_friction" for n in names)
-
-
-def report_parameters(
-    names: Sequence[str], values: np.ndarray, std: np.ndarray, name: str
-) -> dict[str, object]:
-    """SPEC §7 parameters of effect `name` fitted among `names`, with `<name>_std`."""
-    return SPECS[name].parameters(values_of(names, values, name), values_of(names, std, name))
-
-
-# ---------------------------------------------------------------------------------------
-# one replay of the recording
-# ---------------------------------------------------------------------------------------
 def configurations(p: RobotParams) -> Callable[[np.ndarray], Geometry]:
     """`statics.configuration_terms` of robot `p` at θ, compiled where the kernels run (the
     result is then valid until the next call)."""
@@ -306,7 +216,7 @@ def replay(
     # in joint terms alone (then only those are differenced)
     bumped: list[tuple[Model, State, np.ndarray, np.ndarray, float, bool, bool]] = []
     if jacobian:
-        steps = np.concatenate([SPECS[nm].steps_for(p.n_joints) for nm in names])
+        steps = np.concatenate([CANDIDATES[nm].steps_for(p.n_joints) for nm in names])
         for a in range(P):
             v2 = values.copy()
             v2[a] += steps[a]
