@@ -217,7 +217,7 @@ def advance_slide(
     """Follow command L (4,) m: the slides after the move from the last command, by rule
     `rule` (`SLIDE_RULES`) and slip length `slip` (m); the "holes" rule reads robot `p` and
     `free` = (θ (n,) rad, tensions (4,) N), the equilibrium without friction for L.  The
-    live estimator and the diagnosis' replay (`identify.slide_directions`) both step this,
+    live estimator and the diagnosis' replay (`diagnosis.replay.slide_directions`) both step this,
     one command at a time."""
     path = None
     if rule == "holes":
