@@ -4,6 +4,9 @@ fitted alone or together; all follow the cables' slide (`cable_friction_slide`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 
 from ...effects import FRICTION
@@ -19,30 +22,27 @@ def _force(v: np.ndarray, p: RobotParams, change: Change) -> None:
     change.effects["cable_friction_force"] = max(float(v[0]), 0.0)
 
 
-CAPSTAN = Candidate(
-    "cable_friction", FRICTION.name, ("mu",), (1e-4,), (0.0,),
-    "capstan friction at the holes (hauling and paying out differ)", _mu,
-    report=lambda v, s: {"mu": float(v[0]), "mu_std": float(s[0]), "law": "capstan"},
-    law="capstan", combinable=True, slide_key="cable_friction_slide")
-CONSTANT = Candidate(
-    "cable_friction_constant", FRICTION.name, ("friction_force",), (1e-4,), (0.0,),
-    "a constant (Coulomb) friction force per cable at the holes (hauling and paying out differ "
-    "by a fixed force)", _force,
-    report=lambda v, s: {"friction_force": float(v[0]), "friction_force_std": float(s[0]),
-                         "law": "constant"},
-    law="constant", combinable=True, slide_key="cable_friction_slide")
-
 def _lumped(v: np.ndarray, p: RobotParams, change: Change) -> None:
     _force(v, p, change)
     change.effects["cable_friction_law"] = "lumped"
 
 
-LUMPED = Candidate(
-    "cable_friction_lumped", FRICTION.name, ("friction_force",), (1e-4,), (0.0,),
-    "a friction force per cable at its entry, on its whole length (the robot sees the cable's "
-    "spring tension minus f hauling in, plus f paying out)", _lumped,
-    report=lambda v, s: {"friction_force": float(v[0]), "friction_force_std": float(s[0]),
-                         "law": "lumped"},
-    searched=False, law="lumped", combinable=True, slide_key="cable_friction_slide")
+def _law(name: str, law: str, label: str, meaning: str,
+         realise: Callable[[np.ndarray, RobotParams, Change], None], **more: Any) -> Candidate:
+    """The candidate of one friction law, of one parameter `label` (reported with `law`)."""
+    return Candidate(
+        name, FRICTION.name, (label,), (1e-4,), (0.0,), meaning, realise,
+        report=lambda v, s: {label: float(v[0]), f"{label}_std": float(s[0]), "law": law},
+        law=law, combinable=True, slide_key="cable_friction_slide", **more)
+
+
+CAPSTAN = _law("cable_friction", "capstan", "mu",
+               "capstan friction at the holes (hauling and paying out differ)", _mu)
+CONSTANT = _law("cable_friction_constant", "constant", "friction_force",
+                "a constant (Coulomb) friction force per cable at the holes (hauling and paying "
+                "out differ by a fixed force)", _force)
+LUMPED = _law("cable_friction_lumped", "lumped", "friction_force",
+              "a friction force per cable at its entry, on its whole length (the robot sees the "
+              "cable's spring tension minus f hauling in, plus f paying out)", _lumped, searched=False)
 
 CANDIDATES = (CAPSTAN, CONSTANT, LUMPED)
