@@ -31,8 +31,6 @@ INPUTS = REQUIRED[:8]
 #: take ~10 s on a 2-core machine, docs/benchmarks.md), so 500,000 rows (8 min at 1 kHz)
 #: are already an hour's work
 MAX_ROWS = 500_000
-TOO_LONG = (f"hrm reads at most {MAX_ROWS:,} rows (a diagnosis replays every row once per "
-            "model it tries); cut the recording to the minutes of interest or decimate it")
 #: bytes a cell may take in a file accepted before reading (a generous bound: %.17g and a comma)
 MAX_CELL_BYTES = 32
 #: rows parsed into one array at a time (the parser holds at most this many as Python floats)
@@ -58,6 +56,11 @@ def _cell(path: str | Path, row: int, column: str, text: str) -> float:
         raise ValueError(f"{path}: data row {row} (line {row + 2}), column {column}: "
                          f"{text!r} is not finite")
     return v
+
+
+def _too_long() -> str:
+    return (f"hrm reads at most {MAX_ROWS:,} rows (a diagnosis replays every row once per "
+            "model it tries); cut the recording to the minutes of interest or decimate it")
 
 
 def _lines(fh, path: str | Path, size: int, progress: bool):
@@ -101,8 +104,8 @@ def read_recording(path: str | Path, progress: bool = False) -> Recording:
                              f"{', '.join(REQUIRED)}, then optional T_*, m*_*)")
         if size > MAX_ROWS * len(header) * MAX_CELL_BYTES:
             raise ValueError(
-                f"{path}: {size / 1e6:.0f} MB, more than {MAX_ROWS:,} rows of its {len(header)} "
-                f"columns can take: {TOO_LONG}")
+                f"{path}: {size / 1e6:.1f} MB, more than {MAX_ROWS:,} rows of its {len(header)} "
+                f"columns can take: {_too_long()}")
         blocks: list[np.ndarray] = []
         values: list[list[float]] = []
         row = -1
@@ -118,7 +121,7 @@ def read_recording(path: str | Path, progress: bool = False) -> Recording:
                     blocks.append(np.asarray(values, dtype=float))
                     values = []
                     if len(blocks) * BLOCK_ROWS > MAX_ROWS:
-                        raise ValueError(f"{path}: more than {MAX_ROWS:,} rows: {TOO_LONG}")
+                        raise ValueError(f"{path}: more than {MAX_ROWS:,} rows: {_too_long()}")
         except UnicodeDecodeError as exc:
             raise ValueError(f"{path}: data row {row + 1} is not text (UTF-8): {exc.reason}") from None
         except csv.Error as exc:

@@ -114,6 +114,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.speed >= 0:
+        raise ValueError(f"--speed must be >= 0 (1 = as recorded, 0 = as fast as possible), got {args.speed}")
+    if args.rate is not None and not args.rate > 0:
+        raise ValueError(f"--rate must be a positive rate (Hz), got {args.rate}")
     events = None
     if is_bag(args.file):
         from clients import bag  # rosbags only when there is a bag to read

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -41,16 +42,28 @@ class ZenohOptions:
 
     def build(self) -> zenoh.Config:
         """The zenoh.Config: the file (if any), then these options on top."""
-        conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        conf = zenoh.Config()
+        if self.config_file:
+            if not Path(self.config_file).is_file():
+                raise ValueError(f"{self.config_file}: no such file (--zenoh-config wants a Zenoh "
+                                 "JSON5 configuration file)")
+            try:
+                conf = zenoh.Config.from_file(self.config_file)
+            except zenoh.ZError as exc:
+                raise ValueError(f"{self.config_file}: not a valid Zenoh JSON5 configuration: "
+                                 f"{_zenoh_reason(exc)}") from None
         if self.mode is not None:
             if self.mode not in MODES:
                 raise ValueError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
             conf.insert_json5("mode", json.dumps(self.mode))
-        if self.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        if self.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-            # reconnect quickly when the other side restarts (defaults: 1 s .. 4 s)
+        for option, endpoints in (("listen", self.listen), ("connect", self.connect)):
+            if endpoints:
+                try:
+                    conf.insert_json5(f"{option}/endpoints", json.dumps(list(endpoints)))
+                except zenoh.ZError as exc:
+                    raise ValueError(f"--{option} {' '.join(endpoints)}: {_zenoh_reason(exc)} "
+                                     "(e.g. tcp/127.0.0.1:7447)") from None
+        if self.connect:  # reconnect quickly when the other side restarts (defaults: 1 s .. 4 s)
             conf.insert_json5("connect/retry", json.dumps(
                 {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}))
         if self.config_file is None or self.multicast:
@@ -70,8 +83,21 @@ class ZenohOptions:
         return DEFAULT_LEASE if self.config_file is None else None
 
     def open(self) -> zenoh.Session:
-        """Open a session with this configuration."""
-        return zenoh.open(self.build())
+        """Open a session with this configuration; ValueError saying why it cannot be (a bad
+        endpoint, a port taken, nothing to connect to)."""
+        conf = self.build()
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            raise ValueError(f"cannot open the Zenoh session (mode {self.mode}, listen "
+                             f"{list(self.listen)}, connect {list(self.connect)}): "
+                             f"{_zenoh_reason(exc)}") from None
+
+
+def _zenoh_reason(exc: zenoh.ZError) -> str:
+    """A Zenoh error's text without the Rust source locations and wrappers around it."""
+    text = str(exc).split(" at /")[0].strip()
+    return text.split('msg: "', 1)[-1]
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:

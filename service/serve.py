@@ -14,8 +14,6 @@ import threading
 from types import FrameType
 from typing import Any
 
-import zenoh
-
 from solver.model_file import load_measurement, load_model
 
 from . import realtime
@@ -177,11 +175,9 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGHUP, lambda signum, frame: hup.set())
     try:
         service.start()
-    except zenoh.ZError as exc:  # a port taken, a router not there: said, no traceback
+    except ValueError:  # the session cannot open (a port taken, no router): said, no traceback
         service.close()
-        z = service.config.zenoh
-        raise ValueError(f"cannot open the Zenoh session (listen {list(z.listen)}, connect "
-                         f"{list(z.connect)}): {str(exc).split('  at ')[0]}") from None
+        raise
     if service.realtime is not None:
         print(service.realtime.summary(), flush=True)
     z = service.config.zenoh

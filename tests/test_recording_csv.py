@@ -83,3 +83,26 @@ def test_gaps_are_kept_and_rows_without_inputs_skipped(tmp_path: Path) -> None:
     assert np.isnan(r.markers[5, 1]).all() and np.isfinite(r.markers[5, 0]).all()
     assert np.isnan(r.T[7, 2]) and np.isfinite(r.T[7, [0, 1, 3]]).all()
     np.testing.assert_array_equal(r.L[8], L[9])
+
+
+def test_a_recording_too_long_to_diagnose_is_refused(tmp_path, monkeypatch):
+    """Up front from its size when it cannot fit MAX_ROWS rows of its columns, else at the
+    row that passes the limit while streaming; a file within the limit reads in blocks."""
+    import clients.recording as rec_mod
+
+    monkeypatch.setattr(rec_mod, "MAX_ROWS", 100)
+    monkeypatch.setattr(rec_mod, "BLOCK_ROWS", 16)
+    header = ",".join(rec_mod.REQUIRED) + "\n"
+    big = tmp_path / "big.csv"  # 1,000 rows of long numbers: larger than 100 rows can be
+    big.write_text(header + "".join(f"{k * 0.001!r}," + ",".join(["0.123456789012"] * 10) + "\n"
+                                    for k in range(1000)))
+    with pytest.raises(ValueError, match=r"big.csv: 0.2 MB, more than 100 rows of its 11 columns"):
+        read_recording(big)
+    small_cells = tmp_path / "long.csv"  # short cells: within the size bound, too many rows
+    small_cells.write_text(header + "".join(f"{k}," + ",".join(["0"] * 10) + "\n" for k in range(1000)))
+    with pytest.raises(ValueError, match="more than 100 rows: hrm reads at most 100 rows"):
+        read_recording(small_cells)
+    ok = tmp_path / "ok.csv"
+    ok.write_text(header + "".join(f"{k}," + ",".join(["0"] * 10) + "\n" for k in range(90)))
+    r = read_recording(ok)
+    assert len(r) == 90 and r.t[-1] == 89 and list(r.rows) == list(range(90))

@@ -100,7 +100,7 @@ def test_only_authenticated_clients_reach_the_estimator(secure, service_factory)
                      ZenohOptions(mode="client", connect=(ep.replace("tls/", "tcp/"),),
                                   config_file="robot.json5")]
         for opts in intruders:
-            with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            with pytest.raises(ValueError, match="Unable to connect"):
                 opts.open()
 
         # authenticated but not allowed: the viewer commands, the robot spoofs an estimate
@@ -350,7 +350,7 @@ def test_mtls_client_without_certificate_is_refused(mtls) -> None:
     """robot.json5 without its certificate: refused by the mTLS router, accepted by plain TLS."""
     tmp, ep = mtls
     rewrite(tmp, "robot", "nocert", drop=("enable_mtls", "connect_certificate", "connect_private_key"))
-    with pytest.raises(zenoh.ZError, match=REFUSED):
+    with pytest.raises(ValueError, match=REFUSED):
         role("nocert", ep).open()
     # the same client is fine where client certificates are not required: the refusal is mTLS's
     router, plain_ep = tls_only_router(tmp)
@@ -366,7 +366,7 @@ def test_mtls_certificate_of_another_ca_is_refused(mtls) -> None:
     make_certs(tmp / "rogue")
     rewrite(tmp, "robot", "rogue", replace=("certs/robot.", "rogue/robot."))
     assert (tmp / "rogue" / "ca.pem").read_bytes() != (tmp / "certs" / "ca.pem").read_bytes()
-    with pytest.raises(zenoh.ZError, match=REFUSED):
+    with pytest.raises(ValueError, match=REFUSED):
         role("rogue", ep).open()
     router, plain_ep = tls_only_router(tmp)
     try:
