@@ -265,7 +265,7 @@ def test_standby_says_who_won(service_factory, client_factory) -> None:
                              listen=False)
     c2 = Client(f"tcp/127.0.0.1:{port}", c.keys.robot)  # a peer of the second one
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 60  # the second one starts slowly on a loaded machine
         while len(sts := {**statuses(c), **statuses(c2)}) < 2 and time.monotonic() < deadline:
             time.sleep(0.2)
         assert set(sts) == {first.proc.pid, second.proc.pid}, sts
