@@ -515,7 +515,10 @@ class Service:
             path = None if name is None else self.model_files.path_of(name)
             reply = {"ok": True, **self.reload(path)}
         except (ValueError, TypeError, OSError) as exc:
-            reply = {"ok": False, "error": str(exc)}
+            slot = self.slot
+            reply = {"ok": False, "model": slot.model_name, "model_path": slot.model_path,
+                     "error": f"{exc}; the running model ({slot.model_name}, "
+                              f"{slot.model_path or 'the default robot'}) is kept"}
         query.reply(key, schema.encode_map(reply))
 
     def reload(self, path: str | None = None) -> dict[str, Any]:

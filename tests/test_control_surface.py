@@ -195,6 +195,11 @@ def test_reload_opens_only_the_models_it_was_given(served) -> None:
         rep = query(c.session, c.keys.reload, {"model": bad}, 10)
         assert not rep["ok"] and "not allowed" in rep["error"] and "line" not in rep["error"], rep
     assert counters(c)[1] == 0
+    (tmp / "models" / "broken.toml").write_text("n_joints = 10\nrolling_radius = 1e300\n")
+    rep = query(c.session, c.keys.reload, {"model": "broken"}, 10)
+    assert not rep["ok"] and "broken.toml line 2: rolling_radius must be positive" in rep["error"]
+    assert "the running model (nominal" in rep["error"] and rep["error"].endswith("is kept"), rep
+    assert counters(c)[1] == 0
     rep = query(c.session, c.keys.reload, {"model": "softer"}, 10)
     assert rep["ok"] and rep["model_path"].endswith("models/softer.toml"), rep
     assert c.status()["params"]["pretension"] == 4.0
