@@ -125,12 +125,14 @@ def test_only_authenticated_clients_reach_the_estimator(secure, service_factory)
     assert svc.stop() == 0
 
 
+@pytest.mark.parametrize("router", ["secure", "mtls"])
 def test_only_operators_capture_or_reload_and_only_estimators_stand_for_election(
-        secure, service_factory) -> None:
-    """Access control on the control surface: a viewer's (or robot's) candidate token never
-    reaches the estimator, nor do its capture and reload queries, while status answers it;
-    the operator's capture and reload act."""
-    tmp, ep = secure
+        router, request, service_factory) -> None:
+    """Access control on the control surface, with the user/password and the mutual-TLS
+    examples: a viewer's (or robot's) candidate token never reaches the estimator, nor do
+    its capture and reload queries, while status answers it; the operator's capture and
+    reload act."""
+    tmp, ep = request.getfixturevalue(router)
     (tmp / "models").mkdir()
     (tmp / "models" / "robot.toml").write_text(RobotParams().to_toml())
     svc = service_factory("--mode", "client", "--connect", ep, "--zenoh-config", "estimator.json5",
