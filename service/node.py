@@ -513,23 +513,36 @@ class Service:
                 return
             name = req.get("model")
             path = None if name is None else self.model_files.path_of(name)
-            reply = {"ok": True, **self.reload(path)}
         except (ValueError, TypeError, OSError) as exc:
-            slot = self.slot
-            reply = {"ok": False, "model": slot.model_name, "model_path": slot.model_path,
-                     "error": f"{exc}; the running model ({slot.model_name}, "
-                              f"{slot.model_path or 'the default robot'}) is kept"}
-        query.reply(key, schema.encode_map(reply))
+            query.reply(key, schema.encode_map(self._reload_refused(exc)))
+            return
+        query.reply(key, schema.encode_map(self.reload(path)))
+
+    def _reload_refused(self, exc: Exception) -> dict[str, Any]:
+        """The reply to a refused reload, also said on stdout and `errors`: why, and the
+        model that keeps running."""
+        slot = self.slot
+        text = (f"reload failed: {exc}; the running model ({slot.model_name}, "
+                f"{slot.model_path or 'the default robot'}) is kept")
+        print(f"hrm serve: {text}", flush=True)
+        self._report_error(text, self.keys.reload, None)
+        return {"ok": False, "model": slot.model_name, "model_path": slot.model_path, "error": text}
 
     def reload(self, path: str | None = None) -> dict[str, Any]:
-        """Load model file `path` (default: the current one, re-read) and swap it in between
-        ticks, warm-started from the current angles; the health monitor settles again.
-        ValueError (the model kept) if the file is bad or has another number of joints."""
-        new = self.slot.load(path)
+        """Load model file `path` (default: the current one, re-read), test-solve it at the
+        current inputs and swap it in between ticks, warm-started from the current angles;
+        the health monitor settles again.  All or nothing, and it never raises (SIGHUP and
+        the reload queryable both come here): a model that fails is not swapped in, and the
+        reply's `error`, a line on stdout and one on `errors` say why."""
+        try:
+            new = self.slot.load(path)
+        except Exception as exc:  # whatever a model file does, the service runs on
+            return self._reload_refused(exc)
         with self.slot.lock:
             self.slot.swap(new)
             if self.ros is not None:
                 self.ros.set_model(new.params, self.slot.model_name)
         self.health.new_model(new.measurement, new.effects.time_delay)
         print(f"hrm serve: reloaded {new.path}: model {self.slot.model_name}", flush=True)
-        return {"model": self.slot.model_name, "model_path": new.path, "reloads": self.slot.reloads}
+        return {"ok": True, "model": self.slot.model_name, "model_path": new.path,
+                "reloads": self.slot.reloads}

@@ -189,10 +189,7 @@ def run(args: argparse.Namespace) -> int:
         while not service.wait(0.1):
             if hup.is_set():  # reloaded here, not in the handler: the swap takes a lock
                 hup.clear()
-                try:
-                    service.reload()
-                except (ValueError, OSError) as exc:
-                    print(f"hrm serve: reload failed, model kept: {exc}", flush=True)
+                service.reload()  # never raises: a bad model is said and the old one kept
     finally:
         service.close()
         c = service.status()["counters"]
