@@ -232,6 +232,10 @@ def run_diagnosis(p: RobotParams, data: Recording, show_progress: bool = True) -
 def run(args: argparse.Namespace) -> int:
     """Entry point of `hrm diagnose`."""
     t0 = time.perf_counter()
+    for option, out in (("--report", args.report), ("--model-out", args.model_out),
+                        ("--rerun", args.rerun)):
+        if out and not Path(out).resolve().parent.is_dir():  # said now, not after the work
+            raise ValueError(f"{option} {out}: the directory {Path(out).parent} does not exist")
     p = RobotParams.from_toml(args.robot) if args.robot else RobotParams()
     if is_bag(args.recording):
         from clients.bag import bag_topics, read_bag  # rosbags only when there is a bag to read

@@ -94,6 +94,7 @@ CASES = [
     (["diagnose", "{columns.csv}"], "{columns.csv}", "missing required column(s) L_1"),
     (["diagnose", "{text.csv}"], "{text.csv}", "column tip_z: 'x' is not a number"),
     (["diagnose", "{good.csv}", "--robot", "{huge.toml}"], "{huge.toml} line 2", "rolling_radius"),
+    (["diagnose", "{good.csv}", "--report", "{dir}/no/r.json"], "--report", "/no does not exist"),
     (["health", "--zenoh-config", "{missing.toml}"], "{missing.toml}", "no such file"),
     (["health", "--connect", "nonsense"], "--connect nonsense", "Endpoints must be of the form"),
     (["health", "--capture", "5x"], "--capture", "not a duration"),
