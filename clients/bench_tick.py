@@ -8,7 +8,7 @@ step), and prints their median and p99 per `Estimator.update` and the ratio.
 
 It then splits a tick into its parts, kind by kind: before every tick of a second run, a
 shadow estimator of the same kind replays the tick's stages at the last estimate (the
-estimator's own dispatch methods, so it times what the tick runs): the configuration
+estimator's own workspace and `tick.qp_step`, so it times what the tick runs): the configuration
 terms (frames, contact frames, spans, tip Jacobian, gravity), the moments and tensions
 for the inputs, the moment residual, the stiffness K, the QP step (Hessian,
 convexification, the QP).  A tick of i SQP iterations runs the configuration terms,
@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from solver import Estimator, RobotParams, kernels, solve_equilibrium
+from solver.tick import qp_step
 
 from .bench_solver import _progress, _trajectory, bench_slsqp
 
@@ -60,12 +61,14 @@ def replay_parts(shadow: Estimator, theta: np.ndarray, L: np.ndarray, F: np.ndar
     """Time (s) of each part of a tick from warm start θ on `shadow` (an estimator of the
     same kind as the one timed, so the real one's workspace is untouched)."""
     t: dict[str, float] = {}
-    geo, t["configuration"] = _timed(REPEATS, shadow._configuration, theta)
-    terms, t["moments"] = _timed(REPEATS, shadow._terms, geo, L, F, "base", False)
-    _, t["residual"] = _timed(REPEATS, shadow._residual, terms.moments, geo.theta)
-    stiff, t["stiffness"] = _timed(1, shadow._stiffened, geo, terms, F, "base")
+    statics, units = shadow.workspace.statics, shadow.state.units
+    geo, t["configuration"] = _timed(REPEATS, statics.configuration, theta)
+    terms, t["moments"] = _timed(REPEATS, statics.terms, geo, L, F, "base", units)
+    _, t["residual"] = _timed(REPEATS, statics.residual, terms.moments, geo.theta)
+    stiff, t["stiffness"] = _timed(1, statics.stiffened, geo, terms, F, "base", units)
     # once: a QP solver that warm-starts would find a repeat cheaper than the tick's own solve
-    _, t["step"] = _timed(1, shadow._step, geo, stiff, L, geo.theta, radius)
+    _, t["step"] = _timed(1, qp_step, shadow.model, shadow.workspace, geo, stiff, L, geo.theta, radius,
+                          units)
     return t
 
 
@@ -96,7 +99,7 @@ def bench_tick(p: RobotParams, ticks: int, rate: float, reference_every: int) ->
         whole, parts = np.empty(ticks), {name: np.full(ticks, np.nan) for name, *_ in PARTS}
         for i in _progress(range(ticks), f"parts of the {k} tick", ticks):
             if est.joint_angles is not None:
-                for name, dt in replay_parts(shadow, est.joint_angles, Ls[i], F[i], est._radius).items():
+                for name, dt in replay_parts(shadow, est.joint_angles, Ls[i], F[i], est.state.radius).items():
                     parts[name][i] = dt
             t0 = time.perf_counter()
             est.update(Ls[i], F[i])

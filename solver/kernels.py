@@ -15,7 +15,7 @@ on-disk cache next to this file, or in `NUMBA_CACHE_DIR`):
   generator form (`structured.Stiffness`: a diagonal, the symmetric pair [g | ω],
   [-k·g | J × F + Q] and, for a follower force, the pair (F × J, ω)).
 
-They write into a `TickWorkspace` allocated once per estimator, in the manner of
+They write into a `CompiledWorkspace` allocated once per estimator, in the manner of
 Pinocchio's model/data split: the robot's constants are an immutable float vector, and
 each of two configuration slots (the current estimate and the trial) is one flat buffer
 with fixed views on it, reused every tick.  The numpy functions stay the reference that
@@ -32,7 +32,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cables import cable_geometry
-from .effects import NOMINAL, Effects
 from .geometry import Geometry
 from .jit import NO_JIT_VARIABLE as NO_JIT_VARIABLE  # re-exported: the switch's name
 from .jit import NUMBA, available
@@ -40,6 +39,7 @@ from .kinematics import Frames
 from .model import Model, State
 from .params import RobotParams
 from .statics import StaticsTerms, with_stiffness_terms
+from .stops import LIMIT_SLACK
 from .structured import Hessian, Stiffness
 
 _NUMBA = NUMBA
@@ -348,7 +348,7 @@ def stiffness_kernel(model, o, buf, F, tip_frame, kappa, off, gain):
 @_kernel(f"float64({_V}, {_V}, float64, float64)")
 def moment_residual_kernel(moments, theta, limit, slack):
     """max |M_i| over joints, where a moment pushing a joint into its stop counts as zero:
-    `sqp.moment_residual`."""
+    `stops.moment_residual`."""
     out = 0.0
     for i in range(theta.shape[0]):
         m = moments[i]
@@ -363,7 +363,7 @@ def moment_residual_kernel(moments, theta, limit, slack):
 
 @_kernel(f"void({_V}, {_V}, float64, float64, boolean[::1])")
 def on_stops_kernel(moments, theta, limit, slack, held):
-    """held_i: joint i rests on a stop with its moment pushing into it (`sqp.joints_on_stops`)."""
+    """held_i: joint i rests on a stop with its moment pushing into it (`stops.joints_on_stops`)."""
     for i in range(theta.shape[0]):
         held[i] = ((theta[i] >= limit - slack and moments[i] > 0)
                    or (theta[i] <= -limit + slack and moments[i] < 0))
@@ -399,7 +399,7 @@ def cables_crossing_kernel(T_lin, k, step, dg, taut, ends_taut):
 @_kernel(f"float64({_V}, {_V}, {_A}, {_A}, {_A}, {_V}, {_V}, float64, boolean, {_V}, {_V})")
 def predictor_rhs_kernel(d_now, d_last, dg, J, R, tensions, moments, k, tip_frame, tangent, parabola):
     """The right-hand sides whose H⁻¹ moves the last estimate θ_k onto the equilibrium path
-    at the new inputs (`sqp.Estimator._predicted`), for the inputs u = (L, F/k)'s change
+    at the new inputs (`tick.predicted_start`), for the inputs u = (L, F/k)'s change
     d_now since the last tick and d_last in it (zeros: unknown).
 
     tangent = ∂M/∂u·d_now + M_k.  When d_now = s·d_last (up to 10 % off that line,
@@ -504,24 +504,28 @@ class _Slot:
         }
 
 
-class TickWorkspace:
-    """The compiled tick's data for one robot and model: the constants (`model_vector`) and
-    two configuration slots, the current estimate and the trial, reused every tick.
+class CompiledWorkspace:
+    """The compiled statics of one model (a `workspace.StaticsWorkspace`): the robot's
+    constants (`model_vector`) and two configuration slots, the current estimate and the
+    trial, reused every tick.
 
     A `Geometry` or `StaticsTerms` it returns is a view on a slot: it stays valid until
     that slot is filled again, i.e. while it is passed as `keep` to `configuration`.
     """
 
-    def __init__(self, p: RobotParams, effects: Effects = NOMINAL) -> None:
+    compiled = True
+
+    def __init__(self, model: Model) -> None:
         if not available():
             raise RuntimeError("the compiled kernels are off (numba missing or HRM_NO_JIT set)")
-        #: the model the kernels run (robot and effects), its units in their compiled forms
-        self.physics = Model(p, effects)
-        form = self.physics.compiled_form
+        form = model.compiled_form
         if form is None:
-            raise ValueError(f"the compiled tick does not cover the effects {effects!r}")
-        self.params, self.effects = p, effects
-        self.model = model_vector(p)
+            raise ValueError(f"the compiled tick does not cover the effects {model.effects!r}")
+        #: the model the kernels run (robot and effects), its units in their compiled forms
+        self.model = model
+        p = self.params = model.params
+        #: the robot's constants as the kernels read them (`model_vector`)
+        self.constants = model_vector(p)
         #: where each field of `_FIELDS` starts in a slot buffer (the kernels index it flat)
         self.layout = _offsets(p.n_joints)
         self._slots = (_Slot(p), _Slot(p))
@@ -535,11 +539,14 @@ class TickWorkspace:
         n = p.n_joints
         self._frame = (np.empty(n), np.empty(n), np.empty(4), np.empty(4, dtype=bool))
 
-    def held(self, moments: np.ndarray, theta: np.ndarray, slack: float) -> np.ndarray:
-        """`sqp.joints_on_stops` (a joint within `slack` rad of its limit is on it) into the
-        workspace's mask (valid until the next call)."""
-        on_stops_kernel(moments, theta, self.params.joint_limit, slack, self._held)
+    def held(self, moments: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """`stops.joints_on_stops` into the workspace's mask (valid until the next call)."""
+        on_stops_kernel(moments, theta, self.params.joint_limit, LIMIT_SLACK, self._held)
         return self._held
+
+    def residual(self, moments: np.ndarray, theta: np.ndarray) -> float:
+        """`stops.moment_residual` at the robot's joint limit (N·m)."""
+        return moment_residual_kernel(moments, theta, self.params.joint_limit, LIMIT_SLACK)
 
     def step_frame(self, geo: Geometry, terms: StaticsTerms, L: np.ndarray, theta: np.ndarray,
                    radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -565,27 +572,27 @@ class TickWorkspace:
     def configuration(self, theta: np.ndarray, keep: Geometry | None = None) -> Geometry:
         """`statics.configuration_terms` at θ (rad), in the slot that does not hold `keep`."""
         slot = self._slots[1] if self._slots[0].geometry is keep else self._slots[0]
-        configuration_kernel(theta, self.model, self.layout, slot.buffer)
+        configuration_kernel(theta, self.constants, self.layout, slot.buffer)
         return slot.geometry
 
     def terms(
-        self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str, state: State | None = None,
+        self, geo: Geometry, L: np.ndarray, F: np.ndarray, frame: str, units: State | None = None,
     ) -> StaticsTerms:
         """M and T at `geo` (a slot's) for L (m), F (N) in `frame`, the effect units in
-        `state`: `statics.combine_terms` without the stiffness."""
+        `units`: `statics.combine_terms` without the stiffness."""
         slot = self._slot_of(geo)
         # a tension-factor law (`CompiledForm.tension_factor`) does not read the tensions; a
         # tension offset (`tension_offset`) is read at the springs' tensions
         T = np.maximum(0.0, self.params.pretension + self._k * (geo.lengths - L)) if self._offset else None
-        slot.law = law = self.physics.span_law(geo, state, T, False)
+        slot.law = law = self.model.span_law(geo, units, T, False)
         fac = self._ones if law is None or law.factor is None else law.factor
         off = self._zeros if law is None or law.shift is None else np.array(law.shift[0])  # writable
-        moments_kernel(self.model, self.layout, slot.buffer, L, F, frame == "tip", self._kappa, fac, off)
+        moments_kernel(self.constants, self.layout, slot.buffer, L, F, frame == "tip", self._kappa, fac, off)
         return slot.terms
 
     def stiffened(
         self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str,
-        state: State | None = None,
+        units: State | None = None,
     ) -> StaticsTerms:
         """`terms` (from `terms` at `geo`, same inputs and state) with K = ∂M/∂θ:
         `statics.with_stiffness_terms` (by numpy under a tension factor: its θ-derivative
@@ -595,8 +602,8 @@ class TickWorkspace:
         slot = self._slot_of(geo)
         law = slot.law
         if law is not None and law.factor is not None:
-            return with_stiffness_terms(self.physics, geo, terms, F, frame, state)
+            return with_stiffness_terms(self.model, geo, terms, F, frame, units)
         off, gain = (self._zeros, self._zeros) if law is None or law.shift is None else (
             np.array(law.shift[0]), np.array(law.dshift[0]))
-        stiffness_kernel(self.model, self.layout, slot.buffer, F, frame == "tip", self._kappa, off, gain)
+        stiffness_kernel(self.constants, self.layout, slot.buffer, F, frame == "tip", self._kappa, off, gain)
         return slot.stiff_terms[frame]

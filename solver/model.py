@@ -20,7 +20,7 @@ from .params import RobotParams
 class Model:
     """Robot parameters and the effects they run with, sorted by what each unit changes."""
 
-    __slots__ = ("compiled_form", "conservative", "effects", "free_effects", "input_units",
+    __slots__ = ("compiled_form", "conservative", "effects", "free", "free_effects", "input_units",
                  "joint_units", "params", "span_units", "stateful")
 
     def __init__(self, params: RobotParams, effects: Effects = NOMINAL) -> None:
@@ -40,6 +40,9 @@ class Model:
         following = [u for u in self.stateful if u.follows_free_equilibrium(effects)]
         self.free_effects = effects.replace(**{k: v for u in following for k, v in u.keys.items()}) \
             if following else None
+        #: the model with those effects (None: no such unit), whose equilibrium the tick
+        #: tracks beside its own (`tick.TickState.free`)
+        self.free = None if self.free_effects is None else Model(params, self.free_effects)
         #: the units' statics in the compiled tick's forms, summed (`CompiledForm`), or None
         #: when one of them is beyond the kernels
         self.compiled_form = _combined_forms([u.compiled_form(params, effects) for u in active])

@@ -286,9 +286,14 @@ def test_replay_is_the_dense_reference_solve_with_friction(name, values):
     assert np.ptp(slide[:, 0], axis=0).max() > 1.5  # a reversal at the base holes
     got = replay(P, (name,), np.array([values]), data, idx, slide).channels
     model = build(P, (name,), np.array([values]))
-    ref = Estimator(model.params, model.effects, max_iterations=200, tolerance=1e-11,
-                    ok_tolerance=1e-11, step="dense", tip_tolerance=np.inf, predict=False)
-    tips = np.array([ref.update(data.L[k], data.F[k], slide=slide[k]).tip for k in idx])
+    # the dense reference from the last equilibrium, with no predictor: a fresh solve per sample
+    tips, theta = [], None
+    for k in idx:
+        e = solve_equilibrium(model.params, data.L[k], data.F[k], theta, effects=model.effects,
+                              tolerance=1e-11, slide=slide[k], step="dense")
+        tips.append(e.tip)
+        theta = e.joint_angles
+    tips = np.array(tips)
     np.testing.assert_allclose(got.tip, tips, atol=1e-8)
     assert np.abs(got.tip - nominal.tip).max() > 1e-4  # the friction moved the tip
 

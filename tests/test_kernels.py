@@ -15,8 +15,8 @@ import pytest
 from clients import bench_tick
 from solver import Effects, Estimator, Model, RobotParams, State, cable_lengths, kernels, kinematic_angles
 from solver.effects import hole_count
-from solver.sqp import LIMIT_SLACK, joints_on_stops, moment_residual
 from solver.statics import combine_terms, configuration_terms, spring_tensions
+from solver.stops import joints_on_stops, moment_residual
 from solver.structured import Stiffness
 from tests.conftest import ROOT
 
@@ -66,7 +66,7 @@ def assert_round_off(a, b, what):
 
 @pytest.mark.parametrize("p", ROBOTS.values(), ids=ROBOTS.keys())
 def test_configuration_kernel_equals_numpy_reference(p):
-    ws = kernels.TickWorkspace(p)
+    ws = kernels.CompiledWorkspace(Model(p))
     for _ in range(5):
         theta = RNG.uniform(-p.joint_limit, p.joint_limit, p.n_joints)
         ref, geo = configuration_terms(p, theta), ws.configuration(theta)
@@ -89,7 +89,7 @@ def test_statics_kernels_equal_numpy_reference(p, frame, effects_slide):
     effects, slide = effects_slide
     if isinstance(slide, str):
         slide = RNG.choice([-1.0, 0.0, 1.0], size=(hole_count(p.n_joints), 4))
-    ws = kernels.TickWorkspace(p, effects)
+    ws = kernels.CompiledWorkspace(Model(p, effects))
     for slack in (False, True):
         for unloaded in (False, True):
             theta, L, F = random_inputs(p, slack)
@@ -106,7 +106,7 @@ def test_statics_kernels_equal_numpy_reference(p, frame, effects_slide):
             assert_round_off(terms.tensions, ref.tensions, "tensions")
             assert_round_off(terms.moments, ref.moments, "moments")
             assert_round_off(terms.stiffness, ref.stiffness, "stiffness")
-            assert_round_off(kernels.moment_residual_kernel(terms.moments, geo.theta, p.joint_limit, 1e-9),
+            assert_round_off(ws.residual(terms.moments, geo.theta),
                              moment_residual(ref.moments, theta, p.joint_limit), "residual")
 
 
@@ -115,7 +115,7 @@ def test_statics_kernels_equal_numpy_reference(p, frame, effects_slide):
 @pytest.mark.parametrize("law", ["friction-per-cable", "lumped-per-cable"])
 def test_compiled_stiffness_matches_finite_differences_of_compiled_moments(p, frame, law):
     effects, slide = EFFECTS[law]
-    ws = kernels.TickWorkspace(p, effects)
+    ws = kernels.CompiledWorkspace(Model(p, effects))
     state = State(Model(p, effects), slide=slide)
     theta, L, F = random_inputs(p, slack=True)
     geo = ws.configuration(theta)
@@ -132,7 +132,7 @@ def test_compiled_stiffness_matches_finite_differences_of_compiled_moments(p, fr
 
 def test_kept_geometry_survives_the_next_configuration():
     p = RobotParams()
-    ws = kernels.TickWorkspace(p)
+    ws = kernels.CompiledWorkspace(Model(p))
     a, b = RNG.uniform(-0.3, 0.3, (2, p.n_joints))
     geo_a = ws.configuration(a)
     tip_a = geo_a.frames.tip.copy()
@@ -235,7 +235,7 @@ def test_without_numba_the_numpy_path_runs(prelude, env):
 def test_prepared_hessian_is_the_stiffness_hessian(p, frame):
     """The step's H = -sym(K) that the stiffness kernel builds equals `Stiffness.hessian` of
     its K, and -½(K + Kᵀ) of the reference's dense K."""
-    ws = kernels.TickWorkspace(p)
+    ws = kernels.CompiledWorkspace(Model(p))
     theta, L, F = random_inputs(p, slack=True)
     geo = ws.configuration(theta)
     K = ws.stiffened(geo, ws.terms(geo, L, F, frame), F, frame).jacobian
@@ -250,7 +250,7 @@ def test_step_glue_kernels_equal_numpy():
     """The compiled joints-on-stops mask, step box, spring law and kink crossing equal the
     numpy expressions the reference step uses, with joints on both stops and slack cables."""
     p = RobotParams()
-    ws = kernels.TickWorkspace(p)
+    ws = kernels.CompiledWorkspace(Model(p))
     lim = p.joint_limit
     crossed = 0
     for _ in range(200):
@@ -259,7 +259,7 @@ def test_step_glue_kernels_equal_numpy():
         geo = ws.configuration(theta)
         terms = ws.terms(geo, L, F, "base")
         M = RNG.normal(0, 1e-3, p.n_joints)
-        assert np.array_equal(ws.held(M, geo.theta, LIMIT_SLACK), joints_on_stops(M, theta, lim))
+        assert np.array_equal(ws.held(M, geo.theta), joints_on_stops(M, theta, lim))
         radius = RNG.uniform(1e-3, 0.15)
         lo, hi, T_lin, taut = ws.step_frame(geo, terms, L, geo.theta, radius)
         assert np.array_equal(lo, np.maximum(-lim - theta, -radius))

@@ -1,4 +1,4 @@
-"""The lifted sparse step QP on OSQP (`solver.lifted`): the lifting is exact, its size and
+"""The lifted sparse step QP on OSQP (`solver.steps.lifted`): the lifting is exact, its size and
 band grow linearly with n, its steps are the box QP's optimum, and OSQP is set up once."""
 
 import itertools
@@ -8,8 +8,10 @@ import pytest
 import scipy.sparse as sp
 
 from solver import Estimator, RobotParams, cable_lengths, kinematic_angles
-from solver.lifted import EQ_SCALE, LiftedStep, active_set_step, lifted_pattern, lifted_values
-from solver.sqp import StructuredStep, convexified_hessian, joints_on_stops
+from solver.steps import LiftedStep, StructuredStep
+from solver.steps.base import convexified_hessian
+from solver.steps.lifted import EQ_SCALE, active_set_step, lifted_pattern, lifted_values
+from solver.stops import joints_on_stops
 
 
 def step_qps(n, count, radius=0.05, seed=0):
@@ -94,10 +96,10 @@ def test_lifted_step_is_the_box_qps_optimum(n):
     for K, M, lo, hi, held in step_qps(n, 8):
         a = exact.solve(K, M, lo, hi, held)
         b = lifted.solve(K, M, lo, hi, held)
-        assert np.abs(a[0] - b[0]).max() <= 1e-9 * np.abs(a[0]).max()
-        assert b[2] == pytest.approx(a[2], rel=1e-9) and b[3] == a[3]
-        assert 0 < b[4] <= 400
-        active += int(((a[0] <= lo) | (a[0] >= hi)).sum())
+        assert np.abs(a.step - b.step).max() <= 1e-9 * np.abs(a.step).max()
+        assert b.curvature == pytest.approx(a.curvature, rel=1e-9) and b.shifted == a.shifted
+        assert 0 < b.iterations <= 400
+        active += int(((a.step <= lo) | (a.step >= hi)).sum())
     assert active > 8  # the box did matter
 
 
@@ -110,7 +112,7 @@ def test_osqp_is_set_up_once_and_warm_started():
     first = lifted.solve(*qps[0])
     workspace = lifted.solver(qps[0][0].hessian().Y.shape[1])[1]
     again = lifted.solve(*qps[0])
-    assert again[4] < first[4]
+    assert again.iterations < first.iterations
     for qp in qps[1:]:
         lifted.solve(*qp)
     assert len(lifted._solvers) == 1 and lifted.solver(qps[0][0].hessian().Y.shape[1])[1] is workspace
@@ -146,7 +148,7 @@ def test_active_set_step_is_exact_on_the_right_active_set_and_refuses_a_wrong_on
     tested = 0
     for K, M, lo, hi, held in step_qps(n, 6):
         H, _ = convexified_hessian(K.hessian(), held)
-        opt = exact.solve(K, M, lo, hi, held)[0]
+        opt = exact.solve(K, M, lo, hi, held).step
         at_lo, at_hi = opt <= lo, opt >= hi
         if not (at_lo | at_hi).any() or (at_lo | at_hi).all():
             continue

@@ -29,7 +29,7 @@ from solver.kinematics import kinematic_angles
 from solver.model import State
 from solver.params import RobotParams
 from solver.recording import Recording
-from solver.sqp import Estimator
+from solver.sqp import solve_equilibrium
 
 P = RobotParams()
 SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
@@ -47,13 +47,10 @@ def sqp_equilibria(names, values, data, slide, theta_start) -> np.ndarray:
     """θ per sample by the real-time estimator's SQP alone, iterated to the replay's tolerance."""
     model = build(P, names, values)
     L, F = inputs_at(data, np.arange(len(data)), model.effects.time_delay)
-    est = Estimator(model.params, model.effects, max_iterations=200, tolerance=MOMENT_TOLERANCE,
-                    ok_tolerance=MOMENT_TOLERANCE, step="dense", tip_tolerance=np.inf,
-                    predict=False)
     out = []
     for k in range(len(data)):
-        est.reset(theta_start[k])
-        e = est.update(L[k], F[k], slide=slide[k])
+        e = solve_equilibrium(model.params, L[k], F[k], theta_start[k], effects=model.effects,
+                              tolerance=MOMENT_TOLERANCE, slide=slide[k], step="dense")
         assert e.status == "ok"
         out.append(e.joint_angles)
     return np.array(out)

@@ -102,7 +102,7 @@ def test_estimator_tracks_a_1khz_sweep():
         L = kinematic_command(P, 90 * s, 30 * s)
         F = np.array([0.0, 0.4 * s, 0.0])
         e = est.update(L, F)
-        assert e.status == "ok" and e.iterations <= est.max_iterations
+        assert e.status == "ok" and e.iterations <= est.settings.max_iterations
         ref = solve_equilibrium(P, L, F, theta0=e.joint_angles)
         worst = max(worst, np.linalg.norm(ref.tip - e.tip))
     assert worst < 1e-5

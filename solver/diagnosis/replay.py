@@ -79,7 +79,7 @@ def configurations(p: RobotParams) -> Callable[[np.ndarray], Geometry]:
     """`statics.configuration_terms` of robot `p` at θ, compiled where the kernels run (the
     result is then valid until the next call)."""
     if kernels.available():
-        return kernels.TickWorkspace(p).configuration
+        return kernels.CompiledWorkspace(Model(p)).configuration
     return lambda theta: configuration_terms(p, theta)
 
 

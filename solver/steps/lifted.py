@@ -1,7 +1,7 @@
 """The step QP on OSQP in O(n): a lifted sparse QP with auxiliary variables.
 
 The step's Hessian H = -sym(K) is symmetric semiseparable (`structured.Hessian`), so dense
-it has n² entries and OSQP's factorisation of it costs O(n³) (`sqp.DenseStep`).  OSQP needs
+it has n² entries and OSQP's factorisation of it costs O(n³) (`steps.dense.DenseStep`).  OSQP needs
 P positive semidefinite, so the lifting is of a factor of H, not of H: the convexified H =
 L D Lᵀ with L unit lower triangular, L_ba = Y_b·W_a (b > a), from one O(n r²) scan
 (`structured.Hessian.factorised`).  With z = Lᵀδ the objective is ½ zᵀDz - Mᵀδ, and
@@ -37,16 +37,10 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .sqp import StructuredStep, decoupled_hessian, shifted_to_floor
-from .structured import Factor, Hessian, Stiffness
-
-#: OSQP outcomes whose iterate is a usable step (ADMM at its iteration cap still holds a
-#: box-feasible iterate, which the SQP's energy test then judges)
-_USABLE = (
-    osqp.SolverStatus.OSQP_SOLVED,
-    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
-)
+from ..structured import Factor, Hessian, Stiffness
+from .base import StepResult, decoupled_hessian, shifted_to_floor
+from .osqp_native import USABLE, last_iterate, native
+from .structured import StructuredStep
 
 #: OSQP settings: ADMM (ρ = `admm_rho` on the unit-scaled objective; no Ruiz scaling,
 #: which undid the column scaling of `lifted_values`; no adaptive ρ: each change of ρ is
@@ -206,9 +200,18 @@ class LiftedStep(StructuredStep):
             self._solvers[r] = (pat, solver)
         return self._solvers[r]
 
+    def warm_start(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """OSQP's last iterate (x, y) for every pattern set up (by its number of generators)."""
+        return {r: last_iterate(solver) for r, (_, solver) in self._solvers.items()}
+
+    def resume(self, start: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
+        """Warm-start OSQP from `start`, pattern by pattern."""
+        for r, (x, y) in start.items():
+            self.solver(r)[1].warm_start(x=x, y=y)
+
     def solve(
         self, K: Stiffness, M: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray
-    ) -> tuple[np.ndarray, Hessian, float, bool, int] | None:
+    ) -> StepResult | None:
         """As `StructuredStep.solve`, the iterations being OSQP's ADMM iterations: ADMM on
         the lifted QP, then the direct solve on the active set it found
         (`active_set_step`), or, when that fails the KKT conditions, OSQP's polishing.
@@ -229,30 +232,31 @@ class LiftedStep(StructuredStep):
         if not (np.isfinite(factor.D).all() and np.isfinite(factor.W).all()) or not factor.D.min() > 0:
             return None
         pat, solver = self.solver(H.Y.shape[1])
-        native = solver._solver  # the extension object: the wrapper rebuilds dicts every call
+        osqp_native = native(solver)
         Px, Ax, q, lower, upper = lifted_values(pat, H, factor, M, lo, hi, EQ_SCALE)
-        native.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
-        native.update_data_vec(q=q, l=lower, u=upper)
-        native.solve()
-        if native.info.status_val not in _USABLE:
+        osqp_native.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+        osqp_native.update_data_vec(q=q, l=lower, u=upper)
+        osqp_native.solve()
+        if osqp_native.info.status_val not in USABLE:
             return None
         n = self.n
-        iterations = int(native.info.iter)
-        x = native.solution.x[:n]
+        iterations = int(osqp_native.info.iter)
+        x = osqp_native.solution.x[:n]
         if not np.isfinite(x).all():
             return None
-        step = active_set_step(H, factor, M, lo, hi, x, native.solution.y[-n:], self.factorisations)
+        step = active_set_step(H, factor, M, lo, hi, x, osqp_native.solution.y[-n:], self.factorisations)
         if step is None:  # ADMM's active set is not the optimum's yet: OSQP polishes
             solver.update_settings(polishing=True)
-            native.solve()
+            osqp_native.solve()
             solver.update_settings(polishing=False)
-            iterations += int(native.info.iter)
+            iterations += int(osqp_native.info.iter)
             self.factorisations[0] += 1
-            if native.info.status_val not in _USABLE or not np.isfinite(native.solution.x[:n]).all():
+            polished = osqp_native.solution.x[:n]
+            if osqp_native.info.status_val not in USABLE or not np.isfinite(polished).all():
                 return None
-            step = np.minimum(np.maximum(native.solution.x[:n], lo), hi)
+            step = np.minimum(np.maximum(polished, lo), hi)
         self._factor = Factor(H, ~held, factor.D, factor.W)
-        return step, H, float(step @ H.matvec(step)), shifted, iterations
+        return StepResult(step, H, float(step @ H.matvec(step)), shifted, iterations)
 
 
 def active_set_step(
