@@ -90,12 +90,14 @@ class ModelSlot:
         """One tick at cable lengths L (4,) m and tip force F (3,) N in `frame`.  ValueError
         (the estimator's state kept) if the solver refuses the inputs or their equilibrium
         needs more than the rated tension.  The caller holds `lock`."""
-        saved = self.estimator.joint_angles
+        # the whole tick state (warm start, trust radius, predictor, friction's slides, the
+        # QP's warm start), put back on a refusal: the next estimates are as if it never came
+        saved = self.estimator.snapshot()
         try:
             est = self.estimator.update(L, F, frame=frame)
-            self._check_rated_tension(est, L, F, frame, saved)
+            self._check_rated_tension(est, L, F, frame, saved.state.theta)
         except ValueError:
-            self.estimator.reset(theta0=saved)
+            self.estimator.restore(saved)
             raise
         self.last_inputs = (L, F, frame)
         return est

@@ -132,7 +132,7 @@ class ServiceConfig:
 
 
 #: `hrm serve --qp` names -> `Estimator(step=...)`: the structured O(n) step (numba, the
-#: default: the faster, docs/benchmarks.md) or the lifted O(n) step on OSQP (`solver.lifted`)
+#: default: the faster, docs/benchmarks.md) or the lifted O(n) step on OSQP (`solver.steps.lifted`)
 QP_SOLVERS = {"structured": "structured", "osqp": "lifted"}
 #: period of the watchdog: idle tip forces validated, stale input flagged (s)
 WATCH_PERIOD = 0.1

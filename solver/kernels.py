@@ -489,7 +489,7 @@ class _Slot:
                                  views["dg"], views["d2g"], views["tip_jacobian"],
                                  views["contact_roll"], gravity)
         self.terms = StaticsTerms(views["moments"], None, views["tensions"], frames)
-        #: the span law of the last `TickWorkspace.terms` in this slot (None: none)
+        #: the span law of the last `CompiledWorkspace.terms` in this slot (None: none)
         self.law = None
         sym, turn = (views["sym_S"], views["sym_T"]), (views["follow_X"], views["axes"])
         K = _Prepared(views["stiff_d"], sym,

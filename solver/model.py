@@ -162,8 +162,12 @@ class State:
             unit.settle(p, values, geo, self.parts[unit.name], tensions)
 
     def copy(self) -> State:
-        """An independent copy (to restore after a rejected tick)."""
+        """An independent copy (to restore after a rejected tick): the switched-on units'
+        parts copied (`Effect.copy_state`), the others shared (`set` replaces a part, it
+        never changes one in place)."""
         out = State.__new__(State)
         out.model = self.model
-        out.parts = {u.name: u.copy_state(self.parts[u.name]) for u in UNITS if u.stateful}
+        out.parts = parts = dict(self.parts)
+        for u in self.model.stateful:
+            parts[u.name] = u.copy_state(parts[u.name])
         return out

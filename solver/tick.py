@@ -177,10 +177,13 @@ class TickState:
         return cls(State(model), settings.trust_radius, theta0, free=free)
 
     def copy(self) -> TickState:
-        """An independent copy (the workspace data left out: `restored` rebuilds it)."""
-        return dataclasses.replace(
-            self, units=self.units.copy(), free=None if self.free is None else self.free.copy(),
-            geometry=None, terms=None)
+        """An independent copy (the workspace data left out: `relinked` rebuilds it)."""
+        out = object.__new__(TickState)  # dataclasses.replace costs 3x this, on every snapshot
+        out.__dict__.update(self.__dict__)
+        out.units = self.units.copy()
+        out.free = None if self.free is None else self.free.copy()
+        out.geometry = out.terms = None
+        return out
 
 
 def relinked(ws: Workspace, saved: TickState) -> TickState:

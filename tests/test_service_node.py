@@ -12,12 +12,13 @@ import msgpack
 import numpy as np
 import pytest
 
+from service.node import QP_SOLVERS
 from solver.cables import cable_lengths
 from solver.effects import Effects
 from solver.kinematics import kinematic_angles
 from solver.model_file import model_toml
 from solver.params import RobotParams
-from solver.sqp import solve_equilibrium
+from solver.sqp import Estimator, solve_equilibrium
 
 P = RobotParams()
 SPEC_FIELDS = {"input_seq", "input_t", "joint_angles", "tip_position", "tip_quaternion",
@@ -191,6 +192,31 @@ def test_rated_tension_rejection_keeps_the_state(service_factory, client_factory
     after = c.next_shape()
     np.testing.assert_allclose(after["joint_angles"], before["joint_angles"], atol=1e-9)
     assert after["iterations"] == 1  # still converged: the warm start was restored (one Newton step)
+
+
+def test_a_rejected_command_leaves_the_next_estimates_as_without_it(
+        service_factory, client_factory, qp, tmp_path) -> None:
+    """With friction (per-hole slides, a friction-free tick beside the estimate) a command
+    rejected for the rated tension in the middle of a reversing sweep changes nothing: every
+    later shape is bit-identical to an estimator's that never saw it (slides, trust radius,
+    predictor and the QP's warm start restored, not only the angles)."""
+    effects = Effects(cable_friction=0.1)
+    path = tmp_path / "friction.toml"
+    path.write_text(model_toml(P, effects, "capstan friction"))
+    service_factory("--model", str(path))
+    c = client_factory()
+    c.wait_ready()
+    sweep = [command(60.0 * math.sin(math.pi * k / 12), 15.0) for k in range(30)]
+    reference = Estimator(P, effects, step=QP_SOLVERS[qp])
+    for k, L in enumerate(sweep):
+        if k == 10:
+            c.send_lengths(command(0.0) - 3e-3)
+            assert "rated" in c.next_error()["error"]
+        c.send_lengths(L)
+        shape = c.next_shape()
+        ref = reference.update(L)
+        assert shape["joint_angles"] == ref.joint_angles.tolist(), k
+        assert shape["iterations"] == ref.iterations and shape["tensions"] == ref.tensions.tolist()
 
 
 def test_conflation_keeps_the_newest_input_and_counts_drops(

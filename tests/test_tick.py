@@ -29,11 +29,12 @@ def inputs(k: int) -> tuple[np.ndarray, np.ndarray]:
     return command(s), np.array([0.0, 0.2 * s, 0.05])
 
 
-def same_estimate(a, b) -> bool:
+def same_estimate(a, b, admm: bool = True) -> bool:
+    """a and b bit-identical, and took the same work (`admm`: the QPs' iterations too)."""
     return (np.array_equal(a.joint_angles, b.joint_angles) and np.array_equal(a.tensions, b.tensions)
             and np.array_equal(a.tip, b.tip) and a.moment_residual == b.moment_residual
-            and (a.iterations, a.qp_solves, a.qp_iterations, a.status)
-            == (b.iterations, b.qp_solves, b.qp_iterations, b.status))
+            and (a.iterations, a.qp_solves, a.status) == (b.iterations, b.qp_solves, b.status)
+            and (not admm or a.qp_iterations == b.qp_iterations))
 
 
 @pytest.mark.parametrize("step", ["structured", "lifted", "dense"])
@@ -41,7 +42,9 @@ def same_estimate(a, b) -> bool:
 def test_restored_snapshot_ticks_as_if_the_ticks_in_between_never_were(effects, step):
     """Two estimators on one sweep; one of them, at tick 30, ticks two wild commands (a
     reversal, a follower force) and restores its snapshot: every later estimate is
-    bit-identical to the other's, slides included."""
+    bit-identical to the other's, slides included.  (The lifted step's ADMM may take other
+    iterations to the same step: OSQP's warm start is restored as its (x, y), not its
+    internal z; its step is the direct solve on the active set.)"""
     plain, rejected = Estimator(P, effects, step=step), Estimator(P, effects, step=step)
     differed = False
     for k in range(70):
@@ -55,7 +58,7 @@ def test_restored_snapshot_ticks_as_if_the_ticks_in_between_never_were(effects, 
             assert np.abs(wild.joint_angles - plain.joint_angles).max() > 0.1  # really elsewhere
             rejected.restore(snap)
         a, b = plain.update(L, F), rejected.update(L, F)
-        assert same_estimate(a, b), k
+        assert same_estimate(a, b, admm=step != "lifted"), k
         if effects.cable_friction or effects.cable_friction_force:
             assert np.array_equal(plain.slide, rejected.slide)
     assert differed  # the wild ticks had moved the slides

@@ -138,7 +138,8 @@ class Effect:
         return None
 
     def set_state(self, p: RobotParams, values: Effects, state: Any, key: str, value: Any) -> Any:
-        """`state` with a caller's known value of `key` (e.g. friction's `slide`)."""
+        """A new state: `state` with a caller's known value of `key` (e.g. friction's
+        `slide`); `state` itself is left as it was (a snapshot may share it)."""
         raise ValueError(f"{self.name} has no state {key!r}")
 
     def follows_free_equilibrium(self, values: Effects) -> bool:

@@ -307,8 +307,7 @@ class CableFriction(Effect):
         s = np.asarray(value, dtype=float)
         if s.shape not in ((4,), (holes, 4)) or not np.all(np.isfinite(s)):
             raise ValueError(f"slide must be finite, (4,) or ({holes}, 4), got shape {s.shape}")
-        state.slide = s
-        return state
+        return FrictionState(s.copy(), state.last_L, state.path)
 
     def follows_free_equilibrium(self, values: Effects) -> bool:
         return self.active(values) and values.cable_friction_slide == "holes"

@@ -69,11 +69,13 @@ class Step(Protocol):
         U, or None when it is stable (`unstable_direction`)."""
 
     def warm_start(self) -> Any:
-        """What the next QP starts from (OSQP's last iterate; None for a step without one),
-        an independent copy, for `resume`."""
+        """What the next QP starts from (OSQP's last iterate x, y; None for a step without
+        one), an independent copy, for `resume`."""
 
     def resume(self, start: Any) -> None:
-        """Start the next QP from `start` (a `warm_start` of this step)."""
+        """Start the next QP from `start` (a `warm_start` of this step).  OSQP takes x and y
+        and sets its z = A x: ADMM may take other iterations than from its own z, to the
+        same step where the step is the direct solve on the active set (the lifted step)."""
 
 
 def hessian_floor(diagonal: np.ndarray) -> float:
