@@ -110,7 +110,7 @@ class ModelSlot:
         the equilibrium solved from the previous state (see the module doc).
         """
         rated = self.params.cable_rated_tension
-        if est.status == "ok" and float(np.max(est.tensions)) <= rated:
+        if est.status == "ok" and max(est.tensions.tolist()) <= rated:  # 4 floats: 6x np.max
             return
         ref = solve_equilibrium(self.params, L, F, theta0=saved, frame=frame,
                                 effects=self.effects, max_iterations=RATED_CHECK_ITERATIONS)

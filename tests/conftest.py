@@ -112,8 +112,9 @@ class Client:
             if time.monotonic() >= deadline:
                 return None
 
-    def wait_ready(self, timeout: float = 20.0) -> dict[str, Any]:
-        """Poll the status queryable until the service answers."""
+    def wait_ready(self, timeout: float = 60.0) -> dict[str, Any]:
+        """Poll the status queryable until the service answers (a loaded 2-core machine can
+        take tens of seconds to import and start it)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             st = self.status(timeout=0.5)
