@@ -70,7 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="run the estimator thread, and the Zenoh threads that carry its input "
                          "and output, on SCHED_FIFO at PRIORITY (1-99; default "
                          f"{realtime.DEFAULT_PRIORITY}), with the process's memory locked "
-                         "(mlockall); the health monitor and the Rerun logger stay at normal "
+                         "(mlockall); the service's other Python threads (health monitor, "
+                         "watchdog) one priority below it, the Rerun logger at normal "
                          "priority.  Under FIFO the hot poll (--spin) lasts at most "
                          f"{realtime.FIFO_SPIN * 1e6:.0f} µs, then the thread blocks")
     rt.add_argument("--cpu", type=int, default=None, metavar="N",
