@@ -45,7 +45,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from typing import Any
@@ -471,24 +471,27 @@ def robot_params(args: argparse.Namespace) -> RobotParams:
 
 
 def machine_summary() -> str:
-    """The machine in one line: CPU model, cores, and a numpy micro-benchmark (median of a
-    10×10 and a 256×256 float64 matrix product: interpreter overhead and arithmetic), so
-    that figures from two machines can be told apart."""
+    """The machine in one line: CPU model, cores, and a numpy micro-benchmark (medians of a
+    10×10 float64 matrix product, the per-call overhead a tick is made of, and of a sum of
+    two 10⁶-float arrays into a third, one thread's arithmetic and memory; no multi-threaded BLAS, whose
+    threads wait for each other on a busy machine), so that figures from two machines can
+    be told apart."""
     model = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
                   if ln.startswith("model name")), "unknown CPU")
 
-    def median_us(a: np.ndarray, reps: int) -> float:
+    def median_us(op: Callable[[], object], reps: int) -> float:
         ts = []
         for _ in range(reps):
             t0 = time.perf_counter()
-            a @ a
+            op()
             ts.append(time.perf_counter() - t0)
         return float(np.median(ts)) * 1e6
 
     rng = np.random.default_rng(0)
-    small, big = median_us(rng.random((10, 10)), 2000), median_us(rng.random((256, 256)), 20)
-    return (f"{model}, {os.cpu_count()} cores; numpy 10x10 @ {small:.2f} µs, 256x256 @ "
-            f"{big:.0f} µs (median)")
+    m, v, out = rng.random((10, 10)), rng.random(1_000_000), np.empty(1_000_000)
+    small, big = median_us(lambda: m @ m, 2000), median_us(lambda: np.add(v, v, out=out), 50)
+    return (f"{model}, {os.cpu_count()} cores; numpy 10x10 @ {small:.2f} µs, 1e6-float sum "
+            f"{big:.0f} µs (medians)")
 
 
 def condition_label(qp: str, priority: int | None, phase: Phase) -> str:
