@@ -31,8 +31,12 @@ from solver.recording import Recording
 
 
 def effect_parameters(fit: Fit, name: str) -> dict[str, object]:
-    """SPEC §7 parameters of effect `name` in `fit`, with `<name>_std` uncertainties."""
-    return report_parameters(fit.names, fit.values, fit.std, name)
+    """SPEC §7 parameters of effect `name` in `fit`, with `<name>_std` uncertainties; for a
+    discovered term, the `terms` of every discovered term in `fit` (one finding)."""
+    if CANDIDATES[name].effect != "discovered":
+        return report_parameters(fit.names, fit.values, fit.std, name)
+    return {"terms": [t for n in fit.names if CANDIDATES[n].effect == "discovered"
+                      for t in report_parameters(fit.names, fit.values, fit.std, n)["terms"]]}
 
 
 def _tip_errors(measured: np.ndarray, predicted: np.ndarray) -> np.ndarray:
@@ -88,10 +92,12 @@ def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
     for k, (step, alternatives) in enumerate(zip(sel.steps, sel.alternatives, strict=True)):
         name = step.names[-1]
         effect = CANDIDATES[name].effect
+        meaning = CANDIDATES[name].meaning if effect != "discovered" else "; ".join(
+            CANDIDATES[n].meaning for n in step.names if n not in prev.names)
         alternatives = [*alternatives, *(["registration"] if name in step.confounded else [])]
         rival = f" {', '.join(alternatives)} explain(s) the data equally well." if alternatives else ""
         evidence = (
-            f"Adding {CANDIDATES[name].meaning} lowers the held-out residual from {prev.held_rms:.2f} "
+            f"Adding {meaning} lowers the held-out residual from {prev.held_rms:.2f} "
             f"to {step.held_rms:.2f} times the noise (fit samples) and the held-out mean tip "
             f"error from {chain[k] * 1e3:.3f} to {chain[k + 1] * 1e3:.3f} mm (all samples; "
             f"ΔBIC {step.bic - prev.bic:.0f}).{rival}")
@@ -189,8 +195,11 @@ def summary(report: dict[str, object]) -> str:
     """The short terminal summary."""
     lines = [f"verdict: {report['verdict']}"]
     for f in report["findings"]:
-        params = ", ".join(f"{k}={_fmt(v)}" for k, v in f["parameters"].items()
-                           if not k.endswith("_std"))
+        terms = f["parameters"].get("terms")
+        params = "; ".join(
+            f"{t['term']} = {_fmt(t['coefficient'])} ± {_fmt(t['coefficient_std'])} {t['unit']} "
+            f"({t['meaning']})" for t in terms) if terms else ", ".join(
+            f"{k}={_fmt(v)}" for k, v in f["parameters"].items() if not k.endswith("_std"))
         lines.append(f"  {f['effect']}: {params}")
         lines.append(f"    {f['evidence']}")
     floor = report["noise"]["tip_floor"]

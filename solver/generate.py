@@ -31,9 +31,12 @@ its own code rather than the fit's:
   grows faster than linearly once stretched beyond its pretension state,
   T_j = T_pre + k·u·(1 + max(u, 0)/u_0), u = l_j - L_j: a braided cable whose strands
   settle, or a cable whose stiffness rises with load;
-- a kinked joint (outside the fitted library, for "unexplained"): joint i alone is pushed
-  by a constant moment m_i, whatever its angle (a bent flexure, or a cable snagged at that
-  joint): no unit has a moment that does not vanish on the straight robot at one joint;
+- a kinked joint (outside the fitted library): joint i alone is pushed by a constant
+  moment m_i, whatever its angle (a bent flexure, or a cable snagged at that joint): no
+  library unit has a moment that does not vanish on the straight robot at one joint;
+- pretension creep (outside the fitted library): the pretension grows by a N/s over the
+  recording, T_pre(t) = T_pre + a·t (t from the recording's start; a cable settling or
+  creeping, a < 0), realised as every cable getting L_j - a·t/k;
 - a load cell off (outside the fitted library, a measurement fault): cable j's recorded
   tension is the true one plus a constant o_j (a load cell whose zero drifted);
 - force bias, joint stiffness, cable stiffness, pretension and hole radius are
@@ -132,7 +135,8 @@ class Truth:
     force_bias (3,) N (recorded minus true); time_delay τ (s); cable_offset (4,) m (what
     cable j really gets minus its command); stiffening {cable (from 0): u_0 (m)};
     joint_moments {joint (from 1): m (N·m)} constant moments of single joints;
-    load_cell_offset {cable (from 0): o (N)} recorded minus true tension of single cables.
+    load_cell_offset {cable (from 0): o (N)} recorded minus true tension of single cables;
+    pretension_creep a (N/s): the pretension's rate of change over the recording.
     """
 
     mu: float = 0.0
@@ -154,6 +158,7 @@ class Truth:
     stiffening: dict[int, float] = field(default_factory=dict)
     joint_moments: dict[int, float] = field(default_factory=dict)
     load_cell_offset: dict[int, float] = field(default_factory=dict)
+    pretension_creep: float = 0.0
 
     @property
     def has_friction(self) -> bool:
@@ -442,9 +447,10 @@ def simulate(
         return np.array([cable_lengths(p_nominal, kinematic_angles(p_nominal, b[0], b[1])) for b in bend])
 
     L_rec = command(bend_cmd)
-    L_true = command(bend_true) + np.asarray(truth.cable_offset)
     robot = TrueRobot(p_nominal, truth)
     offsets = truth.tension_offsets()
+    creep = (truth.pretension_creep * (t - truth.time_delay) / robot.p.k)[:, None]
+    L_true = command(bend_true) + np.asarray(truth.cable_offset) - creep
     N = t.shape[0]
     tip, T, markers = np.empty((N, 3)), np.empty((N, 4)), np.empty((N, n, 3))
     theta = np.zeros(n)
@@ -542,6 +548,9 @@ OPTIONS: dict[str, Option] = {
     "load_cell_offset": Option("not in the fitted library, a measurement fault: cable j's (from 0) "
                                "load cell reads o N high (load_cell_offset=1,1.0)",
                                _keyed("load_cell_offset")),
+    "pretension_creep": Option("not in the fitted library: the pretension drifts by a N/s over the "
+                               "recording, T_pre + a·t (pretension_creep=-0.02)",
+                               _scalar("pretension_creep")),
 }
 
 

@@ -21,7 +21,7 @@ class Model:
     """Robot parameters and the effects they run with, sorted by what each unit changes."""
 
     __slots__ = ("compiled_form", "conservative", "effects", "free", "free_effects", "input_units",
-                 "joint_units", "params", "span_units", "stateful")
+                 "joint_units", "params", "reading_units", "span_units", "stateful")
 
     def __init__(self, params: RobotParams, effects: Effects = NOMINAL) -> None:
         active = effects.units
@@ -32,6 +32,7 @@ class Model:
         self.input_units: tuple[Effect, ...] = tuple(u for u in active if u.transforms_inputs)
         self.joint_units: tuple[Effect, ...] = tuple(u for u in active if u.has_joint_terms)
         self.span_units: tuple[Effect, ...] = tuple(u for u in active if u.has_span_law)
+        self.reading_units: tuple[Effect, ...] = tuple(u for u in active if u.reads_tensions)
         #: stateful units switched on (their state is tracked tick by tick)
         self.stateful: tuple[Effect, ...] = tuple(u for u in active if u.stateful)
         self.conservative = all(u.conservative for u in active)
@@ -80,6 +81,17 @@ class Model:
     def energy(self, geo: Geometry) -> float:
         """The joint-term units' potential energy (J) at `geo`."""
         return sum((u.energy(self.params, self.effects, geo) for u in self.joint_units), 0.0)
+
+    def tension_reading(self, T: np.ndarray, state: State | None) -> tuple[np.ndarray, np.ndarray]:
+        """What the load cells read (4,) N for actuator tensions T (4,) N, and ∂reading/∂T (4,)
+        (T and ones unless a unit changes the reading, e.g. a discovered load-cell offset)."""
+        gain = np.ones(4)
+        if state is None:
+            return T, gain
+        for u in self.reading_units:
+            T, g = u.tension_reading(self.params, self.effects, _part(state, u), T)
+            gain = gain * g
+        return T, gain
 
     def span_law(
         self, geo: Geometry, state: State | None, T: np.ndarray | None, derivative: bool
@@ -135,11 +147,12 @@ class State:
         """Take a caller's known state values (e.g. `slide=` for friction); ValueError if a
         value is malformed or no unit has it."""
         for key, value in given.items():
-            unit = next((u for u in UNITS if key in u.state_keys), None)
-            if unit is None:
+            units = [u for u in UNITS if key in u.state_keys]  # e.g. every unit with a slide
+            if not units:
                 raise ValueError(f"no effect has a state {key!r}")
-            self.parts[unit.name] = unit.set_state(self.model.params, self.model.effects,
-                                                   self.parts[unit.name], key, value)
+            for unit in units:
+                self.parts[unit.name] = unit.set_state(self.model.params, self.model.effects,
+                                                       self.parts[unit.name], key, value)
 
     def get(self, key: str) -> Any:
         """A state value by name (e.g. friction's `slide`)."""

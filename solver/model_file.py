@@ -1,4 +1,4 @@
-"""Fitted model files: a robot TOML (SPEC §1 keys) plus an `[effects]` table.
+"""Fitted model files: a robot TOML (SPEC §1 keys) plus `[effects]` and `[discovered]` tables.
 
 `hrm diagnose --model-out` writes one, `hrm serve --model` runs it:
 
@@ -8,6 +8,13 @@
     [effects]
     cable_friction = 0.1
     force_bias = [0.0, 0.0, 0.02]
+    [discovered]
+    joint_5_moment = 0.0098
+    frozen_at = 84.2
+
+`[discovered]` holds the coefficients (SI) of the diagnosis' dictionary terms outside the
+library (SPEC §7 `discovered`, `solver.effects.discovered`), and `frozen_at`: the time (s
+after the recording's start) at which the live estimator runs the drift terms.
 """
 
 from __future__ import annotations
@@ -18,6 +25,9 @@ from .effects import Effects
 from .measurement import NO_MEASUREMENT, Measurement
 from .params import RobotParams
 from .toml_file import located, read_toml, table
+
+#: the `[discovered]` key of the time (s after the recording's start) the drifts are frozen at
+FROZEN_AT = "frozen_at"
 
 
 def _value(v: object) -> str:
@@ -35,8 +45,15 @@ def model_toml(
     """TOML text of robot `p` with an `[effects]` table of the non-zero effects and the
     `[measurement]` tables (tracker registration, noise levels) when known."""
     head = "".join(f"# {line}\n" for line in comment.splitlines())
-    table = "".join(f"{k} = {_value(v)}\n" for k, v in effects.to_dict().items())
-    return head + p.to_toml() + ("\n[effects]\n" + table if table else "") + measurement.to_toml()
+    values = effects.to_dict()
+    terms = values.pop("discovered", {})
+    frozen = values.pop("discovered_frozen_at", 0.0)
+    table = "".join(f"{k} = {_value(v)}\n" for k, v in values.items())
+    found = "".join(f"{k} = {_value(v)}\n" for k, v in terms.items())
+    if found:
+        found = ("\n[discovered]\n" + found + f"{FROZEN_AT} = {_value(frozen)}\n")
+    return (head + p.to_toml() + ("\n[effects]\n" + table if table else "") + found
+            + measurement.to_toml())
 
 
 def read_model_file(path: str | Path) -> tuple[RobotParams, Effects, Measurement]:
@@ -45,12 +62,15 @@ def read_model_file(path: str | Path) -> tuple[RobotParams, Effects, Measurement
     ValueError naming the file, the line and the key of the first thing wrong."""
     data, text = read_toml(path)
     effects = table(data, "effects", path)
+    found = dict(table(data, "discovered", path))
     measurement = table(data, "measurement", path)
-    robot = {k: v for k, v in data.items() if k not in ("effects", "measurement")}
+    robot = {k: v for k, v in data.items() if k not in ("effects", "discovered", "measurement")}
     if "robot" in robot:
         robot = table(robot, "robot", path)
-    keys = [*robot, *effects, *measurement]
+    keys = [*robot, *effects, *found, *measurement]
     keys += [k for sub in measurement.values() if isinstance(sub, dict) for k in sub]
+    if found:  # the terms and the time the drifts are frozen at, as the unit's two keys
+        effects = {**effects, "discovered_frozen_at": found.pop(FROZEN_AT, 0.0), "discovered": found}
     try:
         return (RobotParams.from_dict(robot), Effects.from_dict(effects),
                 Measurement.from_dict(measurement))

@@ -1,21 +1,24 @@
 """`hrm diagnose` on a generator option outside the fitted library: a stiffening cable is
-`unexplained`, on that cable (SPEC §7 `unexplained`)."""
+found by the dictionary and modelled as a discovered term on that cable (SPEC §7
+`discovered`), and the fit falls to the noise."""
 
 from __future__ import annotations
 
 import pytest
-from test_diagnose import diagnose
+from test_diagnose import P, diagnose, within
+from test_discovered import assert_explained_to_noise, terms_of
 
 from clients.diagnose import summary
 
 
 @pytest.mark.slow
-def test_a_cable_law_outside_the_library_is_unexplained_on_that_cable():
+def test_a_cable_law_outside_the_library_becomes_a_discovered_stiffening():
+    """Cable 1's tension grows as k·u·(1 + u/u0) once stretched: a stiffening of k/u0 N/m²."""
     rep = diagnose({"stiffening_cable": [1, 1e-4]})
-    assert rep["unexplained"] is True
-    where = rep["unexplained_location"]
-    assert where["cable"] == 1 and where["text"]
-    assert max(where["heldout_over_noise"].values()) > 2
-    text = summary(rep)
-    assert "UNEXPLAINED" in text and "Cable 1 carries" in text
-    assert rep["rejected"]
+    assert rep["verdict"] == "discovered"
+    term = terms_of(rep)["cable_1_stiffening"]
+    assert term["cable"] == 1 and within(term["coefficient"], P.k / 1e-4)
+    assert abs(term["coefficient"]) > 3 * term["coefficient_std"]
+    assert not {"cable_stiffness", "gravity", "pretension"} & {f["effect"] for f in rep["findings"]}
+    assert_explained_to_noise(rep)
+    assert "cable 1 stiffening" in summary(rep)

@@ -141,19 +141,19 @@ def test_outliers_are_counted_and_move_nothing():
 
 
 @pytest.mark.slow
-def test_a_load_cell_off_is_unexplained_on_the_right_cable():
+def test_a_load_cell_off_is_a_discovered_offset_on_the_right_cable():
     """Outside the library: cable 1's load cell reads 1 N high (its zero drifted).  No effect
-    explains a tension error on one cable alone, so the verdict must say so, and where."""
+    explains a tension error on one cable alone; the dictionary's load-cell offset (a term
+    on the measured tension, not the mechanics) does, on cable 1, and nothing else is found."""
     sim = simulate(P, truth_from_effects({}), SCHEDULE, dt=0.15, seed=6)
     data = Recording.of(sim)
     T = data.T.copy()
     T[:, 1] += 1.0
     rep, _ = run(data.with_measured(data.tip, data.markers, T))
-    assert rep["unexplained"] is True
-    where = rep["unexplained_location"]
-    assert where["cable"] == 1 and "Cable 1" in where["text"]
-    dT = np.abs(where["tension_error_mean_by_cable"])
-    assert dT[1] > 0.3 and dT[1] == dT.max()
-    assert any(c["cable"] == 1 for c in where["candidates"])
+    assert rep["verdict"] == "discovered" and len(rep["findings"]) == 1
+    terms = rep["findings"][0]["parameters"]["terms"]
+    assert [t["term"] for t in terms] == ["cable_1_load_cell"] and terms[0]["cable"] == 1
+    assert abs(terms[0]["coefficient"] - 1.0) <= 0.2
+    assert rep["unexplained"] is False and held_within_noise(rep)
     assert rep["rejected"]  # what was ruled out is listed
-    assert "UNEXPLAINED" in summary(rep)
+    assert "load cell" in summary(rep)

@@ -1,8 +1,8 @@
 """`hrm diagnose` choosing between effects that look alike, each on its own evidence: one
 stiff joint (per joint, not uniform, not a force bias), one cable zeroed off (its offset,
 the common mode in the pretension), constant (Coulomb) friction (friction, not a delay),
-a kinked joint outside the library (`unexplained` at that joint), and a pretension drop
-behind a tracker that is not registered (both, or the alternatives said).
+and a pretension drop behind a tracker that is not registered (both, or the alternatives
+said).  (A kinked joint outside the library: tests/test_discovered.py.)
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import pytest
 from test_diagnose import P, assert_modelled_to_noise, diagnose, params_of, within
 from test_diagnose_measurement import REGISTRATION, assert_registration, recording
 
-from clients.diagnose import build_report, summary
+from clients.diagnose import build_report
 from clients.sim import trajectory
 from clients.sim_truth import measured_run
 from solver.diagnosis.pipeline import diagnose as run_diagnose
@@ -63,21 +63,6 @@ def test_constant_friction_is_friction_not_a_delay():
     assert par["law"] in ("constant", "both")
     assert within(par["friction_force"], 0.3)
     assert_modelled_to_noise(rep)
-
-
-@pytest.mark.slow
-def test_a_kinked_joint_is_unexplained_at_that_joint():
-    """Outside the library: joint 5 pushed by a constant moment.  No unit has a moment at
-    one joint that stays on the straight robot, so the verdict says so, and where."""
-    rep = diagnose({"kinked_joint": [5, 1e-2]})
-    assert rep["unexplained"] is True
-    where = rep["unexplained_location"]
-    assert where["joint"] == 5
-    assert any(c["joint"] == 5 and c["term"] == "joint_5_moment" for c in where["candidates"])
-    text = summary(rep)
-    assert "UNEXPLAINED" in text and "Joint 5" in text and "a constant moment at joint 5" in text
-    assert max(where["heldout_over_noise"].values()) > 2
-    assert rep["rejected"]
 
 
 @pytest.mark.slow

@@ -69,12 +69,15 @@ def test_every_key_and_candidate_belongs_to_one_unit():
     assert len(keys) == len(set(keys))
     assert all(unit_of_key(k).keys[k] is not None for k in keys)
     cands = CANDIDATES
+    # a discovered term's candidate is made when asked for, one coefficient of its unit
+    term = cands["discovered:joint_5_moment"]
+    assert term.effect == "discovered" and term.size == 1 and not term.searched
     assert {c.effect for c in cands.values()} == {u.name for u in UNITS}  # every unit can be fitted
     assert {"cable_offset", "cable_friction_constant", "joint_stiffness_per_joint"} <= set(cands)
     # the SPEC §7 names of the library
     assert {u.name for u in UNITS} == {
         "cable_friction", "gravity", "cable_stiffness", "pretension", "hole_radius",
-        "joint_stiffness", "force_bias", "time_delay", "cable_offset"}
+        "joint_stiffness", "force_bias", "time_delay", "cable_offset", "discovered"}
 
 
 def test_effects_values_check_and_round_trip(tmp_path):

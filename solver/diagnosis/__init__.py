@@ -13,6 +13,7 @@
     select                    which effects the data support (BIC, held-out, holds)
     locate                    where a mismatch lives, in numbers and words
     inverse_statics           the extra moments the data ask for, on a named dictionary
+    discover                  the dictionary's terms outside the library, fitted like effects
     pipeline                  all of it on one recording: `diagnose`
     stages                    the wall-clock time of each step
     workers                   independent fits and replays side by side in worker processes

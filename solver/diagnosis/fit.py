@@ -206,7 +206,10 @@ def fit(
     n_tr = int(valid[train].sum())
     Jt = J[train].reshape(-1, x.size)
     A = Jt.T @ Jt
-    cov = np.linalg.pinv(A) * cost / max(n_tr - x.size, 1)
+    # on the parameters scaled to unit curvature, so that a coefficient of a large unit (a
+    # cable stiffening in N/m²) is not cut off by pinv's cut-off relative to the largest
+    d = np.sqrt(np.maximum(np.diag(A), 1e-300))
+    cov = np.linalg.pinv(A / np.outer(d, d)) / np.outer(d, d) * cost / max(n_tr - x.size, 1)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     tip_err = np.linalg.norm(data.tip[idx] - map_points(rep.channels.tip, x[P:]), axis=1)
     use = held & np.isfinite(tip_err)

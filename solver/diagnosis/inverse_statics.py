@@ -11,12 +11,25 @@ moment patterns φ with weight CᵀC is the same as regressing r on -C·φ.  Tha
 sparsely: orthogonal matching pursuit over the dictionary, a term added while it lowers
 the BIC by more than 10, at most `MAX_TERMS`.
 
-Dictionary (φ per sample; coefficient units in brackets): a restoring moment at joint i,
--θ_i (N·m/rad); a constant moment at joint i (N·m); a tension offset on cable j, which
-also changes the measured tension (N); a constant friction force on cable j against its
-slide, s_j·∂l_j/∂θ (N); capstan friction on cable j, s_j·T_j·β·∂l_j/∂θ (-); a constant
-tip force along x, y, z (N); a tip-load scale, J_tip·F (-); a weight on every marker point
-along x, y, z (N).  The terms propose; the fitted effects decide the verdict.
+Dictionary (φ per sample; coefficient units in brackets; g_j = ∂l_j/∂θ, s_j the slide,
+u_j = max(T_j - T_pre, 0)/k the stretch, t the time since the recording's start):
+
+- look-alikes of library effects: a restoring moment at joint i, -θ_i (N·m/rad); a
+  tension offset on cable j, which also changes the measured tension (N); capstan
+  friction on cable j, s_j·T_j·β·g_j (-); a constant tip force along x, y, z (N); a weight
+  on every marker point along x, y, z (N);
+- outside the library, each one a term the `discovered` effect unit runs
+  (`effects.discovered`): a constant moment at joint i (N·m); a stiffening cable j,
+  -u_j²·g_j and u_j² on its tension (N/m²); a load-cell offset on cable j, its tension
+  reading alone (N); a lumped dry friction on cable j alone against its slide, s_j·g_j on
+  a taut cable (N: the whole cable's tension shifted by -s_j·f_j, friction at a sheath
+  entry or a pulley; the library's lumped law has one f for every cable); a pretension
+  drift, -t·Σ_taut g_j and t on every taut tension (N/s); a stiffness drift,
+  -t·Σ_taut (T_j - T_pre)·g_j and t·(T_j - T_pre) on the taut tensions (1/s); a tip-load
+  scale, J_tip·F (-).
+
+The terms propose; the fitted effects (and the discovered terms fitted through the full
+replay, `solver.diagnosis.discover`) decide the verdict.
 """
 
 from __future__ import annotations
@@ -25,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..effects.discovered import terms_of
 from ..kinematics import cross
 from ..model import State
 from ..sqp import joints_on_stops
@@ -42,51 +56,51 @@ AXES = "xyz"
 
 @dataclass(frozen=True)
 class Term:
-    """A dictionary term: its name, what it means, the unit of its coefficient, and the
-    cable (0-3) or joint (1-n) it belongs to."""
+    """A dictionary term: its name, what it means, the unit of its coefficient, the cable
+    (0-3) or joint (1-n) it belongs to, and whether the `discovered` unit can run it."""
 
     name: str
     meaning: str
     unit: str
     cable: int | None = None
     joint: int | None = None
+    modelable: bool = False
 
 
 def dictionary(n: int) -> list[Term]:
     """The candidate terms for a robot of n joints (in the column order of `_patterns`)."""
     terms = [Term(f"joint_{i}_stiffness", f"a restoring moment at joint {i} (joint {i} stiffer "
                   "than the rest)", "N·m/rad", joint=i) for i in range(1, n + 1)]
-    terms += [Term(f"joint_{i}_moment", f"a constant moment at joint {i} (a rest-angle offset or "
-                   "a fouled joint)", "N·m", joint=i) for i in range(1, n + 1)]
     terms += [Term(f"cable_{j}_tension", f"cable {j}'s tension off by a constant (a zeroing or "
                    "length offset)", "N", cable=j) for j in range(4)]
-    terms += [Term(f"cable_{j}_coulomb", f"a constant friction force on cable {j} against its "
-                   "slide", "N", cable=j) for j in range(4)]
     terms += [Term(f"cable_{j}_capstan", f"friction proportional to cable {j}'s tension and wrap "
                    "(capstan)", "-", cable=j) for j in range(4)]
     terms += [Term(f"tip_force_{a}", f"a constant tip force along {a} (a force-sensor bias or a "
                    "tip mass)", "N") for a in AXES]
-    terms += [Term("load_scale", "the tip load scaled (a force-sensor gain)", "-")]
     terms += [Term(f"weight_{a}", f"a weight along {a} on every segment (gravity-like)", "N")
               for a in AXES]
-    return terms
+    return terms + [Term(t.name, t.meaning, t.unit, t.cable, t.joint, True) for t in terms_of(n)]
 
 
 def _patterns(
     theta: np.ndarray, T: np.ndarray, G: np.ndarray, J_tip: np.ndarray, F: np.ndarray,
-    s: np.ndarray, Jm: np.ndarray,
+    s: np.ndarray, Jm: np.ndarray, stretch: np.ndarray, spring: np.ndarray, t: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Moment patterns Φ (n, m) and direct tension changes (4, m) of every term at one sample:
     θ (n,), tensions (4,), ∂l/∂θ (n,4), J_tip (n,3), F (3,), slides s (4,), marker point
-    Jacobians Jm[s, b] = ω_b × (m_s - c_b) (n,n,3)."""
+    Jacobians Jm[s, b] = ω_b × (m_s - c_b) (n,n,3), stretches u (4,) m beyond the
+    pretension state, spring tensions T - T_pre (4,) N, time t (s) since the recording's
+    start."""
     n = theta.shape[0]
+    taut = (T > 0).astype(float)
     wrap = np.cumsum(np.abs(theta)) - np.abs(theta) / 2
-    phi = [np.diag(-theta), np.eye(n), -G, s[None, :] * G, (s * T)[None, :] * wrap[:, None] * G,
-           J_tip, (J_tip @ F)[:, None], Jm.sum(axis=0)]
-    Phi = np.concatenate(phi, axis=1)
-    direct = np.zeros((4, Phi.shape[1]))
-    direct[:, 2 * n:2 * n + 4] = np.eye(4)
-    return Phi, direct
+    drifts = np.column_stack([taut * t, taut * spring * t])  # (4, 2): ΔT per unit coefficient
+    phi = [np.diag(-theta), -G, (s * T)[None, :] * wrap[:, None] * G, J_tip, Jm.sum(axis=0),
+           np.eye(n), -G * stretch**2, np.zeros((n, 4)), (s * taut)[None, :] * G, -G @ drifts,
+           (J_tip @ F)[:, None]]
+    direct = [np.zeros((4, n)), np.eye(4), np.zeros((4, 10 + n)), np.diag(stretch**2), np.eye(4),
+              np.zeros((4, 4)), drifts, np.zeros((4, 1))]
+    return np.concatenate(phi, axis=1), np.concatenate(direct, axis=1)
 
 
 def explain_residual(problem: FitProblem, final: Fit) -> list[dict[str, object]]:
@@ -106,14 +120,16 @@ def explain_residual(problem: FitProblem, final: Fit) -> list[dict[str, object]]
     rows = []
     for k in range(idx.size):
         geo = configuration_terms(q, final.channels.theta[k])
-        state.set(slide=slide[idx[k]])
+        state.set(slide=slide[idx[k]], elapsed=data.t[idx[k]] - data.t[0])
         L, F = var.inputs(L_all[k], F_all[k])
         terms = combine_terms(var, geo, L, F, "base", state)
         fk = geo.frames
         Jm = cross(fk.axes[None, :, :], fk.markers[:, None, :] - fk.contacts[None, :, :])
         Jm = np.where(lower_tri[:, :, None], Jm, 0.0)  # (s, b, 3)
+        stretch = np.maximum(terms.tensions - q.pretension, 0.0) / q.k
         Phi, direct = _patterns(geo.theta, terms.tensions, geo.dg, geo.tip_jacobian, F,
-                                s_cmd[k], Jm)
+                                s_cmd[k], Jm, stretch, terms.tensions - q.pretension,
+                                data.t[idx[k]] - data.t[0])
         free = ~joints_on_stops(terms.moments, geo.theta, q.joint_limit)
         dth = np.zeros_like(Phi)
         try:
@@ -152,7 +168,7 @@ def _pursuit(X: np.ndarray, r: np.ndarray, terms: list[Term]) -> list[dict[str, 
         if score[j] <= 0:
             break
         trial = [*chosen, j]
-        c = np.linalg.lstsq(X[:, trial], r, rcond=None)[0]
+        c = np.linalg.lstsq(X[:, trial] / norms[trial], r, rcond=None)[0] / norms[trial]
         sse_new = float(np.sum((r - X[:, trial] @ c) ** 2))
         bic_gain = m * np.log(max(sse_new, 1e-300) / max(sse, 1e-300)) + np.log(m)
         if bic_gain > -BIC_STEP:
@@ -161,4 +177,5 @@ def _pursuit(X: np.ndarray, r: np.ndarray, terms: list[Term]) -> list[dict[str, 
         chosen, coef, sse = trial, c, sse_new
     return [{"term": terms[j].name, "meaning": terms[j].meaning, "value": float(coef[i]),
              "unit": terms[j].unit, "cable": terms[j].cable, "joint": terms[j].joint,
-             "explained": float(frac)} for i, (j, frac) in enumerate(out)]
+             "modelable": terms[j].modelable, "explained": float(frac)}
+            for i, (j, frac) in enumerate(out)]

@@ -1,7 +1,7 @@
 """Where a mismatch between model and measurement lives, in numbers and words.
 
-`locate` bins the tip error of a prediction by bend, bending direction, tip load and
-motion (bend growing or shrinking), and gives marker errors per segment and tension
+`locate` bins the tip error of a prediction by bend, bending direction, tip load, motion
+(bend growing or shrinking) and time in the recording, and gives marker errors per segment and tension
 errors per cable; `unexplained_location` reads the same numbers for what the final
 model leaves: the cable whose tension is off, the joint after which the markers
 diverge, and where the error is largest.  Gaps are skipped everywhere.
@@ -20,6 +20,8 @@ from .noise import Noise
 from .replay import Channels
 
 BEND_EDGES = np.array([0, 15, 30, 45, 60, 75, 180.0])
+#: the recording is cut into this many equal spans of time for `by_time_s`
+TIME_BINS = 8
 LOAD_EDGES = np.array([0, 0.05, 0.3, 0.6, 0.9, 10.0])
 
 
@@ -41,7 +43,8 @@ def locate(p: RobotParams, data: Recording, pred: Channels) -> dict[str, object]
     (SPEC §7 `location`).
 
     Mean tip error (m) by bending angle (deg bins), bending direction (45° sectors),
-    tip load (N bins), and while the bend grows (cables hauled in) or shrinks (paid
+    tip load (N bins), time since the recording's start (`TIME_BINS` equal spans, s), and
+    while the bend grows (cables hauled in) or shrinks (paid
     out); the mean radial error (m, negative: the robot bends less than the model);
     per-segment marker errors and per-cable tension errors where recorded.
     """
@@ -65,6 +68,9 @@ def locate(p: RobotParams, data: Recording, pred: Channels) -> dict[str, object]
         for i in range(8) if np.any(ok & bent & (k_dir == i))}
     load = np.linalg.norm(data.F, axis=1)
     out["by_load_N"] = binned(load, LOAD_EDGES, "{:.2f}-{:.2f}")
+    elapsed = data.t - data.t[0]
+    out["by_time_s"] = binned(elapsed, np.linspace(0.0, elapsed[-1] + 1e-9, TIME_BINS + 1),
+                              "{:.1f}-{:.1f}")
     growing = np.diff(bend, prepend=bend[:1]) > 1e-5
     shrinking = np.diff(bend, prepend=bend[:1]) < -1e-5
     out["bend_growing_mean_error"] = float(err[ok & growing].mean()) if (ok & growing).any() else None
@@ -124,7 +130,8 @@ def unexplained_location(
     the first term that names one; the joint of the first term that names one (the
     inverse statics of the measured shapes put the missing moment there), else the joint
     after which the marker error grows most (when it grows by more than twice the marker
-    noise floor); and the bend, direction, load and motion where the tip error is largest."""
+    noise floor); and the bend, direction, load, motion and time (s since the recording's
+    start) where the tip error is largest."""
     out: dict[str, object] = {"cable": None, "joint": None, "heldout_over_noise": excess}
     words = [f"The final model leaves a held-out tip error of {heldout_error * 1e3:.3f} mm, "
              f"{heldout_error / noise.tip_floor:.1f}× the noise floor ({noise.tip_floor * 1e3:.3f} mm)"
@@ -158,9 +165,12 @@ def unexplained_location(
                      f"({term['meaning']}).")
     where = []
     for key, label, unit in (("by_bend_deg", "bend", "deg"), ("by_direction_deg", "direction", "deg"),
-                             ("by_load_N", "tip load", "N")):
+                             ("by_load_N", "tip load", "N"), ("by_time_s", "time", "s")):
         w = _worst(loc.get(key, {}))
-        if w:
+        if w and key == "by_time_s":  # SPEC §7 `time`: [from, to] s since the recording's start
+            out["time"] = [float(x) for x in w[0].split("-")]
+            where.append(f"{label} {w[0]} {unit} of the recording ({w[1] * 1e3:.3f} mm)")
+        elif w:
             out[f"worst_{key[3:]}"] = w[0]
             where.append(f"{label} {w[0]} {unit} ({w[1] * 1e3:.3f} mm)")
     g, s = loc.get("bend_growing_mean_error"), loc.get("bend_shrinking_mean_error")

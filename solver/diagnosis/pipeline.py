@@ -6,7 +6,9 @@
    s-th sample (at most `max_fit_samples`);
 4. the search over the effect library, every model with the tracker registration;
 5. every accepted model replayed on every sample: held-out figures, improvements;
-6. when the final model stays above twice the noise floor: where the rest lives, and the
+6. the dictionary's terms outside the library fitted like effects where the data ask
+   for them (`discover`): on top of the library model, or instead of it;
+7. when the final model stays above twice the noise floor: where the rest lives, and the
    dictionary terms that would explain it.
 """
 
@@ -22,6 +24,7 @@ from ..params import RobotParams
 from ..recording import Recording
 from ..robust import robust_sigma
 from ..sqp import kinematic_guess
+from .discover import discover
 from .fit import initial_registration, mapped
 from .heldout import heldout_blocks, strata
 from .inverse_statics import explain_residual
@@ -181,12 +184,16 @@ def diagnose(
     sel, rule = choose_law(problem, sel, slides, progress)
     problem = problem.with_slide(slides[rule])
     slide = problem.slide
+    sel = discover(problem, sel, progress)
+    stages.done("discovered terms")
     final = sel.final
     keys = slide_keys(final.names)
     if keys:
         stages.done("friction law and slide rule")
     robot, effects = physical_model(p, final.names, final.values)
     effects = effects.replace(**dict.fromkeys(keys, rule))
+    if effects.discovered:  # the live estimator runs the drifts as at the recording's end
+        effects = effects.replace(discovered_frozen_at=float(data.t[-1] - data.t[0]))
     base_nu = sel.baseline.registration
     chain_held = [heldout_tip_error(clean, mapped(nominal, base_nu), held)]
     fitted = nominal

@@ -202,7 +202,9 @@ def replay(
     """Replay samples `idx` (in order) of `data` through the model by continuation.
 
     slide (N_all,4): sliding directions of every recorded sample (`slide_directions`).
-    With `jacobian`, the derivatives of tip, markers and tensions with respect to π.
+    With `jacobian`, the derivatives of tip, markers and tensions (what the load cells read,
+    `Model.tension_reading`) with respect to π.  The time since the recording's start is
+    every sample's `elapsed` state (the discovered drifts).
     `theta_start` (len(idx), n): per-sample starting points (a previous replay's
     equilibria, so a parameter change is tracked on the same branch); default: the
     previous sample's equilibrium.
@@ -211,6 +213,7 @@ def replay(
     q = var.params
     n, N, P = q.n_joints, idx.shape[0], values.shape[0]
     L_all, F_all = inputs_at(data, idx, var.effects.time_delay)
+    elapsed = data.t[idx] - data.t[0]
     # the bumped models for ∂M/∂π, ∂T/∂π by finite differences: model, its state, recorded
     # inputs, step, whether it shares the configuration terms of `var`, whether it differs
     # in joint terms alone (then only those are differenced)
@@ -242,11 +245,11 @@ def replay(
     theta = None  # the last sample's equilibrium
     lower_tri = np.tril(np.ones((n, n), dtype=bool))  # [s, b]: marker s moves with joint b <= s
     for k in range(N):
-        L, F, s = L_all[k], F_all[k], slide[idx[k]]
+        L, F, s, now = L_all[k], F_all[k], slide[idx[k]], elapsed[k]
         start = theta_start[k] if theta_start is not None else theta
-        found = None
+        found, solved = None, newton_state
         if newton_state is not None and start is not None:
-            newton_state.set(slide=s)
+            newton_state.set(slide=s, elapsed=now)
             found = newton_equilibrium(var, newton_state, *var.inputs(L, F), start, configuration)
         if found is None:
             if est is None:
@@ -254,13 +257,15 @@ def replay(
                                 tolerance=MOMENT_TOLERANCE, ok_tolerance=MOMENT_TOLERANCE)
             if start is not None and (theta_start is not None or newton_state is not None):
                 est.reset(start)
+            est.state.set(elapsed=now)
             est.update(L, F, slide=s)
-            found = est.linearisation(L, F)
+            found, solved = est.linearisation(L, F), est.state
         geo, terms = found
         theta = geo.theta.copy()
         free = ~joints_on_stops(terms.moments, theta, q.joint_limit)
         fk = geo.frames
-        thetas[k], tip[k], tens[k] = theta, fk.tip, terms.tensions
+        reading, gain = var.tension_reading(terms.tensions, solved)
+        thetas[k], tip[k], tens[k] = theta, fk.tip, reading
         if want_markers:
             marks[k] = fk.markers
         if jacobian:
@@ -275,11 +280,11 @@ def replay(
                     dT[:, a] = 0.0
                     continue
                 geo2 = geo if same else configuration_terms(var2.params, theta)
-                state2.set(slide=s)
+                state2.set(slide=s, elapsed=now)
                 t2 = combine_terms(var2, geo2, *var2.inputs(L2[k], F2[k]), "base", state2,
                                    with_stiffness=False)
                 dM[:, a] = (t2.moments - terms.moments) / h
-                dT[:, a] = (t2.tensions - terms.tensions) / h
+                dT[:, a] = (var2.tension_reading(t2.tensions, state2)[0] - reading) / h
             dth = np.zeros((n, P))
             Kf = terms.stiffness[np.ix_(free, free)]
             try:
@@ -288,7 +293,7 @@ def replay(
                 dth[free] = -np.linalg.lstsq(Kf, dM[free], rcond=None)[0]
             d_tip[k] = geo.tip_jacobian.T @ dth
             taut = terms.tensions > 0
-            d_tens[k] = dT + (q.k * taut)[:, None] * (geo.dg.T @ dth)
+            d_tens[k] = dT + (gain * q.k * taut)[:, None] * (geo.dg.T @ dth)
             if want_markers:
                 # ∂m_s/∂θ_b = ω_b × (m_s - c_b) for b <= s
                 Jm = cross(fk.axes[None, :, :], fk.markers[:, None, :] - fk.contacts[None, :, :])

@@ -7,13 +7,16 @@ registry `UNITS`; each other module is one unit (or a few small ones):
   shared by the holes; lumped: on the whole cable), with its slide state;
 - `gravity`; `robot_values`: `cable_stiffness`, `pretension`, `hole_radius`;
 - `joint_stiffness`: uniform or per joint;
-- `inputs`: `force_bias`, `time_delay`, `cable_offset`.
+- `inputs`: `force_bias`, `time_delay`, `cable_offset`;
+- `discovered`: terms of the diagnosis' dictionary outside the library (a constant moment
+  at a joint, a stiffening cable, a load-cell offset, drifts over time), fitted on demand.
 
 Adding an effect is adding a unit module, registering it here, and its tests; its fit
 candidates are the diagnosis' (`solver.diagnosis.candidates`).
 """
 
 from .base import UNITS, CompiledForm, Effect, Effects, SpanLaw, register, unit_of_key
+from .discovered import DISCOVERED
 from .friction import (
     FORCE_LAWS,
     FRICTION,
@@ -42,7 +45,7 @@ from .joint_stiffness import JOINT_STIFFNESS
 from .robot_values import CABLE_STIFFNESS, HOLE_RADIUS, PRETENSION
 
 for _unit in (FRICTION, GRAVITY, CABLE_STIFFNESS, PRETENSION, HOLE_RADIUS, JOINT_STIFFNESS,
-              FORCE_BIAS, TIME_DELAY, CABLE_OFFSET):
+              FORCE_BIAS, TIME_DELAY, CABLE_OFFSET, DISCOVERED):
     register(_unit)
 
 NOMINAL = Effects()

@@ -86,6 +86,8 @@ class Effect:
     state_keys: ClassVar[tuple[str, ...]] = ()
     #: whether the term derives from a potential (the solver's energy test relies on it)
     conservative: ClassVar[bool] = True
+    #: whether `tension_reading` changes what the load cells read
+    reads_tensions: ClassVar[bool] = False
 
     # -- values ----------------------------------------------------------------------------
     def check(self, key: str, value: Any) -> Any:
@@ -131,6 +133,17 @@ class Effect:
         they are beyond them (the estimator then runs the numpy tick).  Default: the empty
         form for a unit without statics terms, None for one with them."""
         return None if (self.has_joint_terms or self.has_span_law) else CompiledForm()
+
+    def tension_reading(
+        self, p: RobotParams, values: Effects, state: Any, T: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """What the load cells read (4,) N for actuator tensions T (4,) N, and its derivative
+        ∂reading/∂T (4,)."""
+        return T, np.ones(4)
+
+    def plain(self, key: str, value: Any) -> Any:
+        """`value` of `key` as plain TOML/JSON data (lists for vectors)."""
+        return list(value) if isinstance(value, tuple) else value
 
     # -- state -----------------------------------------------------------------------------
     def new_state(self, p: RobotParams, values: Effects) -> Any:
@@ -272,7 +285,7 @@ class Effects:
     def to_dict(self) -> dict[str, Any]:
         """The values of the units switched on (lists for vectors), for TOML and status."""
         active = {k for u in self.units for k in u.keys}
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.values.items() if k in active}
+        return {k: unit_of_key(k).plain(k, v) for k, v in self.values.items() if k in active}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Effects:

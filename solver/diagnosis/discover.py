@@ -1,0 +1,174 @@
+"""Physics outside the library: the dictionary's terms fitted through the full replay.
+
+The library search (`select`) ends in a model.  The sparse inverse statics of a residual
+(`inverse_statics.explain_residual`) then proposes terms; those the `discovered` unit can
+run (a constant moment at a joint, a stiffening cable, a load-cell offset, a drift over
+time, a force-sensor gain) are fitted like any effect, one coefficient each, by the same
+Levenberg-Marquardt on the replay, and judged by the same rule (ΔBIC below -`BIC_TIE` on
+the training samples, held-out SSE `HELD_GAIN` lower):
+
+- *on top of* the library model, with the terms its residual asks for (the library left
+  a rest: a channel above its noise);
+- *instead of* it, with the terms the nominal residual asks for: when they explain the
+  data better than the best library effect alone (lower BIC by more than `BIC_TIE`, lower
+  held-out SSE), the library effects must then earn their place again on top of the terms,
+  one round at a time.  So a constant moment at one joint is not reproduced by a fitted
+  gravity and pretension that the robot lacks.
+
+A term is kept only when its coefficient differs from zero by `SIGNIFICANT` of its own
+standard deviations (the model is refitted without the others).  The discovered terms of
+a model are one step of the selection (one `discovered` finding), the most significant
+first.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from .candidates import CANDIDATES, PREFIX
+from .fit import Fit, fit_all
+from .inverse_statics import explain_residual
+from .parameters import values_of
+from .problem import FitProblem
+from .select import BIC_TIE, HELD_GAIN, Rejected, Selection, refit_job
+
+#: at most this many library effects tried back on top of the discovered terms
+MAX_LIBRARY = 3
+#: a discovered term is kept when its coefficient is this many standard deviations from 0
+SIGNIFICANT = 3.0
+
+
+def proposed_terms(problem: FitProblem, f: Fit) -> tuple[str, ...]:
+    """Fit candidates (`discovered:<term>`) of the terms the inverse statics of fit `f`'s
+    residual proposes and the `discovered` unit can run, not already in `f`."""
+    return tuple(name for t in explain_residual(problem, f)
+                 if t["modelable"] and (name := PREFIX + str(t["term"])) not in f.names)
+
+
+def is_discovered(name: str) -> bool:
+    """True for a discovered term's fit candidate."""
+    return name.startswith(PREFIX)
+
+
+def better(f: Fit, than: Fit) -> bool:
+    """The acceptance rule of every effect: BIC lower by more than `BIC_TIE`, held-out SSE
+    lower by more than `HELD_GAIN`."""
+    return f.bic < than.bic - BIC_TIE and f.sse_held < (1 - HELD_GAIN) * than.sse_held
+
+
+def _rejected(effect: str, f: Fit, against: Fit, k: int, reason: str) -> Rejected:
+    return Rejected(effect, k, float(f.bic - against.bic),
+                    float(f.sse_held / max(against.sse_held, 1e-300) - 1.0), reason)
+
+
+def _terms_text(names: Sequence[str]) -> str:
+    return ", ".join(n.removeprefix(PREFIX) for n in names if is_discovered(n))
+
+
+def _ordered(f: Fit, names: Sequence[str]) -> Fit:
+    """Fit `f` with its effects in the order `names` (a permutation of `f.names`)."""
+    return replace(f, names=tuple(names),
+                   values=np.concatenate([values_of(f.names, f.values, n) for n in names]),
+                   std=np.concatenate([values_of(f.names, f.std, n) for n in names]))
+
+
+class _Discovery:
+    """The fitting problem one discovery runs on, its round and its rejections."""
+
+    def __init__(self, problem: FitProblem, k: int, progress: Callable[[int], None] | None) -> None:
+        self.problem, self.k, self.progress = problem, k, progress
+        self.rejected: list[Rejected] = []
+
+    def fits(self, names: Sequence[Sequence[str]], like: Sequence[Fit]) -> list[Fit]:
+        """The fits of effect sets `names`, each started from the matching `like`."""
+        return fit_all(self.problem, [refit_job(self.problem, n, f)
+                                      for n, f in zip(names, like, strict=True)], self.progress)
+
+    def significant(self, f: Fit, without: Fit) -> Fit | None:
+        """Fit `f` with its discovered terms ordered by significance |c|/σ (most first, after
+        the library effects) and those below `SIGNIFICANT` dropped (refitted without them,
+        listed as rejected); None when no term is left (`without`: the model then)."""
+        z = {n: abs(values_of(f.names, f.values, n)[0]) / max(values_of(f.names, f.std, n)[0], 1e-300)
+             for n in f.names if is_discovered(n)}
+        keep = sorted((n for n in z if z[n] >= SIGNIFICANT), key=lambda n: -z[n])
+        names = (*[n for n in f.names if not is_discovered(n)], *keep)
+        if len(keep) == len(z):
+            return _ordered(f, names)
+        smaller = self.fits([names], [f])[0] if keep else without
+        for n in z:
+            if n not in keep:
+                self.rejected.append(_rejected("discovered", f, smaller, self.k, (
+                    f"the term {n.removeprefix(PREFIX)} is {z[n]:.1f} standard deviations from "
+                    f"zero (at least {SIGNIFICANT:.0f} needed)")))
+        return smaller if keep else None
+
+
+def discover(problem: FitProblem, sel: Selection,
+             progress: Callable[[int], None] | None = None) -> Selection:
+    """The selection with the discovered terms that the data support (module docstring);
+    `sel` itself when none is.  The terms are one step, after the library effects they are
+    fitted on top of, or first with the library effects that earn their place after them."""
+    final = sel.final
+    on_top = proposed_terms(problem, final)
+    instead = proposed_terms(problem, sel.baseline) if sel.steps else ()
+    jobs: dict[str, tuple[tuple[str, ...], Fit]] = {}
+    if on_top:
+        jobs["on top"] = ((*final.names, *on_top), final)
+    if instead:
+        jobs["instead"] = (instead, sel.baseline)
+    if not jobs:
+        return sel
+    run = _Discovery(problem, len(sel.rounds) + 1, progress)
+    fits = dict(zip(jobs, run.fits([j[0] for j in jobs.values()], [j[1] for j in jobs.values()]),
+                    strict=True))
+    chosen: list[Fit] | None = None  # the new steps
+    alone = fits.get("instead")
+    if alone is not None and (alone := run.significant(alone, sel.baseline)) is not None:
+        best_single = sel.steps[0]
+        if better(alone, best_single) and alone.sse_held < best_single.sse_held:
+            chosen = _library_on_top(run, alone, final)
+        else:
+            run.rejected.append(_rejected("discovered", alone, best_single, run.k, (
+                f"the terms {_terms_text(alone.names)} alone explain the data less well than "
+                f"{best_single.names[-1]}")))
+    top = fits.get("on top")
+    if top is not None and (top := run.significant(top, final)) is not None \
+            and (chosen is None or top.bic < chosen[-1].bic - BIC_TIE):
+        if better(top, final):
+            chosen = [*sel.steps, top]
+        else:
+            run.rejected.append(_rejected("discovered", top, final, run.k, (
+                f"the terms {_terms_text(top.names)} do not lower the BIC by more than "
+                f"{BIC_TIE:.0f} and the held-out error by more than {100 * HELD_GAIN:.0f} %")))
+    if chosen is None:
+        return replace(sel, rejected=[*sel.rejected, *run.rejected])
+    # a library effect tried earlier and now in the model is no longer rejected
+    in_model = {CANDIDATES[n].effect for n in chosen[-1].names if not is_discovered(n)}
+    rejected = [r for r in [*sel.rejected, *run.rejected] if r.effect not in in_model]
+    alt_of = {s.names[-1]: a for s, a in zip(sel.steps, sel.alternatives, strict=True)}
+    return replace(sel, steps=chosen, rejected=rejected,
+                   alternatives=[list(alt_of.get(s.names[-1], [])) for s in chosen])
+
+
+def _library_on_top(run: _Discovery, alone: Fit, library: Fit) -> list[Fit]:
+    """The steps from the discovered terms `alone`, with the library model's effects added
+    back one round at a time while one of them passes the rule (`better`); those that do not
+    are listed as rejected, since the terms explain what they were fitted to."""
+    steps = [alone]
+    pool = [n for n in library.names if not is_discovered(n)][:MAX_LIBRARY]
+    while pool:
+        current = steps[-1]
+        trials = run.fits([(*current.names, n) for n in pool], [current] * len(pool))
+        best = min(trials, key=lambda f: f.bic)
+        if not better(best, current):
+            for f in trials:
+                run.rejected.append(_rejected(CANDIDATES[f.names[-1]].effect, f, current, run.k, (
+                    f"the discovered terms {_terms_text(alone.names)} explain the data better, "
+                    f"and {f.names[-1]} adds too little on top of them")))
+            break
+        steps.append(best)
+        pool.remove(best.names[-1])
+    return steps
