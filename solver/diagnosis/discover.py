@@ -28,6 +28,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..effects import DISCOVERED
 from .candidates import CANDIDATES, PREFIX
 from .fit import Fit, fit_all
 from .inverse_statics import explain_residual
@@ -100,7 +101,7 @@ class _Discovery:
         smaller = self.fits([names], [f])[0] if keep else without
         for n in z:
             if n not in keep:
-                self.rejected.append(_rejected("discovered", f, smaller, self.k, (
+                self.rejected.append(_rejected(DISCOVERED.name, f, smaller, self.k, (
                     f"the term {n.removeprefix(PREFIX)} is {z[n]:.1f} standard deviations from "
                     f"zero (at least {SIGNIFICANT:.0f} needed)")))
         return smaller if keep else None
@@ -131,7 +132,7 @@ def discover(problem: FitProblem, sel: Selection,
         if better(alone, best_single) and alone.sse_held < best_single.sse_held:
             chosen = _library_on_top(run, alone, final)
         else:
-            run.rejected.append(_rejected("discovered", alone, best_single, run.k, (
+            run.rejected.append(_rejected(DISCOVERED.name, alone, best_single, run.k, (
                 f"the terms {_terms_text(alone.names)} alone explain the data less well than "
                 f"{best_single.names[-1]}")))
     top = fits.get("on top")
@@ -140,7 +141,7 @@ def discover(problem: FitProblem, sel: Selection,
         if better(top, final):
             chosen = [*sel.steps, top]
         else:
-            run.rejected.append(_rejected("discovered", top, final, run.k, (
+            run.rejected.append(_rejected(DISCOVERED.name, top, final, run.k, (
                 f"the terms {_terms_text(top.names)} do not lower the BIC by more than "
                 f"{BIC_TIE:.0f} and the held-out error by more than {100 * HELD_GAIN:.0f} %")))
     if chosen is None:
