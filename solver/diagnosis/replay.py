@@ -257,9 +257,9 @@ def replay(
                                 tolerance=MOMENT_TOLERANCE, ok_tolerance=MOMENT_TOLERANCE)
             if start is not None and (theta_start is not None or newton_state is not None):
                 est.reset(start)
-            est.state.set(elapsed=now)
+            est.state.units.set(elapsed=now)
             est.update(L, F, slide=s)
-            found, solved = est.linearisation(L, F), est.state
+            found, solved = est.linearisation(L, F), est.state.units
         geo, terms = found
         theta = geo.theta.copy()
         free = ~joints_on_stops(terms.moments, theta, q.joint_limit)
