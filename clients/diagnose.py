@@ -24,6 +24,7 @@ from solver.diagnosis.parameters import report_parameters
 from solver.diagnosis.pipeline import Diagnosis, diagnose
 from solver.diagnosis.registration import as_registration
 from solver.diagnosis.usable import check_diagnosable
+from solver.effects import combined_law
 from solver.measurement import Measurement, NoiseLevels
 from solver.model_file import model_toml
 from solver.params import RobotParams
@@ -109,7 +110,8 @@ def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
             {"slide": getattr(diag.effects, key)} if key else {})
         same = next((f for f in findings if f["effect"] == effect), None)
         if same is not None:
-            same["parameters"] |= parameters | ({"law": "both"} if "law" in parameters else {})
+            law = combined_law(same["parameters"]["law"], parameters["law"]) if "law" in parameters else None
+            same["parameters"] |= parameters | ({"law": law} if law else {})
             same["evidence"] += " " + evidence
             same["improvement"] += improvement
             same["alternatives"] = sorted({*same["alternatives"], *alternatives})

@@ -16,7 +16,7 @@ from solver.cables import cable_lengths
 from solver.diagnosis.pipeline import diagnose as run_diagnose
 from solver.diagnosis.replay import slide_directions
 from solver.effects import Effects
-from solver.generate import paper_protocol, simulate, truth_from_effects
+from solver.generate import Schedule, paper_protocol, simulate, truth_from_effects
 from solver.kinematics import kinematic_angles
 from solver.model_file import load_model, model_toml
 from solver.params import RobotParams
@@ -27,8 +27,9 @@ P = RobotParams()
 SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
 
 
-def diagnose(effects: dict, tip_only: bool = False, seed: int = 1, dt: float = 0.15) -> dict:
-    sim = simulate(P, truth_from_effects(effects), SCHEDULE, dt=dt, seed=seed)
+def diagnose(effects: dict, tip_only: bool = False, seed: int = 1, dt: float = 0.15,
+             schedule: Schedule = SCHEDULE) -> dict:
+    sim = simulate(P, truth_from_effects(effects), schedule, dt=dt, seed=seed)
     data = Recording.of(sim)
     if tip_only:
         data = Recording(data.t, data.L, data.F, data.tip)

@@ -15,10 +15,12 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import cache
 
 import numpy as np
 
-from .candidates import CANDIDATES
+from ..params import RobotParams
+from .candidates import CANDIDATES, Change
 from .fit import Fit, Job, fit, fit_all
 from .inverse_statics import explain_residual
 from .locate import diverging_joint, offset_cable
@@ -145,10 +147,27 @@ def located(problem: FitProblem, f: Fit) -> set[str]:
 
 
 def _excluded(name: str, names: Sequence[str]) -> bool:
-    """True when a model with `names` cannot take candidate `name`: it is in, or another
-    candidate of its unit is (unless the unit's candidates combine, `Candidate.combinable`)."""
+    """True when a model with `names` cannot take candidate `name`: it is in, another
+    candidate of its unit is (unless the unit's candidates combine, `Candidate.combinable`),
+    or one of its unit that sets a key it sets (`_clash`)."""
     c = CANDIDATES[name]
-    return name in names or (not c.combinable and any(CANDIDATES[n].effect == c.effect for n in names))
+    return name in names or any(_clash(name, n) for n in names) or (
+        not c.combinable and any(CANDIDATES[n].effect == c.effect for n in names))
+
+
+@cache
+def _keys(name: str) -> frozenset[str]:
+    """The robot-file and `[effects]` keys candidate `name` sets."""
+    change = Change()
+    CANDIDATES[name].realise(nominal_values(RobotParams(), [name]), RobotParams(), change)
+    return frozenset(change.robot) | frozenset(change.effects)
+
+
+def _clash(a: str, b: str) -> bool:
+    """True when candidates a and b of one unit set one key (a friction force placed two
+    ways: the constant and lumped laws), so one model cannot hold both (candidates of two
+    units may add to one input: gravity's tip weight and a force bias)."""
+    return CANDIDATES[a].effect == CANDIDATES[b].effect and bool(_keys(a) & _keys(b))
 
 
 def select_effects(
@@ -329,16 +348,18 @@ def choose_law(
     progress: Callable[[int], None] | None,
 ) -> tuple[Selection, str]:
     """The law and slide rule of an effect with several laws (`Candidate.law`: friction's
-    capstan and constant) in a selection that found it, decided by the data: the model is
-    refitted with each law under each slide rule (`slides`, the first the default).  A law
-    takes another slide rule when that lowers its BIC by more than `BIC_TIE` (same
-    parameters, so the BIC compares SSE); the law of the lowest BIC wins, another is an
-    alternative when within `BIC_TIE` of it (where tensions and loads barely vary the two
-    hysteresis laws look alike: the capstan's grows with the tension and the wrap, the
-    constant one does not).  The winner and the best other law together (when the laws
-    are `combinable`) are kept by the rule of every effect added to a model (ΔBIC <
-    -`BIC_TIE`, held-out SSE 5 % lower).  Returns the selection ending in the chosen model
-    and its slide rule."""
+    capstan, constant and lumped) in a selection that found it, decided by the data: the
+    model is refitted with each law under each slide rule (`slides`, the first the
+    default).  A law takes another slide rule when that lowers its BIC by more than
+    `BIC_TIE` (same parameters, so the BIC compares SSE); the law of the lowest BIC wins,
+    another is an alternative when within `BIC_TIE` of it (where tensions and loads barely
+    vary the hysteresis laws look alike: the capstan's grows with the tension and the wrap,
+    the force laws' do not; the constant force is shared by the holes, the lumped one acts
+    on the whole cable).  The winner and the best other law it does not `_clash` with
+    (capstan with either force law) are kept together, when the laws are `combinable`, by
+    the rule of every effect added to a model (ΔBIC < -`BIC_TIE`, held-out SSE 5 % lower);
+    the partner is then not listed as rejected.  Returns the selection ending in the chosen
+    model and its slide rule."""
     rules = list(slides)
     final = sel.final
     family = [n for n in final.names if CANDIDATES[n].law is not None]
@@ -379,7 +400,7 @@ def choose_law(
         if other not in tied:
             reject(laws[other], by_law[other], f"the {other} law of {effect} explains the data worse "
                    f"than the {law} law")
-    other = others[0] if others else None
+    other = next((o for o in others if not _clash(laws[law], laws[o])), None)
     if other is not None and CANDIDATES[laws[law]].combinable:
         names = names_of(*(o for o in laws if o in (law, other)))
         start = np.concatenate([
@@ -389,6 +410,7 @@ def choose_law(
                    progress=progress, theta_start=chosen.channels.theta)
         if both.bic < chosen.bic - BIC_TIE and both.sse_held < (1 - HELD_GAIN) * chosen.sse_held:
             chosen, tied = both, []
+            rejected = [r for r in rejected if r.effect != laws[other]]
         else:
             reject(f"{laws[other]} (with {laws[law]})", both,
                    f"the {law} and {other} laws of {effect} together do not explain the data "

@@ -184,9 +184,14 @@ def friction_law(mu: float, force: float, where: str = FORCE_LAWS[0]) -> str:
     acts `where` (`FORCE_LAWS`)."""
     if not force:
         return "capstan"
-    if not mu:
-        return where
-    return "both" if where == "constant" else f"capstan+{where}"
+    return combined_law("capstan", where) if mu else where
+
+
+def combined_law(a: str, b: str) -> str:
+    """SPEC §7 `law` of two friction laws fitted together: `both` for capstan and constant
+    (SPEC's name), else the two joined by "+" (`capstan+lumped`)."""
+    pair = sorted({a, b}, key=LAWS.index)
+    return "both" if pair == ["capstan", "constant"] else "+".join(pair)
 
 
 @dataclass

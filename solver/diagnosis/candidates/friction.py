@@ -43,6 +43,6 @@ CONSTANT = _law("cable_friction_constant", "constant", "friction_force",
                 "out differ by a fixed force)", _force)
 LUMPED = _law("cable_friction_lumped", "lumped", "friction_force",
               "a friction force per cable at its entry, on its whole length (the robot sees the "
-              "cable's spring tension minus f hauling in, plus f paying out)", _lumped, searched=False)
+              "cable's spring tension minus f hauling in, plus f paying out)", _lumped)
 
 CANDIDATES = (CAPSTAN, CONSTANT, LUMPED)
