@@ -42,7 +42,7 @@ def run_suite(args: argparse.Namespace) -> int:
     cases = suite.select(suite.all_cases(), args.only)
     t0 = time.perf_counter()
     scores = suite.run_suite(cases, Path(args.cases), args.hrm, args.label, args.timeout,
-                             jobs=args.jobs)
+                             jobs=args.jobs, parallel=args.parallel, rescore=args.rescore)
     text = suite.table(scores)
     print(text)
     print(f"wall time {time.perf_counter() - t0:.0f} s for {len(scores)} cases")
@@ -108,4 +108,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     suite.add_argument("--timeout", type=float, default=900.0, help="seconds per diagnosis")
     suite.add_argument("--table", help="also write the table to this file")
     suite.add_argument("--jobs", type=int, default=2, help="cases simulated side by side when writing")
+    suite.add_argument("--parallel", type=int, default=1,
+                       help="diagnoses run side by side (each uses 2 worker processes itself)")
+    suite.add_argument("--rescore", action="store_true",
+                       help="score the reports of an earlier run with this --label, run nothing")
     sp.set_defaults(func=run)

@@ -17,7 +17,8 @@ Each JSON report is scored against its truth:
 - parameters within 20 %: of the true value's distance from nominal (|fit − true| ≤
   0.2·|true − nominal|, by the norm for vectors), so a nominal value never passes;
 - held-out: the final model's held-out mean tip error over the tip noise floor
-  (2σ√(2/π)); at most 2 is "explained".
+  (2σ√(2/π)); "explained" in the totals: the report's `unexplained` is false (every
+  channel within 2× its noise).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import shlex
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,7 +45,6 @@ HORIZONTAL = {"gravity": [0.0, -9.81, 0.0], "tip_mass": 8e-3, "segment_mass": 1e
 #: a value of a SPEC §7 parameter on the nominal robot (absent: 0)
 NOMINAL = {"pretension": P.pretension, "stiffness_factor": 1.0, "hole_radius": P.hole_radius}
 TOLERANCE = 0.2
-EXPLAINED = 2.0
 
 
 @dataclass(frozen=True)
@@ -168,8 +168,35 @@ def hrm_cases() -> list[Case]:
 
 
 def mujoco_cases() -> list[Case]:
-    """The cases of the MuJoCo engine (`clients.engine_mujoco`)."""
-    return []
+    """The cases of the MuJoCo engine (`clients.engine_mujoco`): lumped tendon friction
+    (its `frictionloss`) at two sizes and two sweep speeds, gravity on distributed segment
+    masses, their combinations, joint springs and a kinked joint (a spring's rest angle
+    offset).  Sampled every 0.3 s: MuJoCo settles each sample by its own dynamics."""
+    gravity = {"gravity": HORIZONTAL}
+    mj = {"engine": "mujoco", "dt": 0.3}
+    fast = {**mj, "sweep_time": 1.5, "step_time": 0.3}
+
+    def friction(f: float) -> dict[str, dict[str, Any]]:
+        return {"cable_friction": {"friction_force": f}}
+
+    return [
+        Case("lumped_0.3", {"friction_force": 0.3}, friction(0.3), ("cable_friction",), **mj),
+        Case("lumped_0.3_fast", {"friction_force": 0.3}, friction(0.3), ("cable_friction",), **fast),
+        Case("lumped_1.0", {"friction_force": 1.0}, friction(1.0), ("cable_friction",), **mj),
+        Case("lumped_1.0_fast", {"friction_force": 1.0}, friction(1.0), ("cable_friction",), **fast),
+        Case("gravity", HORIZONTAL, gravity, ("gravity",), **mj),
+        Case("lumped+gravity", {"friction_force": 0.5, **HORIZONTAL}, {**friction(0.5), **gravity},
+             ("gravity", "cable_friction"), **mj),
+        Case("lumped+gravity+pretension", {"friction_force": 0.5, **HORIZONTAL, "pretension": 6.0},
+             {**friction(0.5), **gravity, "pretension": {"pretension": 6.0}},
+             ("gravity", "cable_friction", "pretension"), **mj),
+        Case("joint_stiffness", {"joint_stiffness": 0.02}, {"joint_stiffness": {"joint_stiffness": 0.02}},
+             ("joint_stiffness",), **mj),
+        Case("kinked_joint", {"joint_stiffness": 0.02, "kinked_joint": [5, 4e-3]},
+             {"joint_stiffness": {"joint_stiffness": 0.02},
+              "discovered": {"terms": [{"joint": 5, "unit": "N·m", "coefficient": 4e-3}]}},
+             ("discovered", "joint_stiffness"), place={"joint": 5}, **mj),
+    ]
 
 
 def all_cases() -> list[Case]:
@@ -357,11 +384,16 @@ def diagnose_command(hrm: str | None) -> tuple[list[str], dict[str, str]]:
     return words, env
 
 
-def run_case(d: Path, hrm: str | None, label: str, timeout: float) -> Score:
-    """Run `hrm diagnose` on the case in directory d and score its report."""
+def run_case(d: Path, hrm: str | None, label: str, timeout: float, rescore: bool = False) -> Score:
+    """Run `hrm diagnose` on the case in directory d and score its report (`rescore`: score
+    the report a previous run with this label left, without running)."""
     truth = json.loads((d / "truth.json").read_text())
-    argv, env = diagnose_command(hrm)
     report = d / f"report-{label}.json"
+    if rescore:
+        if not report.exists():
+            return failed(truth, f"no {report.name} to rescore", 0.0)
+        return score(truth, json.loads(report.read_text()), 0.0)
+    argv, env = diagnose_command(hrm)
     report.unlink(missing_ok=True)
     cmd = [*argv, "diagnose", str(d / "recording.csv"), "--robot", str(d / "robot.toml"),
            "--report", str(report), "--quiet"]
@@ -400,21 +432,25 @@ def write_cases(cases: list[Case], root: Path, jobs: int = 2, progress: bool = T
 
 
 def run_suite(cases: Iterable[Case], root: Path, hrm: str | None = None, label: str = "run",
-              timeout: float = 900.0, progress: bool = True, jobs: int = 2,
-              on_case: Callable[[Score], None] | None = None) -> list[Score]:
-    """Write the cases that are not in `root` yet, then diagnose and score each in turn
-    (one at a time: a diagnosis uses both cores by itself)."""
+              timeout: float = 900.0, progress: bool = True, jobs: int = 2, parallel: int = 1,
+              rescore: bool = False) -> list[Score]:
+    """Write the cases that are not in `root` yet, then diagnose and score each, `parallel`
+    diagnoses at a time (each uses both cores by itself; more only share a loaded machine
+    differently, and make the times of the cases longer)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from tqdm import tqdm
     cases = list(cases)
-    write_cases(cases, root, jobs, progress)
-    scores = []
-    bar = tqdm(cases, desc="diagnose", unit="case", file=sys.stderr, disable=not progress)
-    for c in bar:
-        bar.set_postfix_str(f"{c.engine}-{c.name}")
-        scores.append(run_case(case_dir(root, c), hrm, label, timeout))
-        if on_case:
-            on_case(scores[-1])
-    return scores
+    if not rescore:
+        write_cases(cases, root, jobs, progress)
+    dirs = [case_dir(root, c) for c in cases]
+    with ThreadPoolExecutor(max(parallel, 1)) as pool, \
+            tqdm(total=len(cases), desc="diagnose", unit="case", file=sys.stderr,
+                 disable=not progress or rescore) as bar:
+        futures = [pool.submit(run_case, d, hrm, label, timeout, rescore) for d in dirs]
+        for f in futures:
+            f.add_done_callback(lambda _: bar.update())
+        return [f.result() for f in futures]
 
 
 # ---------------------------------------------------------------------------------------
@@ -442,7 +478,7 @@ def totals(scores: list[Score]) -> dict[str, float]:
         "verdicts_right": sum(s.verdict_right and s.placed for s in scores),
         "spurious": sum(len(s.spurious) for s in scores), "missed": sum(len(s.missed) for s in scores),
         "params_ok": sum(s.params_ok for s in scores), "params_total": sum(s.params_total for s in scores),
-        "explained": sum(bool(s.heldout_over_noise <= EXPLAINED) for s in scores),
+        "explained": sum(not s.unexplained and not s.error for s in scores),
         "errors": sum(bool(s.error) for s in scores), "seconds": sum(s.seconds for s in scores),
     }
 
@@ -452,7 +488,7 @@ def totals_line(t: dict[str, float]) -> str:
     return (f"totals: {t['right']}/{t['cases']} cases right, {t['verdicts_right']}/{t['cases']} "
             f"verdicts right, {t['spurious']} spurious findings, {t['missed']} missed effects, "
             f"{t['params_ok']}/{t['params_total']} parameters within 20 %, {t['explained']}/{t['cases']} "
-            f"held-out within {EXPLAINED:g}x the noise, {t['errors']} errors, "
+            f"explained to the noise, {t['errors']} errors, "
             f"{t['seconds'] / 60:.1f} min diagnosing")
 
 

@@ -59,16 +59,21 @@ def tracker_faults(args: argparse.Namespace) -> TrackerFaults:
 
 
 #: the simulators `hrm generate --engine` can run
-ENGINES = ("hrm",)
+ENGINES = ("hrm", "mujoco")
 
 
 def simulate_engine(
     engine: str, p: RobotParams, truth: Truth, schedule: Schedule, dt: float = 0.05,
     noise: float = 1e-4, tension_noise: float = 0.02, seed: int = 0,
 ) -> Simulated:
-    """Record the true robot on `engine`: this project's generator (`solver.generate`)."""
+    """Record the true robot on `engine`: this project's generator (`solver.generate`) or
+    the MuJoCo model of the robot (`clients.engine_mujoco`, imported only when asked for)."""
     if engine == "hrm":
         return simulate(p, truth, schedule, dt=dt, noise=noise, tension_noise=tension_noise, seed=seed)
+    if engine == "mujoco":
+        from clients.engine_mujoco import simulate as simulate_mujoco
+        return simulate_mujoco(p, truth, schedule, dt=dt, noise=noise, tension_noise=tension_noise,
+                               seed=seed)
     raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
 
 
@@ -100,7 +105,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sp.add_argument("out", help="output CSV")
     sp.add_argument("--robot", help="nominal robot TOML (default: SPEC §1 defaults)")
     sp.add_argument("--engine", choices=ENGINES, default="hrm",
-                    help="simulator: hrm (this project's, every option)")
+                    help="simulator: hrm (this project's, every option) or mujoco (an independent "
+                         "MuJoCo model of the robot; needs the dev extra; see docs/engine_mujoco.md)")
     sp.add_argument("--effect", action="append", metavar="NAME=VALUE",
                     help="hidden effect, repeatable; vectors comma-separated. " + options_help())
     sp.add_argument("--noise", type=float, default=1e-4, help="position noise std (m)")

@@ -44,6 +44,8 @@ def test_the_harness_writes_runs_and_totals_two_cases(tmp_path):
     again = suite.run_suite(CASES[:1], tmp_path, label="again", progress=False)
     assert (suite.case_dir(tmp_path, CASES[0]) / "recording.csv").stat().st_mtime_ns == stamp
     assert again[0].verdict == scores[0].verdict
+    # --rescore reads the reports back without running anything
+    assert suite.run_suite(CASES, tmp_path, hrm="false", progress=False, rescore=True) == scores
 
 
 def test_a_checkout_that_cannot_diagnose_is_an_error_row_not_a_crash(tmp_path):
