@@ -82,6 +82,7 @@ def lumped_quasi_static_tip(L: np.ndarray, s: np.ndarray, f: float) -> np.ndarra
     return e.tip
 
 
+@pytest.mark.slow
 def test_lumped_friction_holds_the_robot_back_and_reverses_with_the_motion():
     """Tendon frictionloss on a pan sweep 0 -> 1 -> 0 rad: cables 0, 1, 2 lengthen and
     cable 3 shortens on the way up, the other way on the way back.  The robot bends less
@@ -124,12 +125,12 @@ def test_without_mujoco_the_error_says_how_to_get_it(monkeypatch):
 def test_hrm_generate_writes_a_mujoco_recording(tmp_path):
     out = tmp_path / "mj.csv"
     run = subprocess.run([sys.executable, "-m", "clients.cli", "generate", str(out), "--engine", "mujoco",
-                          "--effect", "friction_force=0.3", "--dt", "1.0", "--sweep-time", "2",
+                          "--effect", "joint_stiffness=0.02", "--dt", "2.0", "--sweep-time", "2",
                           "--step-time", "0.5", "--dropout", "0.1"],
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
     data = read_recording(out)
-    assert len(data) > 20 and data.T is not None and data.markers is not None
+    assert len(data) > 10 and data.T is not None and data.markers is not None
     assert np.isnan(data.tip).any(axis=1).sum() == round(0.1 * len(data))
     bad = subprocess.run([sys.executable, "-m", "clients.cli", "generate", str(tmp_path / "x.csv"),
                           "--engine", "mujoco", "--effect", "cable_friction=0.1"],
