@@ -44,9 +44,8 @@ from typing import Any
 
 import numpy as np
 
-from solver.cables import cable_lengths
-from solver.generate import Schedule, Simulated, Truth, paper_protocol
-from solver.kinematics import kinematic_angles
+from solver import generate
+from solver.generate import Schedule, Simulated, Truth
 from solver.params import RobotParams
 
 #: m, how far each hole point is moved into its segment along the segment axis
@@ -315,32 +314,14 @@ def simulate(
     tension_noise: float = 0.02,
     seed: int = 0,
 ) -> Simulated:
-    """Record the MuJoCo robot along `schedule`, as `solver.generate.simulate` records its
-    own: kinematic commands of the nominal robot, the truth's delay, cable offsets, force
-    bias and load-cell offsets, seeded Gaussian noise of the same sizes."""
-    sched = paper_protocol() if schedule is None else schedule
-    t = np.arange(0.0, sched.times[-1] + 1e-12, dt)
-    bend_cmd, load_cmd = sched.at(t)
-    bend_true, load_true = sched.at(t - truth.time_delay)
-
-    def command(bend: np.ndarray) -> np.ndarray:
-        return np.array([cable_lengths(p_nominal, kinematic_angles(p_nominal, b[0], b[1])) for b in bend])
-
-    L_rec = command(bend_cmd)
-    L_true = command(bend_true) + np.asarray(truth.cable_offset)
+    """Record the MuJoCo robot along `schedule` as `solver.generate.simulate` records its
+    own (the same commands, delay, offsets, biases and noise); says on stderr how many
+    samples were still creeping (friction only)."""
     robot = MujocoRobot(p_nominal, truth)
-    offsets = truth.tension_offsets()
-    n, N = p_nominal.n_joints, t.shape[0]
-    tip, T, markers = np.empty((N, 3)), np.empty((N, 4)), np.empty((N, n, 3))
-    for k in range(N):
-        _, T[k], tip[k], markers[k] = robot.rest(L_true[k], load_true[k])
+    sim = generate.simulate(p_nominal, truth, schedule, dt, noise, tension_noise, seed,
+                            rest=lambda L, F: robot.rest(L, F)[1:])
     c = robot.counters
     if c.unsettled:
         print(f"mujoco: {c.unsettled} of {c.samples} samples still creeping after {robot.max_steps} "
               f"steps (at most {c.creep:.2g} rad per step; MuJoCo's soft tendon friction)", file=sys.stderr)
-    rng = np.random.default_rng(seed)
-    return Simulated(
-        t, L_rec, load_cmd + np.asarray(truth.force_bias),
-        tip + rng.normal(0, noise, tip.shape), T + offsets + rng.normal(0, tension_noise, T.shape),
-        markers + rng.normal(0, noise, markers.shape),
-    )
+    return sim

@@ -421,6 +421,23 @@ class TrueRobot:
         return theta_new, T, fk
 
 
+#: a true robot's rest for the inputs it gets (L (4,) m, F (3,) N), by continuation from
+#: its previous rest: tensions (4,) N, tip (3,) m, markers (n,3) m
+Rest = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def generator_rest(p_nominal: RobotParams, truth: Truth) -> Rest:
+    """This generator's true robot (`TrueRobot`) as a `Rest`, starting straight."""
+    robot = TrueRobot(p_nominal, truth)
+    theta = np.zeros(p_nominal.n_joints)
+
+    def rest(L: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        nonlocal theta
+        theta, T, fk = robot.step(theta, L, F)
+        return T, fk.tip, fk.markers
+    return rest
+
+
 def simulate(
     p_nominal: RobotParams,
     truth: Truth,
@@ -429,11 +446,16 @@ def simulate(
     noise: float = 1e-4,
     tension_noise: float = 0.02,
     seed: int = 0,
+    rest: Rest | None = None,
 ) -> Simulated:
-    """Record the true robot along `schedule` (default `paper_protocol()`).
+    """Record the true robot along `schedule` (default `paper_protocol()`); `rest` is the
+    true robot (default this generator's, `generator_rest`; another engine's for
+    `hrm generate --engine`).
 
-    Commands are kinematic commands of the *nominal* robot, L = l(θ_kin); recorded
-    forces are the true load plus `truth.force_bias`, recorded tensions the true ones plus
+    Commands are kinematic commands of the *nominal* robot, L = l(θ_kin); the robot gets
+    the command at t - `truth.time_delay` plus `truth.cable_offset` (less a·t/k for a
+    `truth.pretension_creep` a); recorded forces are the
+    true load plus `truth.force_bias`, recorded tensions the true ones plus
     `truth.load_cell_offset`; tip, markers (m) and tensions (N) get seeded Gaussian noise of
     std `noise` and `tension_noise`.
     """
@@ -447,16 +469,14 @@ def simulate(
         return np.array([cable_lengths(p_nominal, kinematic_angles(p_nominal, b[0], b[1])) for b in bend])
 
     L_rec = command(bend_cmd)
-    robot = TrueRobot(p_nominal, truth)
+    rest = generator_rest(p_nominal, truth) if rest is None else rest
     offsets = truth.tension_offsets()
-    creep = (truth.pretension_creep * (t - truth.time_delay) / robot.p.k)[:, None]
+    creep = (truth.pretension_creep * (t - truth.time_delay) / truth.robot(p_nominal).k)[:, None]
     L_true = command(bend_true) + np.asarray(truth.cable_offset) - creep
     N = t.shape[0]
     tip, T, markers = np.empty((N, 3)), np.empty((N, 4)), np.empty((N, n, 3))
-    theta = np.zeros(n)
     for k in range(N):
-        theta, T[k], fk = robot.step(theta, L_true[k], load_true[k])
-        tip[k], markers[k] = fk.tip, fk.markers
+        T[k], tip[k], markers[k] = rest(L_true[k], load_true[k])
     rng = np.random.default_rng(seed)
     return Simulated(
         t, L_rec, load_cmd + np.asarray(truth.force_bias),
