@@ -7,10 +7,10 @@ from typing import Any
 
 import numpy as np
 
-from solver.diagnosis.locate import bend_of
 from solver.diagnosis.pipeline import Diagnosis
 from solver.diagnosis.registration import as_registration
 from solver.diagnosis.replay import Channels
+from solver.kinematics import bend_of
 from solver.params import RobotParams
 from solver.recording import Recording
 from solver.sqp import kinematic_guess
@@ -32,7 +32,7 @@ def write_plots(out: Path, p: RobotParams, data: Recording, diag: Diagnosis) -> 
     out.mkdir(parents=True, exist_ok=True)
     meas = diag.measured
     nominal, fitted = diag.nominal_tracker, diag.fitted_tracker
-    bend, _ = bend_of(p, diag.nominal.theta)
+    bend, _ = bend_of(diag.nominal.theta)
     deg = np.rad2deg(bend)
     e0 = np.linalg.norm(meas.tip - nominal.tip, axis=1) * 1e3
     e1 = np.linalg.norm(meas.tip - fitted.tip, axis=1) * 1e3
@@ -56,7 +56,7 @@ def write_plots(out: Path, p: RobotParams, data: Recording, diag: Diagnosis) -> 
 
     # hysteresis: radial tip error (measured minus model, along the bend) against the
     # commanded bend, unloaded samples, split by bending up / straightening
-    cmd_bend, _ = bend_of(p, np.array([kinematic_guess(p, L) for L in data.L]))
+    cmd_bend, _ = bend_of(np.array([kinematic_guess(p, L) for L in data.L]))
     rising = np.gradient(cmd_bend) >= 0
     unloaded = np.linalg.norm(data.F, axis=1) < 1e-3
     base = diag.registration
@@ -176,7 +176,7 @@ def write_rerun(path: Path, data: Recording, diag: Diagnosis, max_frames: int = 
               "tip_error/fitted": np.linalg.norm(meas.tip - diag.fitted_tracker.tip, axis=1),
               "tip_error/noise_floor": np.full(len(t), diag.noise.tip_floor),
               "residual/x": residual[:, 0], "residual/y": residual[:, 1], "residual/z": residual[:, 2],
-              "bend": bend_of(diag.robot, diag.nominal.theta)[0]}
+              "bend": bend_of(diag.nominal.theta)[0]}
     for entity, values in series.items():
         rec.send_columns(entity, indexes=time, columns=rr.Scalars.columns(scalars=values))
 

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from solver.kinematics import bend_of
 from solver.measurement import NoiseLevels, Registration
 from solver.robust import robust_sigma
 
@@ -234,13 +235,6 @@ def residuals(tip: np.ndarray | None, markers: np.ndarray | None, est: Paired,
 
 
 # -- locating a drift ----------------------------------------------------------------------
-def bend_of(joint_angles: np.ndarray) -> tuple[float, float]:
-    """Total bend (rad) and its direction (rad, from pan towards tilt): pan joints are the
-    odd ones (1-based), tilt the even ones."""
-    pan, tilt = float(joint_angles[0::2].sum()), float(joint_angles[1::2].sum())
-    return math.hypot(pan, tilt), math.atan2(tilt, pan)
-
-
 def _corr(x: np.ndarray, y: np.ndarray) -> float | None:
     ok = np.isfinite(x) & np.isfinite(y)
     if ok.sum() < 10 or np.std(x[ok]) == 0 or np.std(y[ok]) == 0:

@@ -44,7 +44,7 @@ def slsqp_equilibrium(
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
         t = moments_and_stiffness(p, theta, L, F, effects=effects)
-        return float(np.abs(t.moments).sum()), np.sign(t.moments) @ t.stiffness
+        return float(np.abs(t.moments).sum()), np.sign(t.moments) @ t.stiffness.dense()
 
     res = minimize(
         objective, x0, jac=True, method="SLSQP", bounds=[(-lim, lim)] * p.n_joints,

@@ -358,7 +358,7 @@ class TrueRobot:
         p = self.p
         geo = configuration_terms(p, theta)
         terms = combine_terms(self._springs, geo, L, F)
-        M, K = terms.moments + self._kinks, terms.stiffness.copy()
+        M, K = terms.moments + self._kinks, terms.stiffness.dense().copy()
         T = terms.tensions
         G = geo.dg
         if self.truth.stiffening:

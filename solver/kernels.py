@@ -597,7 +597,7 @@ class CompiledWorkspace:
         """`terms` (from `terms` at `geo`, same inputs and state) with K = ∂M/∂θ:
         `statics.with_stiffness_terms` (by numpy under a tension factor: its θ-derivative
         adds a lower triangle)."""
-        if terms.jacobian is not None:
+        if terms.stiffness is not None:
             return terms
         slot = self._slot_of(geo)
         law = slot.law

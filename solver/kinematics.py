@@ -171,3 +171,13 @@ def kinematic_angles(p: RobotParams, bend_x: float, bend_y: float) -> np.ndarray
     """The paper's equal-angle model: every pan joint Θ_x/(n/2), every tilt joint Θ_y/(n/2) (rad)."""
     n = p.n_joints
     return np.where(is_pan(n), bend_x, bend_y) / (n / 2)
+
+
+def bend_of(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total bend |(Θ_x, Θ_y)| (rad) and bending direction atan2(Θ_y, Θ_x) (rad, from pan
+    towards tilt) of configurations θ (..., n): Θ_x the sum of the pan joints (1st, 3rd, ...),
+    Θ_y of the tilt joints; one value per configuration (0-d for one θ (n,))."""
+    theta = np.asarray(theta, dtype=float)
+    bx, by = theta[..., 0::2].sum(axis=-1), theta[..., 1::2].sum(axis=-1)
+    return np.hypot(bx, by), np.arctan2(by, bx)
+

@@ -82,19 +82,14 @@ def follower_force_stiffness(geo: Geometry, F_base: np.ndarray) -> Stiffness:
 
 @dataclass(frozen=True)
 class StaticsTerms:
-    """Moments M (n,) N·m, their Jacobian K = ∂M/∂θ N·m/rad in O(n) generator form
-    (`structured.Stiffness`; None when not asked for), actuator-side tensions (4,) N, frames."""
+    """Moments M (n,) N·m, the stiffness K = ∂M/∂θ N·m/rad in O(n) generator form
+    (`structured.Stiffness`, `.dense()` for the matrix; None when not asked for),
+    actuator-side tensions (4,) N, frames."""
 
     moments: np.ndarray
-    jacobian: Stiffness | None
+    stiffness: Stiffness | None
     tensions: np.ndarray
     frames: Frames
-
-    @property
-    def stiffness(self) -> np.ndarray | None:
-        """K as a dense (n,n) array, built on each access in O(n²): for callers that need
-        the matrix itself (sensitivities, tests); the solver uses `jacobian`."""
-        return None if self.jacobian is None else self.jacobian.dense()
 
 
 def spring_tensions(p: RobotParams, geo: Geometry, L: np.ndarray) -> np.ndarray:

@@ -417,7 +417,7 @@ def sqp_iterations(
             if not loaded or (last_H is not None and not shifted):
                 break
             terms = statics.stiffened(geo, terms, F, frame, units)
-            v = step.unstable_direction(terms.jacobian, theta, lim)
+            v = step.unstable_direction(terms.stiffness, theta, lim)
             if v is None:
                 break
             it += 1
@@ -498,7 +498,7 @@ def _tip_settled(
     with its factorisation, no new one), or (none this tick) the current one."""
     if H is None:
         held = ws.statics.held(terms.moments, theta)
-        H = ws.step.hessian(ws.statics.stiffened(geo, terms, F, frame, units).jacobian, held)[0]
+        H = ws.step.hessian(ws.statics.stiffened(geo, terms, F, frame, units).stiffness, held)[0]
     return _tip_moved(geo, _newton_correction(ws, terms, theta, H)) <= settings.tip_tolerance
 
 
@@ -523,7 +523,7 @@ def qp_step(
     statics = ws.statics
     count = TickCount() if count is None else count
     lo, hi, T_lin, taut = statics.step_frame(geo, terms, L, theta, radius)
-    M, K = terms.moments, terms.jacobian
+    M, K = terms.moments, terms.stiffness
     for _ in range(ACTIVE_SET_ROUNDS):
         qp = ws.step.solve(K, M, lo, hi, statics.held(M, theta))
         if qp is None:
@@ -535,5 +535,5 @@ def qp_step(
             break
         taut = ends_taut
         dM, dK = tension_switch(model, geo, terms, L, taut, units)
-        M, K = terms.moments + dM, terms.jacobian + dK
+        M, K = terms.moments + dM, terms.stiffness + dK
     return qp, M

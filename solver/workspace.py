@@ -80,7 +80,7 @@ class NumpyWorkspace:
 
     def stiffened(self, geo: Geometry, terms: StaticsTerms, F: np.ndarray, frame: str,
                   units: State | None) -> StaticsTerms:
-        if terms.jacobian is not None:
+        if terms.stiffness is not None:
             return terms
         return with_stiffness_terms(self.model, geo, terms, F, frame, units)
 

@@ -60,7 +60,7 @@ def test_discovered_moments_and_stiffness_match_finite_differences(friction):
         (moments_and_stiffness(P, theta + h * e, L, F, effects=effects, slide=slide).moments
          - moments_and_stiffness(P, theta - h * e, L, F, effects=effects, slide=slide).moments) / (2 * h)
         for e in np.eye(P.n_joints)])
-    K = terms.stiffness
+    K = terms.stiffness.dense()
     assert np.abs(K - fd).max() <= 1e-6 * np.abs(K).max()
     nominal = moments_and_stiffness(P, theta, L, F, slide=slide, effects=Effects(cable_friction=friction))
     assert np.abs(terms.moments - nominal.moments).max() > 1e-3  # the terms act

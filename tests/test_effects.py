@@ -136,7 +136,7 @@ FRICTION_IDS = ["constant", "constant-holes", "both", "all", "lumped", "lumped-a
 @pytest.mark.parametrize("slack", [False, True])
 def test_stiffness_of_the_units_matches_finite_differences(effects, slide, frame, slack):
     theta, L, F = case(slack)
-    K = moments_and_stiffness(P, theta, L, F, frame, effects, slide).stiffness
+    K = moments_and_stiffness(P, theta, L, F, frame, effects, slide).stiffness.dense()
     fd = fd_jacobian(lambda th: joint_moments(P, th, L, F, frame, effects, slide), theta)
     assert np.abs(K - fd).max() < 1e-8
 
@@ -155,7 +155,7 @@ def test_tension_switch_with_constant_friction(effects, slide):
         geo = configuration_terms(P, th)
         terms = combine_terms(model, geo, L, F, "base", state)
         dM, dK = tension_switch(model, geo, terms, L, taut, state)
-        return terms.moments + dM, (terms.jacobian + dK).dense()
+        return terms.moments + dM, (terms.stiffness + dK).dense()
 
     M, K = switched(theta)
     assert np.abs(K - fd_jacobian(lambda th: switched(th)[0], theta)).max() < 1e-8

@@ -105,7 +105,7 @@ def test_statics_kernels_equal_numpy_reference(p, frame, effects_slide):
             assert (ref.tensions[1] == 0.0) == slack
             assert_round_off(terms.tensions, ref.tensions, "tensions")
             assert_round_off(terms.moments, ref.moments, "moments")
-            assert_round_off(terms.stiffness, ref.stiffness, "stiffness")
+            assert_round_off(terms.stiffness.dense(), ref.stiffness.dense(), "stiffness")
             assert_round_off(ws.residual(terms.moments, geo.theta),
                              moment_residual(ref.moments, theta, p.joint_limit), "residual")
 
@@ -119,7 +119,7 @@ def test_compiled_stiffness_matches_finite_differences_of_compiled_moments(p, fr
     state = State(Model(p, effects), slide=slide)
     theta, L, F = random_inputs(p, slack=True)
     geo = ws.configuration(theta)
-    K = ws.stiffened(geo, ws.terms(geo, L, F, frame, state), F, frame, state).stiffness.copy()
+    K = ws.stiffened(geo, ws.terms(geo, L, F, frame, state), F, frame, state).stiffness.dense()
     h, n = 1e-6, p.n_joints
     K_fd = np.empty((n, n))
     for i in range(n):
@@ -238,11 +238,11 @@ def test_prepared_hessian_is_the_stiffness_hessian(p, frame):
     ws = kernels.CompiledWorkspace(Model(p))
     theta, L, F = random_inputs(p, slack=True)
     geo = ws.configuration(theta)
-    K = ws.stiffened(geo, ws.terms(geo, L, F, frame), F, frame).jacobian
+    K = ws.stiffened(geo, ws.terms(geo, L, F, frame), F, frame).stiffness
     built = Stiffness(K.d, K.sym, K.upper, K.lower).hessian()
     assert K.hessian().X.shape == built.X.shape
     assert_round_off(K.hessian().dense(), built.dense(), "H")
-    Kd = combine_terms(Model(p), configuration_terms(p, theta), L, F, frame).stiffness
+    Kd = combine_terms(Model(p), configuration_terms(p, theta), L, F, frame).stiffness.dense()
     assert_round_off(K.hessian().dense(), -0.5 * (Kd + Kd.T), "H = -sym(K)")
 
 

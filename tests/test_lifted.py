@@ -31,7 +31,7 @@ def step_qps(n, count, radius=0.05, seed=0):
         _, terms = est.linearisation(L, F)
         lo = np.maximum(-p.joint_limit - theta, -radius)
         hi = np.minimum(p.joint_limit - theta, radius)
-        out.append((terms.jacobian, terms.moments, lo, hi,
+        out.append((terms.stiffness, terms.moments, lo, hi,
                     joints_on_stops(terms.moments, theta, p.joint_limit)))
     return out
 

@@ -69,7 +69,7 @@ def test_joint_limits_hold():
 def test_equilibrium_is_stable_and_attracting():
     L, F = kinematic_command(P, 70, -30), np.array([0.2, 0.3, 0.0])
     e = solve_equilibrium(P, L, F)
-    K = moments_and_stiffness(P, e.joint_angles, L, F).stiffness
+    K = moments_and_stiffness(P, e.joint_angles, L, F).stiffness.dense()
     assert np.linalg.eigvalsh(-(K + K.T) / 2).min() > 0  # energy locally minimal
     rng = np.random.default_rng(0)
     for _ in range(5):
@@ -85,7 +85,7 @@ def test_axial_compression_buckles_to_a_stable_shape(compression):
     F = np.array([0.0, 0.0, -compression])
     e = solve_equilibrium(P, STRAIGHT, F)
     assert e.status == "ok" and e.moment_residual < 1e-9
-    K = moments_and_stiffness(P, e.joint_angles, STRAIGHT, F).stiffness
+    K = moments_and_stiffness(P, e.joint_angles, STRAIGHT, F).stiffness.dense()
     free = np.abs(e.joint_angles) < P.joint_limit - 1e-9
     assert np.linalg.eigvalsh(-(K + K.T)[np.ix_(free, free)] / 2).min() > 0
     bent = np.abs(e.joint_angles).max()
@@ -270,9 +270,9 @@ def test_o_n_steps_reach_the_dense_steps_equilibria(step, n):
         assert potential_energy(p, a.joint_angles, L, F) == pytest.approx(
             potential_energy(p, b.joint_angles, L, F), rel=1e-10, abs=1e-12)
         if "buckling" in name:  # the straight robot is a saddle, the result a stable shape
-            K0 = moments_and_stiffness(p, np.zeros(n), L, F).stiffness
+            K0 = moments_and_stiffness(p, np.zeros(n), L, F).stiffness.dense()
             assert np.linalg.eigvalsh(-(K0 + K0.T) / 2).min() < 0
-            K = moments_and_stiffness(p, a.joint_angles, L, F).stiffness
+            K = moments_and_stiffness(p, a.joint_angles, L, F).stiffness.dense()
             free = np.abs(a.joint_angles) < p.joint_limit - 1e-9
             assert np.linalg.eigvalsh(-(K + K.T)[np.ix_(free, free)] / 2).min() > 0
         on_limit = np.abs(a.joint_angles) >= p.joint_limit - 1e-9

@@ -80,7 +80,7 @@ def test_moments_are_minus_energy_gradient(p, slack):
 def test_stiffness_matches_finite_differences(p, frame, effects, slide):
     for slack in (False, True):
         theta, L, F = random_case(p, slack)
-        K = moments_and_stiffness(p, theta, L, F, frame, effects, slide).stiffness
+        K = moments_and_stiffness(p, theta, L, F, frame, effects, slide).stiffness.dense()
         assert np.abs(K - fd_stiffness(p, theta, L, F, frame, effects, slide)).max() < 1e-8
 
 
@@ -91,7 +91,7 @@ def switched_model(p, theta, L, F, effects, slide, taut):
     geo = configuration_terms(p, theta)
     terms = combine_terms(model, geo, L, F, "base", state)
     dM, dK = tension_switch(model, geo, terms, L, taut, state)
-    return terms.moments + dM, (terms.jacobian + dK).dense()
+    return terms.moments + dM, (terms.stiffness + dK).dense()
 
 
 @pytest.mark.parametrize(

@@ -106,7 +106,7 @@ def test_structured_stiffness_is_the_dense_stiffness(n, frame, effect, gravity):
     model, state = model_state(p, effects, slide)
     terms = combine_terms(model, configuration_terms(p, theta), L, F, frame, state)
     assert terms.tensions[1] == 0.0  # the slack cable
-    K = terms.jacobian
+    K = terms.stiffness
     ref = dense_stiffness(p, theta, L, F, frame, effects, slide)
     scale = np.abs(ref).max()
     assert np.abs(K.dense() - ref).max() < 1e-12 * scale
@@ -125,7 +125,7 @@ def test_structured_stiffness_matches_finite_differences(frame):
     effects, slide = Effects(cable_friction=0.1, joint_stiffness=0.01), np.sign(rng.normal(size=(99, 4)))
     theta, L, F = case(p, rng, on_limits=False)
     model, state = model_state(p, effects, slide)
-    K = combine_terms(model, configuration_terms(p, theta), L, F, frame, state).jacobian.dense()
+    K = combine_terms(model, configuration_terms(p, theta), L, F, frame, state).stiffness.dense()
     h = 1e-6
     fd = np.empty_like(K)
     for i in range(p.n_joints):

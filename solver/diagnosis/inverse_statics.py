@@ -132,10 +132,11 @@ def explain_residual(problem: FitProblem, final: Fit) -> list[dict[str, object]]
                                 data.t[idx[k]] - data.t[0])
         free = ~joints_on_stops(terms.moments, geo.theta, q.joint_limit)
         dth = np.zeros_like(Phi)
+        Kf = terms.stiffness.dense()[np.ix_(free, free)]
         try:
-            dth[free] = -np.linalg.solve(terms.stiffness[np.ix_(free, free)], Phi[free])
+            dth[free] = -np.linalg.solve(Kf, Phi[free])
         except np.linalg.LinAlgError:
-            dth[free] = -np.linalg.lstsq(terms.stiffness[np.ix_(free, free)], Phi[free], rcond=None)[0]
+            dth[free] = -np.linalg.lstsq(Kf, Phi[free], rcond=None)[0]
         parts = [map_derivatives((geo.tip_jacobian.T @ dth)[None], nu)[0] / noise.tip]
         if noise.markers is not None:
             dm = np.einsum("sbx,bp->sxp", Jm, dth)

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..kinematics import bend_of
 from ..params import RobotParams
 from ..recording import Recording
 from .noise import Noise
@@ -23,13 +24,6 @@ BEND_EDGES = np.array([0, 15, 30, 45, 60, 75, 180.0])
 #: the recording is cut into this many equal spans of time for `by_time_s`
 TIME_BINS = 8
 LOAD_EDGES = np.array([0, 0.05, 0.3, 0.6, 0.9, 10.0])
-
-
-def bend_of(p: RobotParams, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bending angle |(Θ_x, Θ_y)| (rad) and bending direction atan2(Θ_y, Θ_x) (rad) of
-    configurations θ (N,n): Θ_x the sum of the pan joints, Θ_y of the tilt joints."""
-    bx, by = theta[:, 0::2].sum(axis=1), theta[:, 1::2].sum(axis=1)
-    return np.hypot(bx, by), np.arctan2(by, bx)
 
 
 def _mean(x: np.ndarray, axis: int | None = None) -> np.ndarray | float:
@@ -50,7 +44,7 @@ def locate(p: RobotParams, data: Recording, pred: Channels) -> dict[str, object]
     """
     err = np.linalg.norm(data.tip - pred.tip, axis=1)
     ok = np.isfinite(err)
-    bend, direction = bend_of(p, pred.theta)
+    bend, direction = bend_of(pred.theta)
     deg = np.rad2deg(bend)
     out: dict[str, object] = {}
 

@@ -110,7 +110,7 @@ def newton_equilibrium(
             return None
         terms = with_stiffness_terms(model, geo, terms, F, "base", state)
         free = ~joints_on_stops(terms.moments, theta, lim)
-        Kf = terms.stiffness[np.ix_(free, free)]
+        Kf = terms.stiffness.dense()[np.ix_(free, free)]
         if res <= tolerance:
             if F.any() or p.has_gravity:  # a load can make it a saddle (buckling)
                 H = -0.5 * (Kf + Kf.T)
@@ -286,7 +286,7 @@ def replay(
                 dM[:, a] = (t2.moments - terms.moments) / h
                 dT[:, a] = (var2.tension_reading(t2.tensions, state2)[0] - reading) / h
             dth = np.zeros((n, P))
-            Kf = terms.stiffness[np.ix_(free, free)]
+            Kf = terms.stiffness.dense()[np.ix_(free, free)]
             try:
                 dth[free] = -np.linalg.solve(Kf, dM[free])
             except np.linalg.LinAlgError:  # a marginally stable joint: least squares
