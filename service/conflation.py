@@ -9,7 +9,8 @@ taken are queued, in arrival order, and `validate` checks them later, a few at a
 (the service does it while the estimator waits and, under a flood that never lets it
 wait, one per tick): each bad one still gets its error message, each good one counts as
 conflated.  The queue is bounded (`PENDING_LIMIT` samples); what falls off its old end
-counts as `unvalidated` (dropped without being looked at).
+counts as `unvalidated` (dropped without being looked at).  A payload over `max_bytes` is
+dropped before it is copied out of Zenoh or decoded (counted as `oversized`, reported).
 
 Seq order, judged from the newest.  The message taken is checked against the last one
 taken on its key (`schema.SeqGuard`: it must be greater, unless the key was quiet for the
@@ -33,6 +34,12 @@ from .schema import SchemaError, SeqGuard
 PENDING_LIMIT = 2048
 
 
+def oversized_error(size: int, limit: int) -> SchemaError:
+    """The error of a payload of `size` bytes dropped, undecoded, for its key's `limit`."""
+    return SchemaError(f"payload of {size} bytes, over the limit of {limit} bytes on this key "
+                       "(the largest valid message and a margin); dropped undecoded")
+
+
 @dataclass
 class _Batch:
     """The conflated samples of one `take`, oldest first, and the seqs that bound them."""
@@ -52,14 +59,17 @@ class LatestWins:
     """
 
     def __init__(self, ring: Any, key: str, decode: Callable[[bytes], Any],
-                 reject: Callable[[SchemaError], None], seq_timeout: float) -> None:
+                 reject: Callable[[SchemaError], None], seq_timeout: float,
+                 max_bytes: int | None = None) -> None:
         self._ring, self.key, self._decode, self._reject = ring, key, decode, reject
+        self.max_bytes = max_bytes
         self._guard = SeqGuard(seq_timeout)
         self._pending: deque[_Batch] = deque()
         self.pending = 0  # conflated samples waiting for validation
         self.received = 0  # samples taken out of the ring
         self.conflated = 0  # good messages a newer one replaced
         self.unvalidated = 0  # conflated samples dropped from the full queue unchecked
+        self.oversized = 0  # payloads over max_bytes, dropped undecoded
 
     def take(self, first: Any = None) -> Any | None:
         """The newest good message of the ring (after `first`, already received), or None.
@@ -69,10 +79,17 @@ class LatestWins:
         """
         # payload bytes, not samples: a Zenoh sample pins the whole network batch it came
         # in, and a queue of samples from a flood held over 100 MiB that way
-        batch = [] if first is None else [first.payload.to_bytes()]
-        while (sample := self._ring.try_recv()) is not None:
-            batch.append(sample.payload.to_bytes())
-        self.received += len(batch)
+        batch: list[bytes] = []
+        sample = first if first is not None else self._ring.try_recv()
+        while sample is not None:
+            self.received += 1
+            payload = sample.payload
+            if self.max_bytes is not None and len(payload) > self.max_bytes:
+                self.oversized += 1
+                self._reject(oversized_error(len(payload), self.max_bytes))
+            else:
+                batch.append(payload.to_bytes())
+            sample = self._ring.try_recv()
         now = time.monotonic()
         while batch:
             payload = batch.pop()
@@ -126,6 +143,7 @@ class LatestWins:
         return done
 
     def counters(self) -> dict[str, int]:
-        """received, conflated, unvalidated and pending samples of this ring."""
+        """received, conflated, unvalidated, pending and oversized samples of this ring."""
         return {"received": self.received, "conflated": self.conflated,
-                "unvalidated": self.unvalidated, "pending": self.pending}
+                "unvalidated": self.unvalidated, "pending": self.pending,
+                "oversized": self.oversized}

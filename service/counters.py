@@ -49,6 +49,8 @@ class Counters:
         self.rejected = dict.fromkeys(INPUTS, 0)
         self.forces_dropped = 0  # good tip forces replaced before an estimate used them
         self.markers_missed = 0  # seq gaps on sensor/markers: lost, or overwritten in the ring
+        self.markers_oversized = 0  # measurements over the size limit, dropped undecoded
+        self.clock_behind = 0  # commands stamped further behind than the clock skew
         self.estimated = 0
         self.statuses = dict.fromkeys(schema.STATUSES, 0)
         self.latency = RollingStats()  # s, from a command's t to its estimate's publication
@@ -87,6 +89,9 @@ class Counters:
             "unvalidated_by_key": {n: c["unvalidated"] for n, c in rings.items()},
             "markers_missed": self.markers_missed,
             "pending_by_key": {n: c["pending"] for n, c in rings.items()},
+            "oversized_by_key": {**{n: c["oversized"] for n, c in rings.items()},
+                                 "markers": self.markers_oversized},
+            "clock_behind": self.clock_behind,
         }
 
     def timing(self) -> dict[str, dict[str, float | int]]:

@@ -7,7 +7,18 @@ threads.  Commands and tip forces are read newest first (`service.conflation.Lat
 the newest good command goes to the tick, the newest good force waits for it, the
 conflated rest is validated later.  Measurements are taken one at a time, in order, and
 handed to the health monitor.  Every bad message is counted and reported once
-(`report(text, key, seq)`, the service's `errors` publisher).
+(`report(text, key, seq)`, the service's `errors` publisher), its text cut to
+`MAX_ERROR_CHARS`.
+
+The rules, besides the wire contract (`service.schema`):
+
+- size: a payload over its key's limit (`payload_limits`: the largest valid message of the
+  robot, twice, plus a KiB, unless configured) is dropped before it is copied or decoded;
+- clock: a message stamped more than `clock_skew` s ahead of the service's clock is
+  rejected (a sender's clock that lies must not move the health's pairing, the capture
+  window or the statistics); one stamped behind is accepted (a delayed message, a replay)
+  and its latency taken from its receipt (`latency`);
+- seq: `schema.SeqGuard` (increasing per key; a far jump is a new stream only once confirmed).
 """
 
 from __future__ import annotations
@@ -17,13 +28,41 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from . import schema
-from .conflation import LatestWins
+from .conflation import LatestWins, oversized_error
 from .counters import Counters
 from .schema import CableCommand, Keys, MarkerObservation, SchemaError, TipForce
 
 #: samples each input ring holds (over a second at 1 kHz); only a stalled estimator fills it
 INPUT_RING = 2048
+#: how far ahead of the service's clock a message may be stamped (s), by default
+CLOCK_SKEW = 1.0
+#: most characters of an error message (the input quoted in it included)
+MAX_ERROR_CHARS = 400
+
+
+def payload_limits(n_joints: int, limit: int | None = None) -> dict[str, int]:
+    """The size limit (bytes) of each input's payload: `limit` for all, or by default twice
+    the largest valid message for `n_joints` (every number a msgpack float64, the seq a
+    uint64, every optional field) plus 1 KiB."""
+    if limit is not None:
+        return dict.fromkeys(("cable_lengths", "tip_force", "markers"), limit)
+    big, seq = float(np.finfo(float).max), 2**64 - 1
+    largest = {
+        "cable_lengths": schema.encode_cable_lengths(big, seq, [big] * 4, [big] * 4),
+        "tip_force": schema.encode_tip_force(big, seq, [big] * 3, "base"),
+        "markers": schema.encode_markers(big, seq, [big] * 3, [[big] * 3] * n_joints),
+    }
+    return {name: 2 * len(payload) + 1024 for name, payload in largest.items()}
+
+
+def short(text: str) -> str:
+    """`text` cut to MAX_ERROR_CHARS, saying how long it was."""
+    if len(text) <= MAX_ERROR_CHARS:
+        return text
+    return f"{text[:MAX_ERROR_CHARS]}... ({len(text)} characters, cut)"
 
 
 class InputStage:
@@ -36,9 +75,12 @@ class InputStage:
 
     def __init__(self, keys: Keys, n_joints: int, seq_timeout: float, stale_timeout: float,
                  counters: Counters, report: Callable[[str, str, int | None], None],
-                 measured: Callable[[MarkerObservation], None]) -> None:
+                 measured: Callable[[MarkerObservation], None],
+                 clock_skew: float = CLOCK_SKEW, max_payload: int | None = None) -> None:
         self.keys, self.n_joints = keys, n_joints
         self.stale_timeout = stale_timeout
+        self.clock_skew = clock_skew
+        self.max_bytes = payload_limits(n_joints, max_payload)
         self._seq_timeout = seq_timeout
         self._counters, self._report, self._measured = counters, report, measured
         self._lock = threading.Lock()  # guards the force, the markers' seq guard, the freshness
@@ -58,17 +100,38 @@ class InputStage:
         """The Zenoh ring channel handlers of cable_lengths, tip_force and markers."""
         k = self.keys
         self._commands = LatestWins(
-            commands, k.cable_lengths, schema.decode_cable_lengths,
-            lambda exc: self.reject("cable_lengths", k.cable_lengths, exc), self._seq_timeout)
+            commands, k.cable_lengths, lambda b: self._clocked(schema.decode_cable_lengths(b)),
+            lambda exc: self.reject("cable_lengths", k.cable_lengths, exc), self._seq_timeout,
+            self.max_bytes["cable_lengths"])
         self._forces = LatestWins(
-            forces, k.tip_force, schema.decode_tip_force,
-            lambda exc: self.reject("tip_force", k.tip_force, exc), self._seq_timeout)
+            forces, k.tip_force, lambda b: self._clocked(schema.decode_tip_force(b)),
+            lambda exc: self.reject("tip_force", k.tip_force, exc), self._seq_timeout,
+            self.max_bytes["tip_force"])
         self._markers = markers
 
     def reject(self, name: str, key: str, exc: SchemaError | ValueError) -> None:
-        """Count a bad message on input `name` and report it."""
+        """Count a bad message on input `name` and report it (its text cut short)."""
         self._counters.reject(name)
-        self._report(str(exc), key, exc.seq if isinstance(exc, SchemaError) else None)
+        self._report(short(str(exc)), key, exc.seq if isinstance(exc, SchemaError) else None)
+
+    def _clocked(self, msg: Any) -> Any:
+        """`msg`, unless it is stamped more than `clock_skew` s ahead of this clock."""
+        ahead = msg.t - time.time()
+        if ahead > self.clock_skew:
+            raise SchemaError(f"t = {msg.t!r} s is {ahead:.3g} s ahead of the service's clock "
+                              f"(more than the clock skew of {self.clock_skew:g} s allowed): "
+                              "a sender clock to fix (NTP, PTP); rejected", msg.seq)
+        return msg
+
+    def latency(self, cmd: CableCommand, now: float, service_time: float) -> float:
+        """Latency (s) of an estimate published at `now` of command `cmd`, taken `service_time`
+        s before: from the command's stamp, unless that lies further behind its receipt than
+        the clock skew (a sender's clock behind, or a replay): then from its receipt."""
+        latency = now - cmd.t
+        if latency - service_time > self.clock_skew:
+            self._counters.clock_behind += 1
+            return service_time
+        return latency
 
     # -- commands and tip forces ------------------------------------------------------------
     def take_command(self, sample: Any) -> tuple[CableCommand, float] | None:
@@ -119,14 +182,15 @@ class InputStage:
         """Each command and force ring's own counts (`LatestWins.counters`; zeros before `attach`)."""
         rings = {"cable_lengths": self._commands, "tip_force": self._forces}
         return {name: r.counters() if r is not None else dict.fromkeys(
-            ("received", "conflated", "unvalidated", "pending"), 0) for name, r in rings.items()}
+            ("received", "conflated", "unvalidated", "pending", "oversized"), 0)
+            for name, r in rings.items()}
 
     # -- measurements ---------------------------------------------------------------------
     def admit_marker(self, payload: bytes) -> MarkerObservation | None:
         """Decode, validate and seq-check one measurement; None (and an error) if bad."""
         key = self.keys.markers
         try:
-            obs = schema.decode_markers(payload, self.n_joints)
+            obs = self._clocked(schema.decode_markers(payload, self.n_joints))
             with self._lock:
                 prev = self._marker_seq.check(key, obs.seq, time.monotonic())
         except SchemaError as exc:
@@ -151,6 +215,12 @@ class InputStage:
                 if sample is None:
                     break
                 taken += 1
+                if len(sample.payload) > self.max_bytes["markers"]:
+                    self._counters.markers_oversized += 1
+                    self._counters.markers_received += 1
+                    self.reject("markers", self.keys.markers,
+                                oversized_error(len(sample.payload), self.max_bytes["markers"]))
+                    continue
                 obs = self.admit_marker(sample.payload.to_bytes())
                 if obs is not None:
                     self._measured(obs)

@@ -63,7 +63,7 @@ from .config import ZenohOptions
 from .counters import Counters
 from .election import Election, candidate_prefix, make_instance, robot_hash
 from .health import RESIDUAL_THRESHOLD
-from .inputs import INPUT_RING, InputStage
+from .inputs import CLOCK_SKEW, INPUT_RING, InputStage
 from .model_files import ModelFiles
 from .model_slot import ModelSlot
 from .monitor import LiveHealth
@@ -88,6 +88,10 @@ class ServiceConfig:
     seq_timeout: float = 1.0
     spin: float = 0.002
     stale_timeout: float = 0.5
+    #: how far ahead of this clock an input may be stamped (s); further is rejected
+    clock_skew: float = CLOCK_SKEW
+    #: size limit of every input payload (bytes); None: `service.inputs.payload_limits`
+    max_payload: int | None = None
     ros2: Ros2Options | None = None  # ROS 2 topics on the same session (`service.ros2`)
     measurement: Measurement = NO_MEASUREMENT
     model_path: str | None = None
@@ -117,6 +121,7 @@ class ServiceConfig:
             "robot": self.robot, "max_iterations": self.max_iterations,
             "rerun": self.rerun, "viz_rate": self.viz_rate, "seq_timeout": self.seq_timeout,
             "spin": self.spin, "stale_timeout": self.stale_timeout,
+            "clock_skew": self.clock_skew, "max_payload": self.max_payload,
             "model_path": self.model_path, "model_dir": self.model_dir,
             "capture_dir": self.capture_dir, "capture_keep": self.capture_keep,
             "capture_max_mb": self.capture_max_mb, "capture_seconds": self.capture_seconds,
@@ -159,7 +164,7 @@ class Service:
             lambda: self.inputs.take_markers(None, wait=True))
         self.inputs = InputStage(self.keys, config.params.n_joints, config.seq_timeout,
                                  config.stale_timeout, self.counters, self._report_error,
-                                 self._measured)
+                                 self._measured, config.clock_skew, config.max_payload)
         self._health_seq = 0  # seq of the published estimator/health messages (SPEC §5)
         self._health_lock = threading.Lock()
         self._stop = threading.Event()
@@ -416,7 +421,7 @@ class Service:
             if self.ros is not None:
                 self.ros.submit(seq, est, input_seq, input_t)
         done = time.perf_counter()
-        latency = now - cmd.t
+        latency = self.inputs.latency(cmd, now, done - arrived)
         self.counters.estimate(est.status, latency, done - arrived, est.solve_time)
         self.health.estimated(input_t, est, cmd.lengths, F, frame, cmd.tensions, seq)
         if self.viz is not None:

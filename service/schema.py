@@ -437,25 +437,49 @@ def encode_map(obj: dict[str, Any]) -> bytes:
     return _pack(obj)
 
 
-class SeqGuard:
-    """Rejects a `seq` that does not increase, per key; forgets a key after `timeout` s of quiet.
+#: a seq more than this far from the last accepted one on its key is a new stream (s)
+SEQ_JUMP = 2**32
+#: consecutive increasing messages of a new stream before it replaces the running one
+SEQ_CONFIRM = 3
 
-    The timeout lets a restarted publisher begin again at seq 0 (a new session) while a
-    seq going backwards within a running stream is still an error.
+
+class SeqGuard:
+    """The seq rule, per key: each accepted `seq` exceeds the last one accepted.
+
+    Two exceptions let a restarted publisher in without letting one stray message lock the
+    real publisher out.  After `timeout` s without an accepted message the key is forgotten
+    (any seq starts a stream).  A seq more than `SEQ_JUMP` away from the last accepted one
+    (e.g. 2**64-1 beside a stream at 1,000) is a candidate new stream: rejected, and taken
+    only when `SEQ_CONFIRM` consecutive candidates increase by at most `SEQ_JUMP` each (a
+    publisher restarted at another count); the running stream goes on meanwhile, and a
+    candidate's messages never refresh the key's quiet time.
     """
 
     def __init__(self, timeout: float = 1.0) -> None:
         self.timeout = float(timeout)
         self._last: dict[str, tuple[int, float]] = {}
+        self._candidate: dict[str, tuple[int, int]] = {}  # key -> (last candidate seq, count)
 
     def check(self, key: str, seq: int, now: float) -> int | None:
-        """Raise SchemaError unless `seq` exceeds the last accepted one on `key`; then record
-        it.  Returns the seq it was compared with (None: none, or forgotten after quiet)."""
+        """Raise SchemaError unless `seq` is accepted on `key`; then record it.  Returns the
+        seq it was compared with (None: none, forgotten after quiet, or a new stream)."""
         last = self._last.get(key)
         prev = last[0] if last is not None and now - last[1] <= self.timeout else None
-        if prev is not None and seq <= prev:
+        if prev is not None and abs(seq - prev) > SEQ_JUMP:
+            cand = self._candidate.get(key)
+            count = cand[1] + 1 if cand is not None and 0 < seq - cand[0] <= SEQ_JUMP else 1
+            if count < SEQ_CONFIRM:
+                self._candidate[key] = (seq, count)
+                raise SchemaError(
+                    f"seq {seq} is {seq - prev:+d} from the last accepted seq {prev} on this "
+                    f"key (more than {SEQ_JUMP}): a new stream is taken after {SEQ_CONFIRM} "
+                    f"consecutive increasing messages, or after {self.timeout:g} s of quiet; "
+                    "rejected", seq)
+            prev = None  # a confirmed new stream (a restarted publisher)
+        elif prev is not None and seq <= prev:
             raise SchemaError(f"seq {seq} does not increase (last accepted seq on this key "
                               f"was {prev})", seq)
+        self._candidate.pop(key, None)
         self._last[key] = (seq, now)
         return prev
 

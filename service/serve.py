@@ -78,6 +78,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="pin the estimator thread to CPU N (an isolated core, ideally)")
     rt.add_argument("--no-realtime-io", dest="realtime_io", action="store_false",
                     help="with --realtime, leave Zenoh's I/O threads at normal priority")
+    parser.add_argument("--clock-skew", type=float, default=DEFAULTS.clock_skew, metavar="S",
+                        help="an input stamped more than S s ahead of this computer's clock is "
+                             "rejected on errors (a sender clock that lies must not move the "
+                             "health, the captures or the statistics) (default: %(default)s)")
+    parser.add_argument("--max-payload", type=int, default=DEFAULTS.max_payload, metavar="BYTES",
+                        help="inputs larger than this are dropped before decoding, counted "
+                             "(status oversized_by_key) and said on errors (default: twice the "
+                             "largest valid message for the robot, plus 1 KiB)")
     parser.add_argument("--stale-timeout", type=float, default=DEFAULTS.stale_timeout, metavar="S",
                         help="after this many seconds without a cable command the input is "
                              "flagged stale (status `input.state`, one message on errors) "
@@ -142,6 +150,10 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     measurement = load_measurement(path) if path else DEFAULTS.measurement
     if args.iterations < 1:
         raise ValueError("--iterations must be >= 1")
+    if not args.clock_skew > 0:
+        raise ValueError(f"--clock-skew must be positive, got {args.clock_skew}")
+    if args.max_payload is not None and args.max_payload < 64:
+        raise ValueError(f"--max-payload must be at least 64 bytes, got {args.max_payload}")
     if not args.capture_seconds > 0:
         raise ValueError("--capture-seconds must be positive")
     if args.cpu is not None and args.realtime is None:
@@ -154,6 +166,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         rerun=None if args.rerun == "off" else args.rerun,
         viz_rate=args.viz_rate, seq_timeout=args.seq_timeout, spin=args.spin,
         stale_timeout=args.stale_timeout, ros2=ros2_options(args),
+        clock_skew=args.clock_skew, max_payload=args.max_payload,
         measurement=measurement, model_path=path,
         capture_dir=args.capture_dir, capture_keep=args.capture_keep,
         capture_max_mb=args.capture_max_mb, model_dir=args.model_dir,

@@ -5,15 +5,20 @@ cable rating, clocks that lie, oversized payloads, seqs far ahead."""
 from __future__ import annotations
 
 import math
+import queue
 import signal
 import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
 from clients.health import query
+from clients.sim import RobotPublisher
+from service import schema
+from service.inputs import MAX_ERROR_CHARS
 from solver.cables import cable_lengths
-from solver.kinematics import kinematic_angles
+from solver.kinematics import forward_kinematics, kinematic_angles
 from solver.params import RobotParams
 from tests.test_service_node import drain
 
@@ -136,3 +141,132 @@ def test_loads_beyond_the_rating_are_rejected_whatever_the_tick_status(
     assert after["status"] == "ok"
     np.testing.assert_allclose(after["joint_angles"], before["joint_angles"], atol=1e-6)
     assert max(after["tensions"]) <= P.cable_rated_tension
+
+
+# -- item 4: clocks --------------------------------------------------------------------------
+def test_a_measurement_an_hour_ahead_no_longer_disables_captures(
+        service_factory, client_factory, tmp_path: Path) -> None:
+    """A measurement stamped an hour ahead is rejected on `errors` and never reaches the
+    capture ring: a capture afterwards holds the measurements sent since."""
+    svc = service_factory("--capture-dir", str(tmp_path / "captures"))
+    c = client_factory()
+    c.wait_ready(START)
+    pub = RobotPublisher(c.session, c.keys.robot)
+    L0 = np.full(4, P.cable_length)
+    tip = forward_kinematics(P, np.zeros(P.n_joints)).tip
+    pub.markers(tip, None, t=time.time() + 3600.0)
+    err = errors_containing(c, "ahead of the service's clock")
+    assert err["key"] == c.keys.markers
+    for _ in range(40):
+        t = time.time()
+        pub.lengths(L0, t=t)
+        pub.markers(tip, None, t=t)
+        time.sleep(0.02)
+    deadline = time.monotonic() + 20
+    while c.status()["health"]["samples"] < 20:
+        assert time.monotonic() < deadline, c.status()["health"]
+        time.sleep(0.2)
+    rep = query(c.session, c.keys.capture, {"seconds": 30}, 20)
+    assert rep["ok"] and rep["rows"] >= 20, rep
+    assert svc.proc.poll() is None
+    pub.undeclare()
+
+
+def test_sender_clocks_that_lie_do_not_set_the_statistics(service_factory, client_factory) -> None:
+    """A command stamped at t = 1e308 is rejected (ahead); one stamped in 1970 is estimated,
+    its latency taken from its receipt (counted as clock_behind): the latency statistics
+    stay those of the machine."""
+    service_factory()
+    c = client_factory()
+    c.wait_ready(START)
+    L = command(20.0)
+    estimates_of(c, L, 5)
+    c.put_raw(c.keys.cable_lengths, schema.encode_cable_lengths(1e308, 100, L))
+    assert errors_containing(c, "ahead of the service's clock")["seq"] == 100
+    c.put_raw(c.keys.cable_lengths, schema.encode_cable_lengths(1.0, 101, L))
+    assert c.next_shape(timeout=10.0)["input_seq"]["cable_lengths"] == 101
+    st = c.status()
+    assert st["latency"]["count"] == 6 and st["latency"]["max"] < 5.0, st["latency"]
+    assert st["counters"]["clock_behind"] == 1
+    assert st["counters"]["rejected_by_key"]["cable_lengths"] == 1
+
+
+# -- items 6 and 11: memory bounded in bytes, short error messages ---------------------------
+def rss_mib(pid: int) -> float:
+    """Resident memory of process `pid` (MiB)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmRSS")
+
+
+def test_oversized_payloads_are_dropped_undecoded_and_memory_stays_bounded(
+        service_factory, client_factory) -> None:
+    """Two bursts of 150 payloads of 4 MB on every input are counted as oversized and said
+    on `errors` in a short message; the service's resident memory does not grow by the
+    bursts' size (600 MB each), nor ratchet up from one burst to the next; estimation goes on."""
+    svc = service_factory()
+    c = client_factory()
+    c.wait_ready(START)
+    L = command(10.0)
+    estimates_of(c, L, 5)
+    blob = b"\x00" * (4 << 20)
+    keys = (c.keys.cable_lengths, c.keys.tip_force, c.keys.markers)
+    rss = [rss_mib(svc.proc.pid)]
+    for burst in range(2):
+        for k in range(150):
+            c.put_raw(keys[k % 3], blob)
+        deadline = time.monotonic() + 60
+        while sum(c.status()["counters"]["oversized_by_key"].values()) < 150 * (burst + 1):
+            assert time.monotonic() < deadline, c.status()["counters"]
+            time.sleep(0.2)
+        rss.append(rss_mib(svc.proc.pid))
+    print(f"\nRSS (MiB) before, after burst 1, after burst 2: {[round(r) for r in rss]}")
+    assert rss[1] - rss[0] < 300 and rss[2] - rss[1] < 100, rss
+    time.sleep(0.5)  # the last errors in flight
+    errs = drain(c.errors)
+    assert sum("dropped undecoded" in e["error"] for e in errs) == 300
+    assert all(len(e["error"]) < 300 for e in errs), [e["error"][:100] for e in errs]
+    assert estimates_of(c, L, 3)[-1]["status"] == "ok"
+    assert svc.proc.poll() is None
+
+
+def test_a_2_mb_bad_payload_gives_a_short_error(service_factory, client_factory) -> None:
+    """Under a size limit raised to let it through, a 2 MB command of strings is rejected
+    with a message of a few hundred characters, not one quoting the whole input."""
+    service_factory("--max-payload", str(4 << 20))
+    c = client_factory()
+    c.wait_ready(START)
+    estimates_of(c, command(0.0), 2)
+    c.put_raw(c.keys.cable_lengths, msgpack.packb(
+        {"t": time.time(), "seq": 100, "lengths": ["x" * 500_000] * 4}))  # quoted in the error
+    err = errors_containing(c, "lengths must hold only numbers")
+    assert len(err["error"]) <= MAX_ERROR_CHARS + 60, len(err["error"])
+    assert "characters, cut" in err["error"]
+
+
+# -- item 8: seq far ahead ------------------------------------------------------------------
+def test_seq_far_ahead_beside_a_good_publisher_locks_nothing_out(
+        service_factory, client_factory) -> None:
+    """A peer sending seq = 2**64-1 once every five commands (20/s beside 100/s) costs the
+    real publisher nothing: at least 95 % of its commands are estimated (in fact all)."""
+    service_factory()
+    c = client_factory()
+    bad = client_factory()
+    c.wait_ready(START)
+    L = command(15.0)
+    good = estimated = 0
+    for k in range(200):
+        if k % 5 == 0:
+            bad.put_raw(bad.keys.cable_lengths, schema.encode_cable_lengths(time.time(), 2**64 - 1, L))
+        seq = c.send_lengths(L)
+        good += 1
+        try:
+            while c.next_shape(timeout=5.0)["input_seq"]["cable_lengths"] != seq:
+                pass
+            estimated += 1
+        except queue.Empty:
+            pass
+    print(f"\n{estimated} of {good} good commands estimated beside 40 with seq 2**64-1")
+    assert estimated >= 0.95 * good
+    assert c.status()["counters"]["rejected_by_key"]["cable_lengths"] == 40

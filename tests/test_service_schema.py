@@ -126,6 +126,24 @@ def test_seq_guard_rejects_backwards_and_repeats_but_forgets_after_quiet() -> No
     g.check("k", 0, now=2.0)  # a restarted publisher after a quiet second
 
 
+def test_seq_far_ahead_does_not_lock_out_the_stream_but_a_confirmed_restart_is_taken() -> None:
+    """2**64-1 beside a stream is rejected and the stream goes on; so is a run of far seqs
+    that do not increase; SEQ_CONFIRM increasing far seqs are a restarted publisher."""
+    g = SeqGuard(timeout=1.0)
+    g.check("k", 1000, now=0.0)
+    for k in range(10):
+        with pytest.raises(SchemaError, match="new stream"):
+            g.check("k", 2**64 - 1, now=0.01 * k)
+        assert g.check("k", 1001 + k, now=0.01 * k + 0.005) == 1000 + k
+    start = 2**40
+    for k in range(schema.SEQ_CONFIRM - 1):
+        with pytest.raises(SchemaError, match="new stream"):
+            g.check("k", start + k, now=0.2)
+    assert g.check("k", start + schema.SEQ_CONFIRM - 1, now=0.2) is None  # taken
+    with pytest.raises(SchemaError, match="new stream"):
+        g.check("k", 1011, now=0.3)  # the old stream is now the far one
+
+
 @pytest.mark.parametrize("n", [10, 20, 200])
 def test_shape_bytes_equal_msgpack_of_the_plain_map(n: int) -> None:
     """The numpy-packed shape is byte for byte msgpack's packing of the same plain map
