@@ -54,8 +54,8 @@ def rated_tension_problem(ref: Estimate, rated: float) -> str | None:
                 f"{rated:.1f} N")
     if ref.status != "ok":
         return (f"has no equilibrium the solver reaches in {ref.iterations} iterations "
-                f"({ref.status}, residual {ref.moment_residual:.2g} N·m), so none within the "
-                "rating is known")
+                f"({ref.status}, residual {ref.moment_residual:.2g} N·m), so none within the rated "
+                "tension is known")
     return None
 
 
