@@ -157,12 +157,14 @@ def hrm_cases() -> list[Case]:
         Case("friction_tip_only", {"cable_friction": 0.15}, {"cable_friction": {"mu": 0.15}},
              ("cable_friction",), tip_only=True, dt=0.1),
         Case("kinked_joint", {"kinked_joint": [5, 1e-2]},
-             {"discovered": {"terms": [{"joint": 5, "unit": "N·m", "coefficient": 1e-2}]}},
+             {"discovered": {"terms": [{"term": "moment", "joint": 5, "unit": "N·m", "coefficient": 1e-2}]}},
              ("discovered",), place={"joint": 5}),
         Case("stiffening_cable", {"stiffening_cable": [1, 1e-4]},
-             {"discovered": {"terms": [{"cable": 1}]}}, ("discovered",), place={"cable": 1}),
+             {"discovered": {"terms": [{"term": "stiffening", "cable": 1, "unit": "N/m²",
+                                        "coefficient": P.k / 1e-4}]}},  # ΔT = (k/u0)·u²
+             ("discovered",), place={"cable": 1}),
         Case("load_cell_off", {"load_cell_offset": [1, 1.0]},
-             {"discovered": {"terms": [{"cable": 1, "unit": "N", "coefficient": 1.0}]}},
+             {"discovered": {"terms": [{"term": "load_cell", "cable": 1, "unit": "N", "coefficient": 1.0}]}},
              ("discovered",), place={"cable": 1}),
     ]
 
@@ -194,7 +196,8 @@ def mujoco_cases() -> list[Case]:
              ("joint_stiffness",), **mj),
         Case("kinked_joint", {"joint_stiffness": 0.02, "kinked_joint": [5, 4e-3]},
              {"joint_stiffness": {"joint_stiffness": 0.02},
-              "discovered": {"terms": [{"joint": 5, "unit": "N·m", "coefficient": 4e-3}]}},
+              "discovered": {"terms": [{"term": "moment", "joint": 5, "unit": "N·m",
+                                        "coefficient": 4e-3}]}},
              ("discovered", "joint_stiffness"), place={"joint": 5}, **mj),
     ]
 
@@ -205,11 +208,12 @@ def all_cases() -> list[Case]:
 
 
 def select(cases: list[Case], only: str | None) -> list[Case]:
-    """The cases whose name contains one of the comma-separated words of `only` (all if None)."""
+    """The cases whose `engine-name` contains one of the comma-separated words of `only`, or
+    whose engine is one (all if None)."""
     if not only:
         return cases
     words = [w.strip() for w in only.split(",") if w.strip()]
-    chosen = [c for c in cases if any(w in c.name or w == c.engine for w in words)]
+    chosen = [c for c in cases if any(w in f"{c.engine}-{c.name}" or w == c.engine for w in words)]
     if not chosen:
         raise ValueError(f"--only {only!r} matches no case; cases: {', '.join(c.name for c in cases)}")
     return chosen
@@ -269,7 +273,10 @@ def _weights(par: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _term_matches(term: dict[str, Any], want: dict[str, Any]) -> bool:
-    return all(term.get(k) == want[k] for k in ("joint", "cable", "unit") if k in want)
+    """A discovered term is the wanted one: its joint, cable and unit, and `want["term"]` in
+    its name (e.g. "moment" for `joint_5_moment`)."""
+    return (all(term.get(k) == want[k] for k in ("joint", "cable", "unit") if k in want)
+            and want.get("term", "") in str(term.get("term", "")))
 
 
 def parameter_checks(effect: str, true: dict[str, Any], found: dict[str, Any] | None) -> list[bool]:
@@ -371,9 +378,14 @@ def failed(truth: dict[str, Any], error: str, seconds: float) -> Score:
 # ---------------------------------------------------------------------------------------
 def diagnose_command(hrm: str | None) -> tuple[list[str], dict[str, str]]:
     """The argv prefix and environment of `hrm` from a shell-like `--hrm` text: leading
-    NAME=value words set the environment (`PYTHONPATH=/other/tree hrm`)."""
+    NAME=value words set the environment (`PYTHONPATH=/other/tree hrm`).  Default: this
+    Python with this checkout first on its path.  The command runs in the case's directory,
+    so that `python -m` (which puts the working directory first) imports what PYTHONPATH
+    says, not the checkout the suite was started in."""
     env = dict(os.environ)
     if not hrm:
+        here = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = os.pathsep.join([here, *filter(None, [env.get("PYTHONPATH")])])
         return [sys.executable, "-m", "clients.cli"], env
     words = shlex.split(hrm)
     while words and "=" in words[0] and not words[0].startswith(("-", "/", ".")):
@@ -387,6 +399,7 @@ def diagnose_command(hrm: str | None) -> tuple[list[str], dict[str, str]]:
 def run_case(d: Path, hrm: str | None, label: str, timeout: float, rescore: bool = False) -> Score:
     """Run `hrm diagnose` on the case in directory d and score its report (`rescore`: score
     the report a previous run with this label left, without running)."""
+    d = d.resolve()
     truth = json.loads((d / "truth.json").read_text())
     report = d / f"report-{label}.json"
     if rescore:
@@ -399,7 +412,7 @@ def run_case(d: Path, hrm: str | None, label: str, timeout: float, rescore: bool
            "--report", str(report), "--quiet"]
     t0 = time.perf_counter()
     try:
-        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout, cwd=d)
     except subprocess.TimeoutExpired:
         return failed(truth, f"timed out after {timeout:.0f} s", time.perf_counter() - t0)
     seconds = time.perf_counter() - t0
