@@ -2,14 +2,12 @@
 
 Every sub-command module exposes `add_parser(subparsers)`, which adds its parser and
 sets `func` (a callable taking the parsed arguments and returning an exit code).
-Modules other engineers are still writing are registered only once they exist.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
 
 from service import serve
@@ -26,8 +24,7 @@ BENCHES = ("clients.bench_latency", "clients.bench_solver", "clients.bench_tick"
 
 def _register(subparsers: argparse._SubParsersAction, modules: tuple[str, ...]) -> None:
     for name in modules:
-        if importlib.util.find_spec(name) is not None:
-            importlib.import_module(name).add_parser(subparsers)
+        importlib.import_module(name).add_parser(subparsers)
 
 
 def build_parser() -> argparse.ArgumentParser:
