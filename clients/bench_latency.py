@@ -58,6 +58,7 @@ from clients.sim import Pacer, RobotPublisher, trajectory
 from service import realtime, schema
 from service.config import ZenohOptions
 from service.node import QP_SOLVERS
+from service.serve import DEFAULTS as SERVICE_DEFAULTS
 from solver.model_file import load_model
 from solver.params import RobotParams
 
@@ -297,14 +298,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    metavar="HZ", help="input rates (default: 100 500 1000 2000)")
     p.add_argument("--duration", type=float, default=3.0, metavar="S",
                    help="seconds per rate (default: %(default)s)")
-    p.add_argument("--pings", type=int, default=2000, help="ping-pong round trips (default: 2000)")
-    p.add_argument("--iterations", type=int, default=2,
+    p.add_argument("--pings", type=int, default=2000, help="ping-pong round trips (default: %(default)s)")
+    p.add_argument("--iterations", type=int, default=SERVICE_DEFAULTS.max_iterations,
                    help="the service's SQP iterations per tick (default: %(default)s)")
-    p.add_argument("--qp", nargs="+", choices=sorted(QP_SOLVERS), default=["structured"],
+    p.add_argument("--qp", nargs="+", choices=sorted(QP_SOLVERS), default=[SERVICE_DEFAULTS.qp],
                    metavar="SOLVER",
                    help="the service's step QP solver(s), `hrm serve --qp`: 'structured' and/or "
                         "'osqp'; two are measured one after the other and shown side by side "
-                        "(default: structured)")
+                        f"(default: {SERVICE_DEFAULTS.qp})")
     p.add_argument("--load", type=int, default=0, metavar="N",
                    help="also measure with N CPU-bound processes of the benchmark's own beside "
                         "the service (a busy computer; normal priority, stopped at the end of "

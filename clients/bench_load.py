@@ -37,6 +37,7 @@ from clients.bench_latency import query_status, start_service, wait_for_service
 from clients.sim import RobotPublisher, trajectory
 from service import schema
 from service.config import DEFAULT_ENDPOINT, ZenohOptions
+from service.serve import DEFAULTS as SERVICE_DEFAULTS
 from solver.params import RobotParams
 
 
@@ -219,7 +220,8 @@ def _add(subparsers: argparse._SubParsersAction, name: str, rate: float, duratio
     p.add_argument("--baseline-duration", type=float, default=baseline, metavar="S",
                    help="seconds of the baseline run, 0 = none; the estimate rates' ratio "
                         "main / baseline is printed (default: %(default)s)")
-    p.add_argument("--iterations", type=int, default=2, help="service SQP iterations per tick")
+    p.add_argument("--iterations", type=int, default=SERVICE_DEFAULTS.max_iterations,
+                   help="service SQP iterations per tick (default: %(default)s)")
     p.add_argument("--robot", default="bench")
     p.add_argument("--endpoint", default=DEFAULT_ENDPOINT.replace("7450", "7452"),
                    help="where the service listens (default: %(default)s)")

@@ -120,14 +120,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "solver", help="time the real-time estimator against the paper's SLSQP method",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("--ticks", type=int, default=2000, help="ticks of the 1 kHz trajectory (default 2000)")
-    ap.add_argument("--slsqp-every", type=int, default=20, help="run SLSQP on every k-th tick (default 20)")
+    ap.add_argument("--ticks", type=int, default=2000,
+                    help="ticks of the 1 kHz trajectory (default: %(default)s)")
+    ap.add_argument("--slsqp-every", type=int, default=20,
+                    help="run SLSQP on every k-th tick (default: %(default)s)")
     ap.add_argument("--slsqp-ftol", type=float, default=1e-10,
                     help="SLSQP ftol; 1e-10 gives about the estimator's tip accuracy (default)")
     ap.add_argument("--joints", type=int, nargs="+", default=[10, 20, 50, 100, 200, 500, 1000],
                     help="joint counts for the scaling table")
     ap.add_argument("--scaling-ticks", type=int, default=2000,
-                    help="ticks per joint count and sweep (default 2000)")
+                    help="ticks per joint count and sweep (default: %(default)s)")
     ap.add_argument("--reference-every", type=int, default=1,
                     help="the scaling table's tip error against the converged equilibrium on every "
                          "k-th tick (default 1: every tick, the worst one near straight included)")

@@ -115,10 +115,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "tick", help="what one tick costs, part by part: the reference (numpy) tick vs the new one",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("--joints", type=int, default=10, help="n_joints of the robot (default 10)")
-    ap.add_argument("--ticks", type=int, default=2000, help="ticks of the 1 kHz trajectory (default 2000)")
+    ap.add_argument("--joints", type=int, default=10, help="n_joints of the robot (default: %(default)s)")
+    ap.add_argument("--ticks", type=int, default=2000,
+                    help="ticks of the 1 kHz trajectory (default: %(default)s)")
     ap.add_argument("--slsqp-every", type=int, default=20,
-                    help="run SLSQP on every k-th tick (default 20; 0: skip SLSQP)")
+                    help="run SLSQP on every k-th tick (default: %(default)s; 0: skip SLSQP)")
     ap.add_argument("--slsqp-ftol", type=float, default=1e-10,
                     help="SLSQP ftol; 1e-10 gives about the estimator's tip accuracy (default)")
     ap.set_defaults(func=run)

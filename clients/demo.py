@@ -24,6 +24,7 @@ from clients.sim import Pacer, RobotPublisher, trajectory
 from service import schema
 from service.config import ZenohOptions
 from service.node import QP_SOLVERS
+from service.serve import DEFAULTS as SERVICE_DEFAULTS
 from solver.params import RobotParams
 from solver.sqp import EQUILIBRIUM_TOLERANCE, Estimator
 
@@ -100,7 +101,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="length of the scripted session (default: %(default)s)")
     p.add_argument("--port", type=int, default=7452,
                    help="loopback port of the demo's service (default: %(default)s)")
-    p.add_argument("--qp", choices=sorted(QP_SOLVERS), default="structured",
+    p.add_argument("--qp", choices=sorted(QP_SOLVERS), default=SERVICE_DEFAULTS.qp,
                    help="the service's step QP solver, `hrm serve --qp` (default: %(default)s)")
     p.set_defaults(func=run)
 

@@ -201,7 +201,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="command rate (default: %(default)s)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="length of one pass (default: the trajectory's own)")
-    p.add_argument("--repeat", type=int, default=1, metavar="N", help="passes (default: 1)")
+    p.add_argument("--repeat", type=int, default=1, metavar="N", help="passes (default: %(default)s)")
     p.add_argument("--robot", default=schema.DEFAULT_ROBOT, help="robot id (default: %(default)s)")
     p.add_argument("--robot-toml", metavar="FILE", default=None, help="robot parameters TOML")
     p.add_argument("--measure", action="store_true",
