@@ -35,10 +35,10 @@ from solver.statics import (
     tension_gains,
     tension_switch,
 )
+from tests.statics_cases import fd_jacobian, inputs_near
 
 P = RobotParams()
 RNG = np.random.default_rng(5)
-H = 1e-6
 N = P.n_joints
 PER_JOINT = tuple(np.linspace(0.005, 0.03, N))
 PER_HOLE = RNG.choice([-1.0, 0.0, 1.0], size=(hole_count(N), 4))
@@ -47,20 +47,7 @@ PER_HOLE = RNG.choice([-1.0, 0.0, 1.0], size=(hole_count(N), 4))
 def case(slack: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # |θ| >= 2 mrad: away from the capstan wrap's smoothing of |θ| (1e-4 rad), where central
     # differences of step H lose their accuracy
-    theta = RNG.uniform(0.002, 0.3, N) * RNG.choice([-1.0, 1.0], N)
-    L = cable_lengths(P, theta) + RNG.normal(0, 5e-5, 4)
-    if slack:
-        L[1] += 1e-3  # cable 1 slack
-    return theta, L, RNG.normal(0, 0.5, 3)
-
-
-def fd_jacobian(fun, x: np.ndarray) -> np.ndarray:
-    cols = []
-    for i in range(x.size):
-        e = np.zeros_like(x)
-        e[i] = H
-        cols.append((fun(x + e) - fun(x - e)) / (2 * H))
-    return np.column_stack(cols)
+    return inputs_near(P, RNG.uniform(0.002, 0.3, N) * RNG.choice([-1.0, 1.0], N), RNG, slack)
 
 
 # -- the registry ---------------------------------------------------------------------------

@@ -17,42 +17,23 @@ from solver import (
     potential_energy,
 )
 from solver.statics import combine_terms, configuration_terms, tension_switch
+from tests.statics_cases import H, fd_jacobian, inputs_near
 
 RNG = np.random.default_rng(11)
-H = 1e-6
 
 GRAVITY = RobotParams(segment_mass=2e-4, tip_mass=2e-3, gravity=(0.0, -9.81, 1.0))
 
 
 def fd_moments(p, theta, L, F, effects):
-    n = p.n_joints
-    out = np.zeros(n)
-    for i in range(n):
-        e = np.zeros(n)
-        e[i] = H
-        up = potential_energy(p, theta + e, L, F, effects)
-        out[i] = -(up - potential_energy(p, theta - e, L, F, effects))
-    return out / (2 * H)
+    return fd_jacobian(lambda th: -potential_energy(p, th, L, F, effects), theta)[0]
 
 
 def fd_stiffness(p, theta, L, F, frame, effects, slide):
-    n = p.n_joints
-    K = np.zeros((n, n))
-    for i in range(n):
-        e = np.zeros(n)
-        e[i] = H
-        K[:, i] = joint_moments(p, theta + e, L, F, frame, effects, slide) - joint_moments(
-            p, theta - e, L, F, frame, effects, slide
-        )
-    return K / (2 * H)
+    return fd_jacobian(lambda th: joint_moments(p, th, L, F, frame, effects, slide), theta)
 
 
 def random_case(p, slack=False):
-    theta = RNG.uniform(-0.3, 0.3, p.n_joints)
-    L = cable_lengths(p, theta) + RNG.normal(0, 5e-5, 4)
-    if slack:
-        L[1] += 1e-3  # far more than T_pre/k: cable 1 is slack
-    return theta, L, RNG.normal(0, 0.5, 3)
+    return inputs_near(p, RNG.uniform(-0.3, 0.3, p.n_joints), RNG, slack)
 
 
 @pytest.mark.parametrize(
