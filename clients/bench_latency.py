@@ -477,8 +477,8 @@ def machine_summary() -> str:
     two 10⁶-float arrays into a third, one thread's arithmetic and memory; no multi-threaded BLAS, whose
     threads wait for each other on a busy machine), so that figures from two machines can
     be told apart."""
-    model = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
-                  if ln.startswith("model name")), "unknown CPU")
+    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
+                if ln.startswith("model name")), "unknown CPU")
 
     def median_us(op: Callable[[], object], reps: int) -> float:
         ts = []
@@ -491,7 +491,7 @@ def machine_summary() -> str:
     rng = np.random.default_rng(0)
     m, v, out = rng.random((10, 10)), rng.random(1_000_000), np.empty(1_000_000)
     small, big = median_us(lambda: m @ m, 2000), median_us(lambda: np.add(v, v, out=out), 50)
-    return (f"{model}, {os.cpu_count()} cores; numpy 10x10 @ {small:.2f} µs, 1e6-float sum "
+    return (f"{cpu}, {os.cpu_count()} cores; numpy 10x10 @ {small:.2f} µs, 1e6-float sum "
             f"{big:.0f} µs (medians)")
 
 
