@@ -280,6 +280,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     """Register `hrm diagnose`."""
     sp = subparsers.add_parser(
         "diagnose", help="find the physics the model left out of a recording",
+        allow_abbrev=False,  # `--model FILE` (serve's option) must not mean --model-out
         description="Compare the model with a SPEC §6 recording, locate the mismatch, fit a "
                     "library of physical effects, choose the simplest set that explains the data "
                     "to its noise, and write the report (SPEC §7), plots and a fitted model file.")

@@ -138,6 +138,17 @@ def test_bad_file_or_argument_is_named(args, name, words, bad_files, capsys) -> 
     assert "Traceback" not in out
 
 
+def test_diagnose_model_is_not_taken_for_model_out(bad_files, capsys) -> None:
+    """`hrm diagnose REC --model robot.toml` (serve's option name) is refused, and the robot
+    file is left as it was: as an abbreviation of --model-out it was overwritten with the
+    fitted model after a full diagnosis."""
+    robot = Path(bad_files["{dir}"]) / "robot.toml"
+    robot.write_text("n_joints = 10\n")
+    code, out = in_process(["diagnose", bad_files["{good.csv}"], "--model", str(robot)], capsys)
+    assert code == 2 and "unrecognized arguments: --model" in out, out
+    assert robot.read_text() == "n_joints = 10\n"
+
+
 @pytest.mark.parametrize("command", ["serve", "diagnose", "health", "replay"])
 def test_help_explains_and_exits_zero(command: str, capsys) -> None:
     code, out = in_process([command, "--help"], capsys)
