@@ -7,8 +7,9 @@ time, a force-sensor gain) are fitted like any effect, one coefficient each, by 
 Levenberg-Marquardt on the replay, and judged by the same rule (ΔBIC below -`BIC_TIE` on
 the training samples, held-out SSE `HELD_GAIN` lower):
 
-- *on top of* the library model, with the terms its residual asks for (the library left
-  a rest: a channel above its noise);
+- *on top of* the library model, with the terms its residual asks for, when the library
+  leaves a rest: a measured channel's held-out RMS above `REST` times its noise
+  (`leaves_a_rest`);
 - *instead of* it, with the terms the nominal residual asks for: when they explain the
   data better than the best library effect alone (lower BIC by more than `BIC_TIE`, lower
   held-out SSE), the library effects must then earn their place again on top of the terms,
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+from itertools import pairwise
 
 import numpy as np
 
@@ -40,6 +42,23 @@ from .select import BIC_TIE, HELD_GAIN, Rejected, Selection, refit_job
 MAX_LIBRARY = 3
 #: a discovered term is kept when its coefficient is this many standard deviations from 0
 SIGNIFICANT = 3.0
+#: terms are fitted on top of a library model that leaves a channel above this × its noise
+REST = 2.0
+
+
+def leaves_a_rest(problem: FitProblem, f: Fit) -> bool:
+    """True when fit `f` leaves one measured channel's held-out RMS (normalised residuals of
+    the fit samples: tip 3 columns, markers, tensions 4) above `REST`."""
+    r = f.residual[problem.held]
+    widths = [3, r.shape[1] - 3 - (4 if problem.noise.tensions is not None else 0)]
+    widths += [4] if problem.noise.tensions is not None else []
+    edges = np.cumsum([0, *widths])
+    for a, b in pairwise(edges):
+        part = r[:, a:b]
+        n = np.count_nonzero(part)
+        if n and np.sqrt(np.sum(part**2) / n) > REST:
+            return True
+    return False
 
 
 def proposed_terms(problem: FitProblem, f: Fit) -> tuple[str, ...]:
@@ -113,7 +132,7 @@ def discover(problem: FitProblem, sel: Selection,
     `sel` itself when none is.  The terms are one step, after the library effects they are
     fitted on top of, or first with the library effects that earn their place after them."""
     final = sel.final
-    on_top = proposed_terms(problem, final)
+    on_top = proposed_terms(problem, final) if leaves_a_rest(problem, final) else ()
     instead = proposed_terms(problem, sel.baseline) if sel.steps else ()
     jobs: dict[str, tuple[tuple[str, ...], Fit]] = {}
     if on_top:
