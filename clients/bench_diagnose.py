@@ -46,6 +46,10 @@ def run_suite(args: argparse.Namespace) -> int:
     text = suite.table(scores)
     print(text)
     print(f"wall time {time.perf_counter() - t0:.0f} s for {len(scores)} cases")
+    if args.compare:
+        other = suite.run_suite(cases, Path(args.cases), label=args.compare, progress=False, rescore=True)
+        print(f"against --label {args.compare}:")
+        print(suite.changes(other, scores))
     if args.table:
         Path(args.table).write_text(text + "\n")
     return 1 if any(s.error for s in scores) else 0
@@ -110,6 +114,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     suite.add_argument("--jobs", type=int, default=2, help="cases simulated side by side when writing")
     suite.add_argument("--parallel", type=int, default=1,
                        help="diagnoses run side by side (each uses 2 worker processes itself)")
+    suite.add_argument("--compare", metavar="LABEL",
+                       help="also list the cases right in run LABEL and not in this one, and back")
     suite.add_argument("--rescore", action="store_true",
                        help="score the reports of an earlier run with this --label, run nothing")
     sp.set_defaults(func=run)

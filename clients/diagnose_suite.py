@@ -404,7 +404,7 @@ def run_case(d: Path, hrm: str | None, label: str, timeout: float, rescore: bool
     report = d / f"report-{label}.json"
     if rescore:
         if not report.exists():
-            return failed(truth, f"no {report.name} to rescore", 0.0)
+            return failed(truth, f"no report {report.name} to rescore", 0.0)
         return score(truth, json.loads(report.read_text()), 0.0)
     argv, env = diagnose_command(hrm)
     report.unlink(missing_ok=True)
@@ -512,3 +512,13 @@ def table(scores: list[Score]) -> str:
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join([*lines, totals_line(totals(scores))])
+
+
+def changes(before: list[Score], after: list[Score]) -> str:
+    """The cases whose `right` differs between two runs of the same cases (by engine-name)."""
+    old = {(s.engine, s.case): s for s in before if not s.error.startswith("no report")}
+    wrong = [s for s in after if (s.engine, s.case) in old and old[s.engine, s.case].right and not s.right]
+    fixed = [s for s in after if (s.engine, s.case) in old and not old[s.engine, s.case].right and s.right]
+    def names(x: list[Score]) -> str:
+        return ", ".join(f"{s.engine}-{s.case} ({s.verdict})" for s in x) or "none"
+    return f"newly wrong: {names(wrong)}\nnewly right: {names(fixed)}"
