@@ -44,6 +44,34 @@ def stop_process(proc: subprocess.Popen, sig: int, timeout: float) -> int:
         return proc.wait(timeout)
 
 
+
+#: the layers of the suite, fastest first: `pytest -m unit` is the inner loop
+LAYERS = ("unit", "integration", "system")
+#: fixtures that start the service or open Zenoh sessions: a test using one is integration at least
+_INTEGRATION_FIXTURES = {"endpoint", "service_factory", "client_factory", "rerun_saver"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Give every test exactly one layer marker: its module's `LAYER`, raised to integration
+    by a fixture that starts processes or Zenoh, and to system by `slow` (a long run)."""
+    unlayered = set()
+    for item in items:
+        declared = getattr(getattr(item, "module", None), "LAYER", None)
+        if declared not in LAYERS:
+            unlayered.add(str(item.path))
+            continue
+        rank = LAYERS.index(declared)
+        if _INTEGRATION_FIXTURES & set(getattr(item, "fixturenames", ())):
+            rank = max(rank, 1)
+        if item.get_closest_marker("slow"):
+            rank = 2
+        item.add_marker(getattr(pytest.mark, LAYERS[rank]))
+    if unlayered:
+        raise pytest.UsageError(
+            "every test module declares its layer, e.g. LAYER = \"unit\" (one of "
+            f"{', '.join(LAYERS)}); missing in: {', '.join(sorted(unlayered))}")
+
+
 class ServiceProcess:
     """`python -m service` listening on its own loopback port."""
 

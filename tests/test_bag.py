@@ -17,6 +17,8 @@ from clients.cli import main
 from service import ros_types as ros
 from solver import Estimator, RobotParams, cable_lengths, kinematic_angles
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 T0 = 1.765e9  # epoch seconds, as real header stamps are
 TOPICS = BagTopics.of("hrm0")
 

@@ -26,6 +26,8 @@ from solver.generate import paper_protocol, simulate, truth_from_effects
 from solver.params import RobotParams
 from solver.recording import Recording
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 def _start_recorder(outs: list[Path], endpoint: str) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-m", "clients.cli", "record", *map(str, outs), "--robot",

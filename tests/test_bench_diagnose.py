@@ -6,6 +6,8 @@ import re
 import subprocess
 import sys
 
+LAYER = "system"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 STAGES = ("nominal replay", "outliers, noise, held-out blocks", "search",
           "full replays of the accepted models", "location and verdict", "report")
 

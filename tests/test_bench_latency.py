@@ -15,6 +15,8 @@ from clients.bench_latency import BUSY_LOOP, CpuLoad
 from tests.conftest import free_port
 from tests.test_realtime import fifo_granted, thread_cpu_seconds
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

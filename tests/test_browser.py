@@ -16,6 +16,8 @@ import pytest
 from clients.screenshot import DRAWN_STD, missing_browser, shoot_live
 from service.viz import CABLE_COLOURS
 
+LAYER = "system"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 WHY = missing_browser()
 pytestmark = pytest.mark.skipif(WHY is not None, reason=f"browser test: {WHY}")
 

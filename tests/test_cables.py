@@ -6,6 +6,8 @@ import pytest
 from solver import RobotParams, cable_jacobian, cable_lengths, forward_kinematics
 from solver.cables import span_lengths, span_terms
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 RNG = np.random.default_rng(3)
 
 

@@ -19,6 +19,8 @@ from service.recording import REQUIRED, marker_columns
 from solver.params import RobotParams
 from tests.conftest import ROOT
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 
 

@@ -19,6 +19,8 @@ from clients.trajectories import command_at
 from solver.params import RobotParams
 from tests.conftest import free_port
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 
 

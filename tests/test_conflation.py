@@ -16,6 +16,8 @@ from service import conflation, schema
 from service.config import ZenohOptions
 from service.conflation import LatestWins
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 KEY = "hrm/conflation/cmd/cable_lengths"
 L = np.full(4, 0.05)
 

@@ -24,6 +24,8 @@ from solver.kinematics import forward_kinematics
 from solver.params import RobotParams
 from tests.conftest import Client, free_port
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 BAD_NAMES = ["../evil", "/etc/passwd", "a/b", "..", ".hidden", "", "x" * 65, "a\\b", "a b", 5,
              "sub/../../x"]
 

@@ -10,6 +10,8 @@ from test_discovered import assert_explained_to_noise, terms_of
 
 from clients.diagnose import summary
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 @pytest.mark.slow
 def test_a_cable_law_outside_the_library_becomes_a_discovered_stiffening():

@@ -20,6 +20,8 @@ from solver.params import RobotParams
 from solver.recording import Recording
 from solver.tracking import TrackerFaults, outlier_and_dropout_rows, track
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
 #: 1.8 mm and 1.5 deg off, as in the issue

@@ -19,6 +19,8 @@ from solver.diagnosis.pipeline import diagnose as run_diagnose
 from solver.recording import Recording
 from solver.tracking import TrackerFaults
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 @pytest.mark.slow
 def test_one_stiff_joint_is_found_per_joint():

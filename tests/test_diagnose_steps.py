@@ -20,6 +20,8 @@ from solver.params import RobotParams
 from solver.recording import Recording
 from solver.robust import robust_sigma
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 RNG = np.random.default_rng(0)
 

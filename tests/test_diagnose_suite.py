@@ -14,6 +14,8 @@ import sys
 
 from clients import diagnose_suite as suite
 
+LAYER = "system"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 CHEAP = dict(dt=0.3, sweep_time=2.0, step_time=0.3)
 CASES = [suite.Case("none", {}, {}, ("none",), **CHEAP),
          suite.Case("pretension", {"pretension": 6.5}, {"pretension": {"pretension": 6.5}},

@@ -37,6 +37,8 @@ from solver.statics import (
 )
 from tests.statics_cases import fd_jacobian, inputs_near
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 RNG = np.random.default_rng(5)
 N = P.n_joints

@@ -15,6 +15,8 @@ import numpy as np
 from solver.sqp import solve_equilibrium
 from tests.test_service_node import P, command, drain
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 #: ticks after a restart (from the kinematic guess) to be `ok` and on the equilibrium again
 RESTART_TICKS = 5
 NONE = np.zeros(3)

@@ -21,6 +21,8 @@ from solver.sqp import TICK_TOLERANCE, Estimate, Estimator, solve_equilibrium
 from tests.conftest import Client
 from tests.test_service_node import P, command
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 L0 = cable_lengths(P, np.zeros(P.n_joints))
 LIMIT_BEND_DEG = math.degrees(P.joint_limit * P.n_joints / 2)  # every joint on its stop
 NONE = np.zeros(3)

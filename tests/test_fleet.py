@@ -18,6 +18,8 @@ from service.config import ZenohOptions
 from tests.conftest import Client, free_port
 from tests.test_service_node import command, drain
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 FLEET_STATUS = "hrm/*/estimator/status"
 
 

@@ -24,6 +24,8 @@ import pytest
 
 from tests.conftest import ROOT
 
+LAYER = "system"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 PORT = 7447
 PREFIX = f"hrm{os.getpid() % 100000}"
 NS = {"router": f"{PREFIX}r", "service": f"{PREFIX}s", "standby": f"{PREFIX}b", "robot": f"{PREFIX}c"}

@@ -28,6 +28,8 @@ from solver.model_file import load_model
 from solver.params import RobotParams
 from solver.recording import Recording
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 SHORT = paper_protocol(planes_deg=(0.0, 90.0), load_planes_deg=(0.0,), sweep_time=2.0,
                        step_time=0.3, load_angles_deg=(0.0, 60.0))

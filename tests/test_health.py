@@ -30,6 +30,8 @@ from service.health import (
 )
 from solver.measurement import NoiseLevels, Registration
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 N = 10  # markers
 SIGMA = 1e-4  # m per coordinate
 

@@ -29,6 +29,8 @@ from solver.model_file import load_measurement, model_toml
 from solver.params import RobotParams
 from tests.rrd import column, read_entities
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 NOISE = 5e-5  # m, the simulated tracker's, and the model files'
 RATE = 50.0  # Hz: commands and measurements
 

@@ -5,6 +5,8 @@ import ast
 
 from tests.conftest import ROOT
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 def module_name(path) -> str:
     parts = path.relative_to(ROOT).with_suffix("").parts

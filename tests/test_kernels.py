@@ -20,6 +20,8 @@ from solver.stops import joints_on_stops, moment_residual
 from solver.structured import Stiffness
 from tests.conftest import ROOT
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba missing or HRM_NO_JIT set")
 
 RNG = np.random.default_rng(5)

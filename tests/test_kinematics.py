@@ -7,6 +7,8 @@ import pytest
 from solver import RobotParams, forward_kinematics, kinematic_angles
 from solver.kinematics import point_jacobian, tip_quaternion
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 RNG = np.random.default_rng(7)
 
 

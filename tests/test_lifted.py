@@ -13,6 +13,8 @@ from solver.steps.base import convexified_hessian
 from solver.steps.lifted import EQ_SCALE, active_set_step, lifted_pattern, lifted_values
 from solver.stops import joints_on_stops
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 def step_qps(n, count, radius=0.05, seed=0):
     """Step QPs (K, M, lo, hi, held) of an n-joint robot near equilibria of random bends,

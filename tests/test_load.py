@@ -9,6 +9,8 @@ from __future__ import annotations
 from clients.bench_load import estimate_rate, flood_ratio, run_load
 from tests.conftest import Client
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 #: RSS may grow by allocator noise; a leak of one estimate's worth per command would be
 #: > 10 MiB here.  Only growth counts: RSS falling (11.9 MiB once, on a slow VM) is no leak
 RSS_GROWTH_LIMIT_MIB = 3.0

@@ -10,6 +10,8 @@ from solver.measurement import Measurement, NoiseLevels, Registration, rotation_
 from solver.model_file import load_measurement, load_model, model_toml
 from solver.params import RobotParams
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 def test_rotation_matrix_is_rodrigues_and_inverts():
     rng = np.random.default_rng(0)

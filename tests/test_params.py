@@ -10,6 +10,8 @@ from solver.kinematics import forward_kinematics
 from solver.model_file import read_model_file
 from solver.params import MAX_JOINTS, PARAMETER_RANGES, largest_cable_gap
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 def test_defaults_are_the_paper_prototype():
     p = RobotParams()

@@ -22,6 +22,8 @@ from solver.cables import cable_lengths
 from solver.kinematics import kinematic_angles
 from solver.params import RobotParams
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 CAP_IPC_LOCK, CAP_SYS_NICE, PR_CAPBSET_DROP = 14, 23, 24
 

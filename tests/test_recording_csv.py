@@ -9,6 +9,8 @@ import pytest
 
 from clients.recording import read_recording, write_recording
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 def test_round_trip_with_optional_columns(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)

@@ -31,6 +31,8 @@ from solver.params import RobotParams
 from solver.recording import Recording
 from solver.sqp import solve_equilibrium
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
 RNG = np.random.default_rng(0)

@@ -19,6 +19,8 @@ from solver.kinematics import kinematic_angles
 from solver.params import RobotParams
 from tests.conftest import ROOT, free_port
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 pytest.importorskip("zenoh_ros2_sdk", reason="zenoh-ros2-sdk (dev extra) is not installed")
 
 P = RobotParams()

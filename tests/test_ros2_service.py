@@ -19,6 +19,8 @@ from solver.cables import cable_lengths
 from solver.kinematics import kinematic_angles
 from solver.params import RobotParams
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 NS = "/lab/snake"
 DOMAIN = 7

@@ -18,6 +18,8 @@ from solver.kinematics import forward_kinematics, kinematic_angles
 from solver.params import RobotParams
 from solver.sqp import solve_equilibrium
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 @pytest.fixture(scope="module")
 def shape() -> tuple[RobotParams, rt.ShapeFields, object]:

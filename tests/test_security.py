@@ -34,6 +34,8 @@ from solver.params import RobotParams
 from tests.conftest import ROOT, Client, free_port
 from tests.test_service_node import command, drain
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 EXAMPLES = ROOT / "examples" / "zenoh"
 ROBOT = "secure0"
 

@@ -22,6 +22,8 @@ from solver.kinematics import forward_kinematics, kinematic_angles
 from solver.params import RobotParams
 from tests.test_service_node import drain
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 #: seconds a service may take to answer its first status query on the loaded machine
 START = 60.0

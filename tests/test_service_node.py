@@ -20,6 +20,8 @@ from solver.model_file import model_toml
 from solver.params import RobotParams
 from solver.sqp import Estimator, solve_equilibrium
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 SPEC_FIELDS = {"input_seq", "input_t", "joint_angles", "tip_position", "tip_quaternion",
                "markers", "tensions", "moment_residual", "iterations", "solve_time",

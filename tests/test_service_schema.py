@@ -14,6 +14,8 @@ from solver.cables import cable_lengths
 from solver.params import RobotParams
 from solver.sqp import Estimator
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 def pack(obj: object) -> bytes:
     return msgpack.packb(obj)

@@ -20,6 +20,8 @@ from solver import (
 from solver.baselines import kinematic_shape, slsqp_equilibrium
 from solver.statics import configuration_terms, joint_moments, spring_tensions
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 STRAIGHT = cable_lengths(P, np.zeros(10))
 

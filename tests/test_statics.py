@@ -19,6 +19,8 @@ from solver import (
 from solver.statics import combine_terms, configuration_terms, tension_switch
 from tests.statics_cases import H, fd_jacobian, inputs_near
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 RNG = np.random.default_rng(11)
 
 GRAVITY = RobotParams(segment_mass=2e-4, tip_mass=2e-3, gravity=(0.0, -9.81, 1.0))

@@ -18,6 +18,8 @@ from solver.statics import (
 )
 from solver.structured import Hessian, NotDefinite, Stiffness, box_qp
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 NS = [10, 50, 200]
 
 

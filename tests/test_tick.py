@@ -9,6 +9,8 @@ from solver import Effects, Estimator, Model, RobotParams, cable_lengths, kinema
 from solver.tick import TickSettings, TickState, tick
 from solver.workspace import Workspace
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 #: the nominal model, capstan friction with per-hole slides (a friction-free tick beside it,
 #: on the compiled kernels) and the constant friction law (the numpy tick)

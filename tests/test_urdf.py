@@ -16,6 +16,8 @@ from service import ros_types as ros
 from service.ros_types import URDF_ROOT, ros_joint_names
 from solver import Estimator, RobotParams, cable_lengths, forward_kinematics, kinematic_angles
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 RNG = np.random.default_rng(10)
 
 

@@ -41,6 +41,8 @@ from solver.kinematics import forward_kinematics, kinematic_angles, tip_quaterni
 from solver.params import RobotParams
 from solver.recording import Recording
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 P = RobotParams()
 ENTITIES = ("/robot/segments", "/robot/backbone", "/robot/cables", "/robot/markers",
             "/robot/tip", "/robot/tip_trail", "/robot/kinematic", "/robot/measured/markers",
