@@ -9,6 +9,8 @@ from test_diagnose import assert_modelled_to_noise, diagnose, params_of, within
 
 from solver.generate import paper_protocol
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 SLOW = paper_protocol(sweep_time=3.0, step_time=0.4)
 FAST = paper_protocol(sweep_time=1.0, step_time=0.4)
 GRAVITY = {"gravity": [0.0, -9.81, 0.0]}  # on its side: 5 g at the tip, 0.5 g per segment

@@ -29,6 +29,8 @@ from solver.recording import Recording
 from solver.sqp import Estimator, solve_equilibrium
 from solver.statics import moments_and_stiffness, potential_energy
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 EVERY_TERM = {"joint_5_moment": 1e-2, "joint_2_moment": -4e-3, "cable_1_stiffening": 2e8,
               "cable_2_load_cell": 0.5, "cable_0_lumped": 0.4, "cable_1_lumped": 0.2,
               "pretension_drift": 0.01, "stiffness_drift": 1e-3, "load_scale": 0.1}

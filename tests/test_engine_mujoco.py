@@ -9,6 +9,8 @@ import sys
 import numpy as np
 import pytest
 
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 pytest.importorskip("mujoco")
 
 from clients import engine_mujoco as em
