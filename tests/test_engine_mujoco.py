@@ -9,8 +9,6 @@ import sys
 import numpy as np
 import pytest
 
-LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
-
 pytest.importorskip("mujoco")
 
 from clients import engine_mujoco as em
@@ -20,6 +18,8 @@ from solver.generate import TrueRobot, truth_from_effects
 from solver.kinematics import kinematic_angles
 from solver.params import RobotParams
 from solver.sqp import Estimator
+
+LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
 
 P = RobotParams()
 #: (Θ_x, Θ_y) rad of the kinematic command, tip force N: bends in several planes, loads,
