@@ -23,12 +23,37 @@ from solver.diagnosis.noise import served_accuracy
 from solver.diagnosis.parameters import report_parameters
 from solver.diagnosis.pipeline import Diagnosis, diagnose
 from solver.diagnosis.registration import as_registration
+from solver.diagnosis.select import Alternative
 from solver.diagnosis.usable import check_diagnosable
 from solver.effects import combined_law
 from solver.measurement import Measurement, NoiseLevels
 from solver.model_file import model_toml
 from solver.params import RobotParams
 from solver.recording import Recording
+
+#: what tells a physical effect from the tracker's registration
+REGISTRATION_SEPARATED_BY = ("a registered tracker: the tracker's pose in the base frame measured "
+                             "beforehand (a calibration pose)")
+
+
+def alternative_entry(alt: Alternative) -> dict[str, object]:
+    """The SPEC §7 entry {effect, evidence, separated_by} of a tied alternative (with its
+    `law` when it is one law of the finding's effect)."""
+    c = CANDIDATES[alt.name]
+    channels = ", ".join(f"{k} {v:.2f}×" for k, v in alt.heldout.items())
+    entry = {"effect": c.effect,
+             "evidence": (f"{c.meaning} explains the data as well: ΔBIC {alt.delta_bic:+.0f} against "
+                          f"the finding, held-out error {channels} the noise (fit samples)"),
+             "separated_by": alt.separated_by}
+    return entry | ({"law": c.law} if c.law else {})
+
+
+def registration_alternative(name: str) -> dict[str, object]:
+    """The alternative entry of an effect `name` that the registration can mimic."""
+    return {"effect": "registration",
+            "evidence": (f"the parameters of {CANDIDATES[name].effect} are uncertain by more than "
+                         "3× as much when the tracker registration is fitted with them"),
+            "separated_by": REGISTRATION_SEPARATED_BY}
 
 
 def effect_parameters(fit: Fit, name: str) -> dict[str, object]:
@@ -70,7 +95,9 @@ def measurement_entry(diag: Diagnosis) -> dict[str, object]:
         "evidence": (f"Fitted with the physics on every model: the tracker frame is {shift * 1e3:.3f} mm "
                      f"and {angle:.3f} deg from the base frame (tracker = R·base + translation). "
                      f"Measured positions are mapped into the base frame with it.{alt}"),
-        "alternatives": list(confounded),
+        "alternatives": [{"effect": CANDIDATES[n].effect,
+                          "evidence": f"{CANDIDATES[n].meaning} moves the tracked points as it does",
+                          "separated_by": REGISTRATION_SEPARATED_BY} for n in confounded],
     }
 
 
@@ -95,13 +122,20 @@ def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
         effect = CANDIDATES[name].effect
         meaning = CANDIDATES[name].meaning if effect != "discovered" else "; ".join(
             CANDIDATES[n].meaning for n in step.names if n not in prev.names)
-        alternatives = [*alternatives, *(["registration"] if name in step.confounded else [])]
-        rival = f" {', '.join(alternatives)} explain(s) the data equally well." if alternatives else ""
+        alternatives = [*(alternative_entry(a) for a in alternatives),
+                        *([registration_alternative(name)] if name in step.confounded else [])]
+        rival = (" The data cannot tell it from " + ", ".join(
+            a["effect"] + (f" ({a['law']} law)" if "law" in a else "") for a in alternatives)
+            + "." if alternatives else "")
+        check = sel.confirmed.get(effect)
+        real = (f" In the final model its parameters are {check.sigma:.1f} standard deviations from "
+                f"nominal and removing it raises the held-out error by {100 * check.heldout_cost:.0f} %."
+                if check is not None else "")
         evidence = (
             f"Adding {meaning} lowers the held-out residual from {prev.held_rms:.2f} "
             f"to {step.held_rms:.2f} times the noise (fit samples) and the held-out mean tip "
             f"error from {chain[k] * 1e3:.3f} to {chain[k + 1] * 1e3:.3f} mm (all samples; "
-            f"ΔBIC {step.bic - prev.bic:.0f}).{rival}")
+            f"ΔBIC {step.bic - prev.bic:.0f}).{real}{rival}")
         improvement = float((chain[k] - chain[k + 1]) / max(chain[0], 1e-12))
         prev = step
         # the final model's values; two candidates of one unit (both friction laws) are one finding
@@ -114,7 +148,7 @@ def build_report(data: Recording, diag: Diagnosis) -> dict[str, object]:
             same["parameters"] |= parameters | ({"law": law} if law else {})
             same["evidence"] += " " + evidence
             same["improvement"] += improvement
-            same["alternatives"] = sorted({*same["alternatives"], *alternatives})
+            same["alternatives"] += [a for a in alternatives if a not in same["alternatives"]]
             continue
         findings.append({"effect": effect, "parameters": parameters, "evidence": evidence,
                          "location": diag.location, "improvement": improvement,

@@ -92,7 +92,9 @@ def test_a_pretension_drop_in_a_short_capture_is_said_to_be_ambiguous():
     rep = build_report(data, run_diagnose(P, data))
     rivals = {"pretension", "cable_stiffness"}
     assert rep["verdict"] in rivals
-    assert set(rep["findings"][0]["alternatives"]) & (rivals - {rep["verdict"]})
+    alternatives = rep["findings"][0]["alternatives"]
+    assert {a["effect"] for a in alternatives} & (rivals - {rep["verdict"]})
+    assert all(a["separated_by"] and a["evidence"] for a in alternatives)
     if rep["verdict"] == "pretension":
         assert within(params_of(rep, "pretension")["pretension"], 3.5)
     assert_registration(rep, REGISTRATION)

@@ -95,8 +95,9 @@ def initial_registration(
 
 @dataclass
 class Fit:
-    """A fitted model: effects, parameters π and registration ν with their std, scores on
-    the training and held-out residuals (counts of existing residuals)."""
+    """A fitted model: effects, parameters π and registration ν with their std (and π's
+    covariance), scores on the training and held-out residuals (counts of existing
+    residuals)."""
 
     names: tuple[str, ...]
     values: np.ndarray
@@ -112,6 +113,8 @@ class Fit:
     channels: Channels | None = field(default=None, repr=False)
     residual: np.ndarray | None = field(default=None, repr=False)
     confounded: tuple[str, ...] = ()
+    #: covariance (P, P) of π, the registration marginalised (std = √diag)
+    covariance: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def n_params(self) -> int:
@@ -216,7 +219,7 @@ def fit(
     return Fit(
         names, x[:P], std[:P], x[P:], std[P:], cost, n_tr, float(np.sum(r[held] ** 2)),
         int(valid[held].sum()), float(tip_err[use].mean()) if use.any() else float("nan"),
-        iterations, rep.channels, r, _confounded(names, A),
+        iterations, rep.channels, r, _confounded(names, A), cov[:P, :P],
     )
 
 

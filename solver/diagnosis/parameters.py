@@ -64,14 +64,19 @@ def physical_model(p: RobotParams, names: Sequence[str], values: np.ndarray) -> 
     return model.params, model.effects
 
 
-def values_of(names: Sequence[str], values: np.ndarray, name: str) -> np.ndarray:
-    """The slice of π that belongs to effect `name`."""
+def slice_of(names: Sequence[str], total: int, name: str) -> slice:
+    """Where the parameters of candidate `name` lie in a vector π of `total` values."""
     i = 0
-    for n, size in zip(names, sizes_of(names, values.size), strict=True):
+    for n, size in zip(names, sizes_of(names, total), strict=True):
         if n == name:
-            return values[i:i + size]
+            return slice(i, i + size)
         i += size
     raise KeyError(name)
+
+
+def values_of(names: Sequence[str], values: np.ndarray, name: str) -> np.ndarray:
+    """The slice of π that belongs to candidate `name`."""
+    return values[slice_of(names, values.size, name)]
 
 
 def slide_keys(names: Sequence[str]) -> tuple[str, ...]:

@@ -5,9 +5,10 @@
 3. held-out blocks stratified by motion, bending direction and load; the fits use every
    s-th sample (at most `max_fit_samples`);
 4. the search over the effect library, every model with the tracker registration;
-5. every accepted model replayed on every sample: held-out figures, improvements;
-6. the dictionary's terms outside the library fitted like effects where the data ask
-   for them (`discover`): on top of the library model, or instead of it;
+5. the dictionary's terms outside the library fitted like effects where the data ask
+   for them (`discover`): on top of the library model, or instead of it; then the final
+   model's effects re-tested one by one (`findings`): only real findings stay;
+6. every accepted model replayed on every sample: held-out figures, improvements;
 7. when the final model stays above twice the noise floor: where the rest lives, and the
    dictionary terms that would explain it.
 """
@@ -25,6 +26,7 @@ from ..recording import Recording
 from ..robust import robust_sigma
 from ..sqp import kinematic_guess
 from .discover import discover
+from .findings import confirm_findings
 from .fit import initial_registration, mapped
 from .heldout import heldout_blocks, strata
 from .inverse_statics import explain_residual
@@ -184,12 +186,14 @@ def diagnose(
     sel, rule = choose_law(problem, sel, slides, progress)
     problem = problem.with_slide(slides[rule])
     slide = problem.slide
+    if slide_keys(sel.final.names):
+        stages.done("friction law and slide rule")
     sel = discover(problem, sel, progress)
     stages.done("discovered terms")
+    sel = confirm_findings(problem, sel, progress)
+    stages.done("findings re-tested")
     final = sel.final
     keys = slide_keys(final.names)
-    if keys:
-        stages.done("friction law and slide rule")
     robot, effects = physical_model(p, final.names, final.values)
     effects = effects.replace(**dict.fromkeys(keys, rule))
     if effects.discovered:  # the live estimator runs the drifts as at the recording's end

@@ -1,5 +1,6 @@
 """Which effects the data support: greedy forward selection by BIC, confirmed on held-out
-blocks, each effect on its own evidence.
+blocks, each effect on its own evidence; ties only where the data cannot tell two
+explanations apart (`tied`).
 
 Every model carries the tracker registration, so an effect is credited only with what a
 rigid change of the tracker frame cannot explain, and the registration with nothing a
@@ -16,6 +17,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,16 +30,19 @@ from .parameters import nominal_values, values_of
 from .problem import FitProblem
 from .registration import map_points
 
-#: ΔBIC below which two explanations count as equally good.
+if TYPE_CHECKING:
+    from .findings import Removal
+
+#: ΔBIC margin: an effect is accepted when it lowers the BIC by more than this, and two
+#: explanations can tie only when their BICs are closer than this
 BIC_TIE = 10.0
-#: two fits tie on held-out data when their held-out SSEs differ by less than this
-#: fraction of the lower one and by less than `HELD_TIE` of the improvement it makes over
-#: the current model (so a large unexplained rest does not make every candidate tie)
-HELD_SSE_TIE = 0.02
-HELD_TIE = 0.05
 #: an effect is accepted when it lowers the held-out SSE by more than this fraction; no
 #: measured channel's held-out SSE may rise by more
 HELD_GAIN = 0.05
+#: a channel's held-out error is within its noise when its RMS (normalised by the noise σ)
+#: is at most this, the level at which the diagnosis calls a recording explained
+#: (`pipeline.EXPLAINED`)
+WITHIN_NOISE = 2.0
 #: the candidates of the search: the effect units' searched candidates; those `located`
 #: at a cable or a joint only where the current model's residual points there (`located`)
 SEARCHED = tuple(n for n, c in CANDIDATES.items() if c.searched)
@@ -55,6 +60,18 @@ class Rejected:
     reason: str
 
 
+@dataclass(frozen=True)
+class Alternative:
+    """An explanation the data cannot tell apart from a finding (`tied`): its candidate, its
+    BIC minus the finding's, each channel's held-out RMS (1 = noise) and the measurement
+    that would separate the two (`separated_by`)."""
+
+    name: str
+    delta_bic: float
+    heldout: dict[str, float]
+    separated_by: str
+
+
 @dataclass
 class Selection:
     """Outcome of the search: the accepted fits in order, each round's candidates, the
@@ -63,8 +80,10 @@ class Selection:
     baseline: Fit
     steps: list[Fit]
     rounds: list[list[Fit]]
-    alternatives: list[list[str]]
+    alternatives: list[list[Alternative]]
     rejected: list[Rejected] = field(default_factory=list)
+    #: the final test of each finding, by effect (`findings.confirm_findings`)
+    confirmed: dict[str, Removal] = field(default_factory=dict)
 
     @property
     def final(self) -> Fit:
@@ -72,21 +91,62 @@ class Selection:
         return self.steps[-1] if self.steps else self.baseline
 
 
-def channel_sse(f: Fit, problem: FitProblem) -> dict[str, float]:
-    """Held-out SSE of the normalised residuals of fit `f` per measured channel (the
-    residual's columns: tip 3, markers 3 per marker, tensions 4)."""
+def _channel_columns(problem: FitProblem, width: int) -> dict[str, slice]:
+    """The residual's columns of each measured channel: tip 3, markers 3 per marker,
+    tensions 4 (`width` columns in all)."""
     noise = problem.noise
-    r = f.residual[problem.held]
-    out = {"tip": 3}
+    out = {"tip": slice(0, 3)}
     if noise.markers is not None:
-        out["markers"] = r.shape[1] - 3 - (4 if noise.tensions is not None else 0)
+        out["markers"] = slice(3, width - (4 if noise.tensions is not None else 0))
     if noise.tensions is not None:
-        out["tensions"] = 4
-    sse, start = {}, 0
-    for name, width in out.items():
-        sse[name] = float(np.sum(r[:, start:start + width] ** 2))
-        start += width
-    return sse
+        out["tensions"] = slice(width - 4, width)
+    return out
+
+
+def channel_sse(f: Fit, problem: FitProblem) -> dict[str, float]:
+    """Held-out SSE of the normalised residuals of fit `f` per measured channel."""
+    r = f.residual[problem.held]
+    return {k: float(np.sum(r[:, c] ** 2)) for k, c in _channel_columns(problem, r.shape[1]).items()}
+
+
+def channel_rms(f: Fit, problem: FitProblem) -> dict[str, float]:
+    """Held-out RMS of the normalised residuals of fit `f` per measured channel (1 = noise;
+    missing measurements left out)."""
+    r = f.residual[problem.held]
+    return {k: float(np.sqrt(np.sum(r[:, c] ** 2) / max(np.count_nonzero(r[:, c]), 1)))
+            for k, c in _channel_columns(problem, r.shape[1]).items()}
+
+
+def tied(a: Fit, b: Fit, problem: FitProblem) -> bool:
+    """True when the data cannot tell fits `a` and `b` apart: their BICs within `BIC_TIE`
+    and every measured channel's held-out error within its noise (`WITHIN_NOISE`) in both.
+    Outside a tie the evidence decides (parsimony is in the BIC already)."""
+    if abs(a.bic - b.bic) >= BIC_TIE or a.residual is None or b.residual is None:
+        return False
+    return all(max(channel_rms(f, problem).values()) <= WITHIN_NOISE for f in (a, b))
+
+
+def separated_by(name: str, rival: str, problem: FitProblem) -> str:
+    """The measurement that would tell candidate `name` from `rival`: what either candidate
+    says (`Candidate.separated_by`, by the other's effect), else the channels this
+    recording lacks."""
+    a, b = CANDIDATES[name], CANDIDATES[rival]
+    said = a.separated_by.get(b.effect) or b.separated_by.get(a.effect)
+    if said:
+        return said
+    data = problem.recording
+    missing = [what for what, absent in (
+        ("markers along the body", problem.noise.markers is None),
+        ("cable tensions", problem.noise.tensions is None),
+        ("tip loads at several bends", float(np.ptp(data.F, axis=0).max()) < 1e-3 if len(data) else True))
+        if absent]
+    return " or ".join(missing) if missing else "a recording over wider bends and loads"
+
+
+def alternative(f: Fit, best: Fit, problem: FitProblem) -> Alternative:
+    """Fit `f`, tied with `best`, as an alternative to `best`'s newest effect."""
+    return Alternative(f.names[-1], float(f.bic - best.bic), channel_rms(f, problem),
+                       separated_by(best.names[-1], f.names[-1], problem))
 
 
 def _channel_worsened(f: Fit, current: Fit, problem: FitProblem) -> str | None:
@@ -185,17 +245,17 @@ def select_effects(
     (after the first round only the `shortlist` best of the previous round, and the
     located candidates where the residual now points at them, `located`).  A fit its
     candidate's own test contradicts is not admissible (`contradiction`).
-    The winner is the simplest admissible fit tied with the lowest BIC (within `BIC_TIE`)
-    or the lowest held-out SSE (within `HELD_SSE_TIE` of it and `HELD_TIE` of its
-    improvement); it is accepted when
-    it lowers the BIC by more than `BIC_TIE` and the held-out SSE by more than 5 %.  The
-    search stops when the held-out RMS falls below `explained_rms`.
+    The winner is the admissible fit of the lowest BIC (the evidence decides; parsimony is
+    in the BIC); the fits the data cannot tell from it (`tied`) are its alternatives.  It
+    is accepted when it lowers the BIC by more than `BIC_TIE` and the held-out SSE by more
+    than 5 %.  The search stops when the held-out RMS falls below `explained_rms`.  The
+    accepted model is then re-tested effect by effect (`findings.confirm_findings`).
     """
     current = fit(problem, (), progress=progress, theta_start=theta_start)
     baseline = current
     steps: list[Fit] = []
     rounds: list[list[Fit]] = []
-    alternatives: list[list[str]] = []
+    alternatives: list[list[Alternative]] = []
     last_try: dict[str, Rejected] = {}
     pool = list(candidates)
     while len(steps) < max_effects and current.held_rms > explained_rms:
@@ -225,31 +285,30 @@ def select_effects(
                 admissible.append(f)
         if not admissible:
             break
-        lowest_bic, lowest_sse = admissible[0].bic, min(f.sse_held for f in admissible)
-        gain = max(current.sse_held - lowest_sse, 0.0)
-        window = min(HELD_SSE_TIE * lowest_sse, HELD_TIE * gain)
-        tied = [f for f in admissible if f.bic < lowest_bic + BIC_TIE or f.sse_held <= lowest_sse + window]
-        best = min(tied, key=lambda f: (f.n_params, f.bic))
+        best = admissible[0]
+        ties = [f for f in admissible[1:] if tied(f, best, problem)]
         accepted = best.bic < current.bic - BIC_TIE and best.sse_held < (1 - HELD_GAIN) * current.sse_held
         for f in admissible:
             if f is best and accepted:
                 continue
-            if any(f is t for t in tied) and f is not best and accepted:
-                record(f, f"explains the data as well as {best.names[-1]}, which is simpler or scores better")
+            if any(f is t for t in ties) and accepted:
+                record(f, f"the data cannot tell it from {best.names[-1]} (ΔBIC {f.bic - best.bic:+.0f}, "
+                          "every channel within its noise): its alternative")
+            elif accepted and f.bic < current.bic - BIC_TIE:
+                record(f, f"{best.names[-1]} explains the data better (ΔBIC {f.bic - best.bic:+.0f})")
             elif f.bic >= current.bic - BIC_TIE:
                 record(f, "does not lower the BIC by more than 10")
             else:
                 record(f, "does not lower the held-out error by more than 5 %")
         if not accepted:
             break
-        alternatives.append([f.names[-1] for f in tied if f is not best])
+        alternatives.append([alternative(f, best, problem) for f in ties])
         last_try.pop(best.names[-1], None)
         steps.append(best)
         current = best
         pool = [f.names[-1] for f in trials if f is not best][:shortlist]
         pool += [n for n in candidates if CANDIDATES[n].located and n not in pool]
     if len(steps) >= 2:
-        steps, alternatives = _prune(problem, steps, alternatives, progress)
         # rivals: first-round fits that would have been accepted alone
         runners_up = [f.names[-1] for f in rounds[0][:4] if f.bic < baseline.bic - BIC_TIE]
         steps, alternatives = _swap(problem, steps, alternatives, runners_up, progress)
@@ -282,40 +341,13 @@ def chain(problem: FitProblem, final: Fit, progress: Callable[[int], None] | Non
                                for i in range(1, len(final.names))], progress), final]
 
 
-def _prune(
-    problem: FitProblem, steps: list[Fit], alternatives: list[list[str]],
-    progress: Callable[[int], None] | None,
-) -> tuple[list[Fit], list[list[str]]]:
-    """Drop an effect that the others made redundant: refit without it and keep the
-    smaller model when its BIC is no more than `BIC_TIE` worse.  When none is redundant,
-    the effects are put in the order of their importance, the BIC the model loses without
-    each, most first (a pretension change found before the cable offsets whose common mode
-    it carries is listed after them)."""
-    final = steps[-1]
-    loss = {}
-    for k, name in enumerate(final.names):
-        keep = tuple(n for n in final.names if n != name)
-        smaller = refit(problem, keep, final, progress)
-        if smaller.bic <= final.bic + BIC_TIE:
-            alts = [a for i, a in enumerate(alternatives) if i != k]
-            return chain(problem, smaller, progress), alts
-        loss[name] = smaller.bic - final.bic
-    order = sorted(final.names, key=lambda n: -loss[n])
-    if tuple(order) == final.names:
-        return steps, alternatives
-    alt_of = dict(zip(final.names, alternatives, strict=True))
-    ordered = replace(final, names=tuple(order),
-                      values=np.concatenate([values_of(final.names, final.values, n) for n in order]),
-                      std=np.concatenate([values_of(final.names, final.std, n) for n in order]))
-    return chain(problem, ordered, progress), [alt_of[n] for n in order]
-
-
 def _swap(
     problem: FitProblem, steps: list[Fit], alternatives: list[list[str]], rivals: list[str],
     progress: Callable[[int], None] | None,
 ) -> tuple[list[Fit], list[list[str]]]:
     """Replace an accepted effect by a simpler rival (one of the first round's best) when
-    the model with the rival is no more than `BIC_TIE` worse: the simplest explanation."""
+    the model with the rival has the lower BIC (the greedy order may have taken the effect
+    first); it is then the rival's alternative when the two are `tied`."""
     final = steps[-1]
     n_joints = problem.robot.n_joints
     for k, name in enumerate(final.names):
@@ -329,9 +361,13 @@ def _swap(
             if c.contradiction is not None and c.contradiction(
                     values_of(other.names, other.values, rival), other, problem):
                 continue
-            if other.bic <= final.bic + BIC_TIE:
+            if other.bic < final.bic:
                 alts = [list(a) for a in alternatives]
-                alts[k] = sorted({*alts[k], name} - {rival})
+                alts[k] = [a for a in alts[k] if a.name != rival]
+                if tied(final, other, problem):
+                    rms = channel_rms(final, problem)
+                    alts[k].append(Alternative(name, float(final.bic - other.bic), rms,
+                                               separated_by(rival, name, problem)))
                 return chain(problem, other, progress), alts
     return steps, alternatives
 
@@ -352,12 +388,13 @@ def choose_law(
     model is refitted with each law under each slide rule (`slides`, the first the
     default).  A law takes another slide rule when that lowers its BIC by more than
     `BIC_TIE` (same parameters, so the BIC compares SSE); the law of the lowest BIC wins,
-    another is an alternative when within `BIC_TIE` of it (where tensions and loads barely
-    vary the hysteresis laws look alike: the capstan's grows with the tension and the wrap,
-    the force laws' do not; the constant force is shared by the holes, the lumped one acts
-    on the whole cable).  The winner and the best other law it does not `_clash` with
-    (capstan with either force law) are kept together, when the laws are `combinable`, by
-    the rule of every effect added to a model (ΔBIC < -`BIC_TIE`, held-out SSE 5 % lower);
+    another is an alternative when the data cannot tell it from the winner (`tied`: where
+    tensions and loads barely vary the hysteresis laws look alike: the capstan's grows with
+    the tension and the wrap, the force laws' do not; the constant force is shared by the
+    holes, the lumped one acts on the whole cable).  The winner and the best other law it
+    does not `_clash` with (capstan with either force law) are kept together, when the laws
+    are `combinable`, by the rule of every effect added to a model (ΔBIC < -`BIC_TIE`,
+    held-out SSE 5 % lower);
     the partner is then not listed as rejected.  Returns the selection ending in the chosen
     model and its slide rule."""
     rules = list(slides)
@@ -389,7 +426,7 @@ def choose_law(
     chosen, rule = by_law[law], rule_of(law)
     others = sorted((o for o in laws if o != law), key=lambda o: by_law[o].bic)
     rejected = [r for r in sel.rejected if r.effect not in laws.values()]
-    tied = [o for o in others if by_law[o].bic < chosen.bic + BIC_TIE]
+    ties = [o for o in others if tied(by_law[o], chosen, problem)]
 
     def reject(name: str, f: Fit, reason: str) -> None:
         rejected.append(Rejected(
@@ -397,7 +434,7 @@ def choose_law(
             float(f.sse_held / max(chosen.sse_held, 1e-300) - 1.0), reason))
 
     for other in others:
-        if other not in tied:
+        if other not in ties:
             reject(laws[other], by_law[other], f"the {other} law of {effect} explains the data worse "
                    f"than the {law} law")
     other = next((o for o in others if not _clash(laws[law], laws[o])), None)
@@ -409,17 +446,17 @@ def choose_law(
         both = fit(problem.with_slide(slides[rule]), names, start, chosen.registration,
                    progress=progress, theta_start=chosen.channels.theta)
         if both.bic < chosen.bic - BIC_TIE and both.sse_held < (1 - HELD_GAIN) * chosen.sse_held:
-            chosen, tied = both, []
+            chosen, ties = both, []
             rejected = [r for r in rejected if r.effect != laws[other]]
         else:
             reject(f"{laws[other]} (with {laws[law]})", both,
                    f"the {law} and {other} laws of {effect} together do not explain the data "
                    "better than one")
-    if chosen is final:
-        return replace(sel, rejected=rejected), rule
-    steps = chain(problem.with_slide(slides[rule]), chosen, progress)
+    steps = sel.steps if chosen is final else chain(problem.with_slide(slides[rule]), chosen, progress)
     alt_of = {s.names[-1]: a for s, a in zip(sel.steps, sel.alternatives, strict=True)}
-    law_alt = sorted(set(alt_of.get(family[0], [])) - set(laws.values()) | {laws[o] for o in tied})
+    law_alt = [a for a in alt_of.get(family[0], []) if a.name not in laws.values()] + [
+        Alternative(laws[o], float(by_law[o].bic - chosen.bic), channel_rms(by_law[o], problem),
+                    separated_by(chosen.names[k], laws[o], problem)) for o in ties]
     alternatives = [law_alt if s.names[-1] == chosen.names[k] else list(alt_of.get(s.names[-1], []))
                     for s in steps]
     return replace(sel, steps=steps, alternatives=alternatives, rejected=rejected), rule

@@ -11,12 +11,14 @@ what they do to the robot file and the `[effects]` table (`realise`, `physical`)
 - `law`, `combinable`: the candidates of one effect that are its laws (friction: capstan,
   constant) are chosen among after the search, and fitted together when `combinable`;
 - `slide_key`: the `[effects]` key of the slide rule the fitted model runs, for
-  candidates whose physics follows the cables' sliding directions.
+  candidates whose physics follows the cables' sliding directions;
+- `separated_by`: for a rival effect that can look like this one, the measurement that
+  tells them apart (reported with an `alternative`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -53,7 +55,8 @@ class Candidate:
     `located`: tried only where the current model's residual points at one part, "cable"
     (one cable's tension off, the common mode removed) or "joint" (the markers diverging
     after one joint), see `solver.diagnosis.select.located`.  The search's hooks
-    (`contradiction`, `law`, `combinable`, `slide_key`) are described in the module."""
+    (`contradiction`, `law`, `combinable`, `slide_key`, `separated_by`) are described in
+    the module."""
 
     name: str
     effect: str
@@ -73,6 +76,7 @@ class Candidate:
     law: str | None = None
     combinable: bool = False
     slide_key: str | None = None
+    separated_by: Mapping[str, str] = field(default_factory=dict)
 
     @property
     def size(self) -> int:

@@ -13,6 +13,12 @@ from ...effects import FRICTION
 from ...params import RobotParams
 from .base import Candidate, Change
 
+#: what tells the laws of cable friction apart
+LAWS_SEPARATED_BY = {FRICTION.name: "cable tensions, or sweeps under several tip loads and bends: "
+                                    "capstan friction grows with the tension and the wrap, a "
+                                    "constant force does not, and a lumped one acts on the whole "
+                                    "cable at once"}
+
 
 def _mu(v: np.ndarray, p: RobotParams, change: Change) -> None:
     change.effects["cable_friction"] = max(float(v[0]), 0.0)
@@ -33,7 +39,8 @@ def _law(name: str, law: str, label: str, meaning: str,
     return Candidate(
         name, FRICTION.name, (label,), (1e-4,), (0.0,), meaning, realise,
         report=lambda v, s: {label: float(v[0]), f"{label}_std": float(s[0]), "law": law},
-        law=law, combinable=True, slide_key="cable_friction_slide", **more)
+        law=law, combinable=True, slide_key="cable_friction_slide",
+        separated_by=LAWS_SEPARATED_BY, **more)
 
 
 CAPSTAN = _law("cable_friction", "capstan", "mu",

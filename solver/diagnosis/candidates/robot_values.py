@@ -27,7 +27,9 @@ STIFFNESS = Candidate("cable_stiffness", CABLE_STIFFNESS.name, ("stiffness_facto
                       nominal=lambda p: np.ones(1))
 PRETENSION_VALUE = Candidate("pretension", PRETENSION.name, ("pretension",), (1e-4,), (0.0,),
                              "a pretension other than the robot file's", _pretension,
-                             nominal=lambda p: np.array([p.pretension]))
+                             nominal=lambda p: np.array([p.pretension]),
+                             separated_by={"cable_stiffness": "cable tensions: a load cell reads a "
+                                                              "pretension change directly"})
 HOLE_RADIUS_VALUE = Candidate("hole_radius", HOLE_RADIUS.name, ("hole_radius",), (1e-8,), (1e-5,),
                               "a hole radius other than the robot file's", _hole_radius,
                               nominal=lambda p: np.array([p.hole_radius]))
