@@ -22,6 +22,8 @@ from solver.diagnosis.select import Selection, tied
 from solver.generate import Schedule, paper_protocol, simulate, truth_from_effects
 from solver.recording import Recording
 
+LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+
 
 def _fit(values: list[float], cov: np.ndarray, names: tuple[str, ...]) -> Fit:
     v = np.asarray(values)
