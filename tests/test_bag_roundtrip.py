@@ -50,18 +50,33 @@ def _diagnose(path: Path, report: Path, *options: str) -> dict:
     return json.loads(report.read_text()) | {"_stdout": out.stdout}
 
 
+#: location entries that bin the samples by their time, which differs by construction
+TIME_BINNED = {"by_time_s", "time"}
+
+
+def reads_sample_times(entry: dict) -> bool:
+    """Whether a report entry is an effect fitted on the sample times: the time_delay
+    candidate, or discovered terms with a drift (∝ t) among them."""
+    return entry.get("effect") == "time_delay" or (
+        entry.get("effect") == "discovered" and "drift" in json.dumps(entry))
+
+
 def _compare(a: object, b: object, path: str = "") -> None:
     """Reports equal key by key: the same keys, texts and counts, numbers to 1e-9 relative.
-    The time_delay candidate is the one effect that reads the sample times, and those differ
-    by construction (the bag's are the measurements' stamps, the CSV's the commands', tens of
-    microseconds apart with the machine's jitter): for it the same keys, effect and round
-    (and so the same verdict on it), not the same numbers."""
+    The time_delay candidate and discovered drift terms read the sample times, and those
+    differ by construction (the bag's are the measurements' stamps, the CSV's the commands',
+    tens of microseconds apart with the machine's jitter): for them the same keys, effect and
+    round (and so the same verdict on them), not the same numbers.  For the same reason a location's
+    spans of recording time (`by_time_s`, `time`) hold the same keys, not the same numbers."""
     if isinstance(a, dict):
         assert set(a) == set(b), path
-        if a.get("effect") == "time_delay":
+        if reads_sample_times(a):
             assert (a["effect"], a.get("round")) == (b["effect"], b.get("round")), path
             return
         for k in a:
+            if k in TIME_BINNED:
+                assert isinstance(b[k], type(a[k])), f"{path}.{k}"
+                continue
             _compare(a[k], b[k], f"{path}.{k}")
     elif isinstance(a, list):
         assert len(a) == len(b), path
