@@ -353,7 +353,7 @@ def test_ros_estimates_carry_the_reloaded_model(service_factory, client_factory,
     longer = P.replace(segment_height=1.1 * P.segment_height)
     fitted.write_text(model_toml(longer, Effects(cable_friction=0.1), "fitted"))
     service_factory("--ros2", "--ros-domain", str(DOMAIN), "--ros-namespace", NS,
-                    "--stale-timeout", "60", "--model", str(nominal))
+                    "--stale-timeout", "60", "--model", str(nominal), "--model-dir", str(tmp_path))
     client = client_factory()
     client.wait_ready()
     peer = RosPeer(client)
@@ -375,7 +375,7 @@ def test_ros_estimates_carry_the_reloaded_model(service_factory, client_factory,
         shape, values, end = shown(0.4)
         assert shape["model"] == values["model"] == "nominal"
         np.testing.assert_allclose(end, shape["tip_position"], atol=1e-12)
-        rel = query(client.session, client.keys.reload, {"model": str(fitted)}, 10.0)
+        rel = query(client.session, client.keys.reload, {"model": fitted.stem}, 10.0)
         assert rel["ok"], rel
         time.sleep(0.3)  # past the outputs' period
         shape, values, end = shown(0.6)
