@@ -52,20 +52,23 @@ _INTEGRATION_FIXTURES = {"endpoint", "service_factory", "client_factory", "rerun
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Give every test exactly one layer marker: its module's `LAYER`, raised to integration
-    by a fixture that starts processes or Zenoh, and to system by `slow` (a long run)."""
+    """Give every test exactly one layer marker: its module's `LAYER`, raised by a layer
+    marker on the test itself, to integration by a fixture that starts processes or Zenoh, and
+    to system by `slow` (a long run)."""
     unlayered = set()
     for item in items:
         declared = getattr(getattr(item, "module", None), "LAYER", None)
         if declared not in LAYERS:
             unlayered.add(str(item.path))
             continue
-        rank = LAYERS.index(declared)
+        rank = max([LAYERS.index(declared)]
+                   + [LAYERS.index(m.name) for m in item.iter_markers() if m.name in LAYERS])
         if _INTEGRATION_FIXTURES & set(getattr(item, "fixturenames", ())):
             rank = max(rank, 1)
         if item.get_closest_marker("slow"):
             rank = 2
-        item.add_marker(getattr(pytest.mark, LAYERS[rank]))
+        if not item.get_closest_marker(LAYERS[rank]):
+            item.add_marker(getattr(pytest.mark, LAYERS[rank]))
     if unlayered:
         raise pytest.UsageError(
             "every test module declares its layer, e.g. LAYER = \"unit\" (one of "

@@ -23,7 +23,7 @@ from solver.params import RobotParams
 from solver.recording import Recording
 from solver.sqp import Estimator
 
-LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+LAYER = "integration"  # whole recordings diagnosed end to end (tests/conftest.py: the layers)
 
 P = RobotParams()
 SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)

@@ -106,6 +106,7 @@ def test_registration_and_friction_tip_only_gives_both():
     assert all(m["effect"] == "registration" for m in rep["measurement"])
 
 
+@pytest.mark.integration  # a whole recording diagnosed end to end
 def test_dropouts_are_accepted_and_counted(tmp_path):
     faults = TrackerFaults(dropout=0.03)
     sim = track(simulate(P, truth_from_effects({"pretension": 6.5}), SCHEDULE, dt=0.15, seed=2),

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from service import schema
 from tests.test_service_node import command
 
-LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
+LAYER = "integration"  # fuzz campaigns of 10,000 payloads, and the live service (tests/conftest.py)
 
 # decoder payloads per strategy (10,000 in all); random maps are the slowest to generate
 N_BYTES, N_MUTATED, N_MAPS = 4000, 5000, 1000

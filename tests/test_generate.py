@@ -66,6 +66,7 @@ def test_friction_gives_hysteresis_and_bias_and_delay_are_hidden():
     assert np.allclose(late.tip[10], plain.tip[8], atol=1e-9)
 
 
+@pytest.mark.integration  # a whole fit (or the CLI) end to end
 def test_generate_then_diagnose_cli(tmp_path, capsys):
     csv = tmp_path / "rec.csv"
     parser = argparse.ArgumentParser()
@@ -234,6 +235,7 @@ def fitted(effects: dict, names: tuple[str, ...], dt: float = 0.15):
 FIT_SCHEDULE = paper_protocol(sweep_time=3.0, step_time=0.4)
 
 
+@pytest.mark.integration  # a whole fit (or the CLI) end to end
 def test_fit_recovers_cable_offsets_with_the_common_mode_in_the_pretension():
     offset = np.array([2.5e-4, 0.0, 0.0, 0.0])
     fit, noise = fitted({"cable_offset": offset.tolist()}, ("cable_offset", "pretension"))
@@ -246,6 +248,7 @@ def test_fit_recovers_cable_offsets_with_the_common_mode_in_the_pretension():
     assert fit.heldout_tip_error <= 2 * noise.tip_floor
 
 
+@pytest.mark.integration  # a whole fit (or the CLI) end to end
 def test_fit_recovers_a_single_stiff_joint_per_joint():
     fit, noise = fitted({"stiff_joint": [4, 0.05]}, ("joint_stiffness_per_joint",))
     kappa = fit.values
@@ -254,6 +257,7 @@ def test_fit_recovers_a_single_stiff_joint_per_joint():
     assert fit.heldout_tip_error <= 2 * noise.tip_floor
 
 
+@pytest.mark.integration  # a whole fit (or the CLI) end to end
 def test_fit_recovers_constant_friction_from_stick_slip_holes():
     fit, noise = fitted({"friction_force": 0.5}, ("cable_friction_constant",))
     assert abs(fit.values[0] - 0.5) <= 0.2 * 0.5
