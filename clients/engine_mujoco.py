@@ -39,13 +39,14 @@ counted (`Settled.unsettled`) and raises unless allowed.
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from solver import generate
-from solver.generate import Schedule, Simulated, Truth
+from solver.generate import Rest, Truth
 from solver.params import RobotParams
 
 #: m, how far each hole point is moved into its segment along the segment axis
@@ -305,23 +306,14 @@ class MujocoRobot:
                 self.data.site_xpos[self.marker_sites].copy())
 
 
-def simulate(
-    p_nominal: RobotParams,
-    truth: Truth,
-    schedule: Schedule | None = None,
-    dt: float = 0.05,
-    noise: float = 1e-4,
-    tension_noise: float = 0.02,
-    seed: int = 0,
-) -> Simulated:
-    """Record the MuJoCo robot along `schedule` as `solver.generate.simulate` records its
-    own (the same commands, delay, offsets, biases and noise); says on stderr how many
-    samples were still creeping (friction only)."""
+@contextmanager
+def mujoco_rest(p_nominal: RobotParams, truth: Truth) -> Iterator[Rest]:
+    """The MuJoCo robot as a `solver.generate.Rest`, for `solver.generate.simulate` to record
+    along a schedule as it records its own (the same commands, delay, offsets, biases and
+    noise); on leaving, says on stderr how many samples were still creeping (friction only)."""
     robot = MujocoRobot(p_nominal, truth)
-    sim = generate.simulate(p_nominal, truth, schedule, dt, noise, tension_noise, seed,
-                            rest=lambda L, F: robot.rest(L, F)[1:])
+    yield lambda L, F: robot.rest(L, F)[1:]
     c = robot.counters
     if c.unsettled:
         print(f"mujoco: {c.unsettled} of {c.samples} samples still creeping after {robot.max_steps} "
               f"steps (at most {c.creep:.2g} rad per step; MuJoCo's soft tendon friction)", file=sys.stderr)
-    return sim

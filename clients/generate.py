@@ -12,9 +12,11 @@ and outliers (applied after the physics).
 from __future__ import annotations
 
 import argparse
+from contextlib import AbstractContextManager, nullcontext
 
 from clients.recording import write_recording
 from solver.generate import (
+    Rest,
     Schedule,
     Simulated,
     Truth,
@@ -66,15 +68,20 @@ def simulate_engine(
     engine: str, p: RobotParams, truth: Truth, schedule: Schedule, dt: float = 0.05,
     noise: float = 1e-4, tension_noise: float = 0.02, seed: int = 0,
 ) -> Simulated:
-    """Record the true robot on `engine`: this project's generator (`solver.generate`) or
-    the MuJoCo model of the robot (`clients.engine_mujoco`, imported only when asked for)."""
+    """Record the true robot on `engine` by `solver.generate.simulate`: this project's
+    generator's robot (its default rest) or the MuJoCo model of the robot
+    (`clients.engine_mujoco.mujoco_rest`, imported only when asked for)."""
+    engine_rest: AbstractContextManager[Rest | None]
     if engine == "hrm":
-        return simulate(p, truth, schedule, dt=dt, noise=noise, tension_noise=tension_noise, seed=seed)
-    if engine == "mujoco":
-        from clients.engine_mujoco import simulate as simulate_mujoco
-        return simulate_mujoco(p, truth, schedule, dt=dt, noise=noise, tension_noise=tension_noise,
-                               seed=seed)
-    raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
+        engine_rest = nullcontext(None)
+    elif engine == "mujoco":
+        from clients.engine_mujoco import mujoco_rest
+        engine_rest = mujoco_rest(p, truth)
+    else:
+        raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
+    with engine_rest as rest:
+        return simulate(p, truth, schedule, dt=dt, noise=noise, tension_noise=tension_noise, seed=seed,
+                        rest=rest)
 
 
 def write_simulated(path: str, sim: Simulated, tip_only: bool = False) -> None:
