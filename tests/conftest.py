@@ -15,12 +15,17 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
 from service import schema
 from service.config import ZenohOptions
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from clients.sim import RobotPublisher
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -227,6 +232,16 @@ def client_factory(endpoint: str) -> Iterator[Any]:
     yield factory
     for c in clients:
         c.close()
+
+
+def publish_paired(pub: RobotPublisher, L: np.ndarray, tip: np.ndarray, count: int) -> None:
+    """`count` cable commands L at about 50 Hz, each with the tip `tip` measured at its time
+    stamp (no markers): inputs with paired measurements, so that a capture has rows."""
+    for _ in range(count):
+        t = time.time()
+        pub.lengths(L, t=t)
+        pub.markers(tip, None, t=t)
+        time.sleep(0.02)
 
 
 def wait_port(port: int, timeout: float = 10.0) -> None:

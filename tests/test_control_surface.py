@@ -22,7 +22,7 @@ from service.capture_store import CaptureStore, capture_stem, default_capture_di
 from service.model_files import ModelFiles
 from solver.kinematics import forward_kinematics
 from solver.params import RobotParams
-from tests.conftest import Client, free_port
+from tests.conftest import Client, free_port, publish_paired
 
 LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
 
@@ -130,11 +130,7 @@ def served(service_factory, client_factory, tmp_path: Path):
     pub = RobotPublisher(c.session, c.keys.robot)
     L0 = np.full(4, p.cable_length)
     tip = forward_kinematics(p, np.zeros(p.n_joints)).tip
-    for _ in range(40):
-        t = time.time()
-        pub.lengths(L0, t=t)
-        pub.markers(tip, None, t=t)
-        time.sleep(0.02)
+    publish_paired(pub, L0, tip, 40)
     deadline = time.monotonic() + 10
     while c.status()["counters"]["estimated"] < 20 and time.monotonic() < deadline:
         time.sleep(0.1)

@@ -31,7 +31,7 @@ from service import schema
 from service.config import ZenohOptions
 from solver.kinematics import forward_kinematics
 from solver.params import RobotParams
-from tests.conftest import ROOT, Client, free_port
+from tests.conftest import ROOT, Client, free_port, publish_paired
 from tests.test_service_node import command, drain
 
 LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
@@ -147,11 +147,7 @@ def test_only_operators_capture_or_reload_and_only_estimators_stand_for_election
         robot.wait_ready(timeout=60)
         pub = RobotPublisher(robot.session, ROBOT)
         tip = forward_kinematics(RobotParams(), np.zeros(10)).tip
-        for _ in range(30):  # commands with paired measurements, so a capture has rows
-            t = time.time()
-            pub.lengths(command(30.0), t=t)
-            pub.markers(tip, None, t=t)
-            time.sleep(0.02)
+        publish_paired(pub, command(30.0), tip, 30)  # so a capture has rows
         prefix = f"hrm/{ROBOT}/estimator/candidate"
         for c in (viewer, robot):
             tokens.append(c.session.liveliness().declare_token(f"{prefix}/0"))

@@ -20,6 +20,7 @@ from service.inputs import MAX_ERROR_CHARS
 from solver.cables import cable_lengths
 from solver.kinematics import forward_kinematics, kinematic_angles
 from solver.params import RobotParams
+from tests.conftest import publish_paired
 from tests.test_service_node import drain
 
 LAYER = "integration"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
@@ -159,11 +160,7 @@ def test_a_measurement_an_hour_ahead_no_longer_disables_captures(
     pub.markers(tip, None, t=time.time() + 3600.0)
     err = errors_containing(c, "ahead of the service's clock")
     assert err["key"] == c.keys.markers
-    for _ in range(40):
-        t = time.time()
-        pub.lengths(L0, t=t)
-        pub.markers(tip, None, t=t)
-        time.sleep(0.02)
+    publish_paired(pub, L0, tip, 40)
     deadline = time.monotonic() + 20
     while c.status()["health"]["samples"] < 20:
         assert time.monotonic() < deadline, c.status()["health"]
