@@ -59,8 +59,8 @@ from .effects import Effects
 from .kinematics import Frames, cross, kinematic_angles
 from .model import Model
 from .params import RobotParams
-from .sqp import LIMIT_SLACK
 from .statics import combine_terms, configuration_terms
+from .stops import joints_on_stops
 
 
 # ---------------------------------------------------------------------------------------
@@ -98,7 +98,7 @@ def projected_newton(
     theta = np.clip(np.asarray(theta, dtype=float), -limit, limit)
     M, K = fun(theta)
     for _ in range(max_iter):
-        free = ~_pinned(theta, M, limit)
+        free = ~joints_on_stops(M, theta, limit)
         res = np.max(np.abs(M[free]), initial=0.0)
         if res < tol:
             return theta, free
@@ -114,12 +114,7 @@ def projected_newton(
                 break
             step = 0.5 * step
         theta, M, K = trial, M_trial, K_trial
-    return theta, ~_pinned(theta, M, limit)
-
-
-def _pinned(theta: np.ndarray, M: np.ndarray, limit: float) -> np.ndarray:
-    """Joints pushed into their limit (held there)."""
-    return ((theta >= limit - LIMIT_SLACK) & (M > 0)) | ((theta <= -limit + LIMIT_SLACK) & (M < 0))
+    return theta, ~joints_on_stops(M, theta, limit)
 
 
 @dataclass(frozen=True)
