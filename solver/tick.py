@@ -342,9 +342,8 @@ def predicted_start(
 
     O(du³) from the equilibrium where the path is smooth; it is the start when it came
     closer than the tangent to the last tick's estimate (not so on the first ticks from
-    rest of a long robot, where the path is far from any parabola).  (A secant, O(du²),
-    left a 200-joint robot on a 0.2 s sweep 2e-6 of its length off after two iterations.)
-    Sets `state.predictions` for `_judge_predictions`."""
+    rest of a long robot, where the path is far from any parabola); the tangent alone is
+    O(du²).  Sets `state.predictions` for `_judge_predictions`."""
     state.predictions = None
     if state.tangent is None or state.inputs is None or frame != state.frame:
         return theta
