@@ -335,9 +335,9 @@ class Service:
         blocks in `recv` until a command arrives or `close()` undeclares the ring.
 
         Under SCHED_FIFO (`--realtime`) `sched_yield` yields to threads of its priority only,
-        so the poll lasts at most `realtime.FIFO_SPIN` and the thread then blocks, which gives
-        the core to ordinary tasks between commands; a flood that never lets it block gets a
-        `FIFO_REST` sleep every `FIFO_MAX_RUN` s."""
+        so there is no poll (`realtime.FIFO_SPIN`): the thread blocks right after an estimate,
+        which gives the core to ordinary tasks between commands, and a FIFO wake-up is fast;
+        a flood that never lets it block gets a `FIFO_REST` sleep every `FIFO_MAX_RUN` s."""
         fifo = self._enter_realtime()
         spin = realtime.spin_limit(self.config.spin, fifo)
         if spin > 0:

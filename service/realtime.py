@@ -35,10 +35,12 @@ from typing import Any
 DEFAULT_PRIORITY = 40
 #: names of the Zenoh runtime threads that read and write the links (tokio workers)
 IO_THREAD = re.compile(r"(rx|tx)-\d+")
-#: under SCHED_FIFO, the hot poll after an estimate lasts at most this long (s): its
-#: `sched_yield` yields to threads of its priority only, so it must end and block for
-#: ordinary tasks to get the core between commands
-FIFO_SPIN = 0.0002
+#: under SCHED_FIFO there is no hot poll after an estimate (s): its `sched_yield` yields to
+#: threads of its priority only, so a poll would keep ordinary tasks (a normal-priority
+#: client, Zenoh's other runtimes) off the core; a FIFO thread wakes fast from `recv`.
+#: Measured: a 200 µs poll cost 1-8 % of the estimates at 1 kHz beside two CPU hogs
+#: (docs/benchmarks.md)
+FIFO_SPIN = 0.0
 #: under SCHED_FIFO, after this long (s) without blocking (a flood that never lets it
 #: wait), the estimator sleeps FIFO_REST s: ordinary tasks on its core get 1/21 of it at
 #: the least, before the kernel's real-time throttling (a 5 % share per second) would act
@@ -204,6 +206,6 @@ def raise_threads(state: RealtimeState) -> list[int]:
 
 
 def spin_limit(spin: float, fifo: bool) -> float:
-    """The hot poll after an estimate (s): `spin`, at most FIFO_SPIN under SCHED_FIFO."""
+    """The hot poll after an estimate (s): `spin`, at most FIFO_SPIN (none) under SCHED_FIFO."""
     return min(spin, FIFO_SPIN) if fifo else spin
 

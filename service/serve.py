@@ -72,8 +72,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          f"{realtime.DEFAULT_PRIORITY}), with the process's memory locked "
                          "(mlockall); the service's other Python threads (health monitor, "
                          "watchdog) one priority below it, the Rerun logger at normal "
-                         "priority.  Under FIFO the hot poll (--spin) lasts at most "
-                         f"{realtime.FIFO_SPIN * 1e6:.0f} µs, then the thread blocks")
+                         "priority.  Under FIFO there is no hot poll (--spin): the thread "
+                         "blocks between commands")
     rt.add_argument("--cpu", type=int, default=None, metavar="N",
                     help="pin the estimator thread to CPU N (an isolated core, ideally)")
     rt.add_argument("--no-realtime-io", dest="realtime_io", action="store_false",

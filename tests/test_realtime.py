@@ -91,7 +91,7 @@ def test_realtime_options_are_checked() -> None:
 
 def test_the_hot_poll_is_bounded_under_fifo_only() -> None:
     assert realtime.spin_limit(0.002, fifo=False) == 0.002
-    assert realtime.spin_limit(0.002, fifo=True) == realtime.FIFO_SPIN
+    assert realtime.spin_limit(0.002, fifo=True) == realtime.FIFO_SPIN < 1e-4
     assert realtime.spin_limit(0.0, fifo=True) == 0.0
     assert realtime.FIFO_REST / (realtime.FIFO_MAX_RUN + realtime.FIFO_REST) > 0.04
 
@@ -157,7 +157,7 @@ def test_granted_the_estimator_thread_runs_fifo_pinned_and_the_rest_below(
                     "(no CAP_SYS_NICE, RLIMIT_RTPRIO 0): the FIFO hot wait cannot run here")
 def test_under_fifo_the_hot_wait_blocks_between_commands(service_factory, client_factory) -> None:
     """At 100 Hz with --spin 5 ms a poll that ran its full length would take half a core; under
-    FIFO it stops after FIFO_SPIN and the thread blocks, so it takes a small share."""
+    FIFO there is no poll and the thread blocks, so it takes a small share."""
     svc = service_factory("--realtime=21", "--spin", "0.005")
     c = client_factory()
     c.wait_ready(60.0)  # a loaded machine takes long to import the service
