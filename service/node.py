@@ -340,7 +340,7 @@ class Service:
         a flood that never lets it block gets a `FIFO_REST` sleep every `FIFO_MAX_RUN` s."""
         fifo = self._enter_realtime()
         spin = realtime.spin_limit(self.config.spin, fifo)
-        if spin > 0:
+        if spin > 0 or fifo:
             # Zenoh's Python callbacks (queries, pings) and the other threads get the GIL within 50 µs
             sys.setswitchinterval(5e-5)
         hot_until = 0.0
