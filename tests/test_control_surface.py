@@ -268,8 +268,14 @@ def test_standby_says_who_won(service_factory, client_factory) -> None:
                              listen=False)
     c2 = Client(f"tcp/127.0.0.1:{port}", c.keys.robot)  # a peer of the second one
     try:
+        def settled(sts: dict[int, dict]) -> bool:
+            """Both answer, and the second has verified the first's token (a status query of
+            its own, slow on a loaded machine) and stood by."""
+            b = sts.get(second.proc.pid)
+            return len(sts) == 2 and b["role"] == "standby" and len(b["candidates"]) == 2
+
         deadline = time.monotonic() + 60  # the second one starts slowly on a loaded machine
-        while len(sts := {**statuses(c), **statuses(c2)}) < 2 and time.monotonic() < deadline:
+        while not settled(sts := {**statuses(c), **statuses(c2)}) and time.monotonic() < deadline:
             time.sleep(0.2)
         assert set(sts) == {first.proc.pid, second.proc.pid}, sts
         a, b = sts[first.proc.pid], sts[second.proc.pid]

@@ -49,6 +49,16 @@ def errors_containing(c, text: str, timeout: float = 10.0) -> dict:
     raise AssertionError(f"no error with {text!r} on errors; seen {seen}")
 
 
+def status_once(c, done, timeout: float = 10.0) -> dict:
+    """The service's status once `done(status)` holds (or at the deadline): its statistics
+    and counters are updated after the estimate is published, and a conflated command is
+    validated between ticks, so a status read at once may not count the last input yet."""
+    deadline = time.monotonic() + timeout
+    while not done(st := c.status()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return st
+
+
 def estimates_of(c, L: np.ndarray, n: int = 3) -> list[dict]:
     """Send command L n times and return the n estimates."""
     out = []
@@ -184,7 +194,7 @@ def test_sender_clocks_that_lie_do_not_set_the_statistics(service_factory, clien
     assert errors_containing(c, "ahead of the service's clock")["seq"] == 100
     c.put_raw(c.keys.cable_lengths, schema.encode_cable_lengths(1.0, 101, L))
     assert c.next_shape(timeout=10.0)["input_seq"]["cable_lengths"] == 101
-    st = c.status()
+    st = status_once(c, lambda st: st["latency"]["count"] >= 6)
     assert st["latency"]["count"] == 6 and st["latency"]["max"] < 5.0, st["latency"]
     assert st["counters"]["clock_behind"] == 1
     assert st["counters"]["rejected_by_key"]["cable_lengths"] == 1
@@ -272,4 +282,9 @@ def test_seq_far_ahead_beside_a_good_publisher_locks_nothing_out(
             pass
     print(f"\n{estimated} of {good} good commands estimated beside 40 with seq 2**64-1")
     assert estimated >= 0.95 * good
-    assert c.status()["counters"]["rejected_by_key"]["cable_lengths"] == 40
+    st = status_once(c, lambda st: st["counters"]["rejected_by_key"]["cable_lengths"] >= 40)
+    counters = st["counters"]
+    # every bad one that reached the service is rejected; Zenoh's input ring may drop the
+    # oldest samples on a loaded machine (latest wins) before the service sees them
+    unseen = good + 40 - counters["received_by_key"]["cable_lengths"]
+    assert 40 - unseen <= counters["rejected_by_key"]["cable_lengths"] <= 40, counters
