@@ -386,6 +386,7 @@ def test_mtls_unlisted_common_name_cannot_command_the_estimator(mtls, service_fa
     intruder = Client(ep, ROBOT, role(INTRUDER, ep))  # TLS succeeds: the CN is what is refused
     try:
         robot.wait_ready()
+        viewer.wait_ready()  # its subscription is declared before the first estimate goes out
         seq = robot.send_lengths(command(30.0))
         assert robot.next_shape()["input_seq"] == {"cable_lengths": seq, "tip_force": -1}
         assert intruder.status(timeout=0.5) is None  # no status for an unlisted CN
