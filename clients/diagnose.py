@@ -27,7 +27,7 @@ from solver.diagnosis.select import Alternative
 from solver.diagnosis.usable import check_diagnosable
 from solver.effects import combined_law
 from solver.measurement import Measurement, NoiseLevels
-from solver.model_file import model_toml
+from solver.model_file import model_toml, read_model_file
 from solver.params import RobotParams
 from solver.recording import Recording
 
@@ -274,14 +274,28 @@ def run_diagnosis(p: RobotParams, data: Recording, show_progress: bool = True) -
         return diagnose(p, data, progress=bar.update)
 
 
+def starting_robot(path: str) -> RobotParams:
+    """The robot a diagnosis starts from: a robot file, or the robot part of a model file
+    (`--model-out` of an earlier diagnosis), whose effects are then said to be set aside:
+    the diagnosis looks for every effect afresh."""
+    p, effects, _measurement = read_model_file(path)
+    if not effects.is_nominal:
+        print(f"hrm diagnose: --robot {path} is a model file: its robot parameters are the "
+              f"starting point; its effects ({', '.join(effects.values)}) are set aside "
+              "and looked for again", file=sys.stderr)
+    return p
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of `hrm diagnose`."""
     t0 = time.perf_counter()
     for option, out in (("--report", args.report), ("--model-out", args.model_out),
-                        ("--rerun", args.rerun)):
-        if out and not Path(out).resolve().parent.is_dir():  # said now, not after the work
+                        ("--rerun", args.rerun)):  # said now, not after the work
+        if out and not Path(out).resolve().parent.is_dir():
             raise ValueError(f"{option} {out}: the directory {Path(out).parent} does not exist")
-    p = RobotParams.from_toml(args.robot) if args.robot else RobotParams()
+        if out and Path(out).is_dir():
+            raise ValueError(f"{option} {out}: is a directory; give the file to write")
+    p = starting_robot(args.robot) if args.robot else RobotParams()
     if is_bag(args.recording):
         from clients.bag import bag_topics, read_bag  # rosbags only when there is a bag to read
         data, alignment = read_bag(args.recording, bag_topics(args), args.align)
@@ -320,7 +334,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     "to its noise, and write the report (SPEC §7), plots and a fitted model file.")
     sp.add_argument("recording", help="SPEC §6 CSV recording, or a rosbag2 bag (.mcap file or bag "
                                       "directory; see docs/rosbag.md)")
-    sp.add_argument("--robot", help="robot TOML file (default: SPEC §1 defaults)")
+    sp.add_argument("--robot", help="robot TOML file, or the model file of an earlier diagnosis "
+                    "(its robot part; its effects are looked for again); default: SPEC §1 "
+                    "defaults")
     sp.add_argument("--report", help="write the JSON report here")
     sp.add_argument("--plots", help="write PNG plots into this directory")
     sp.add_argument("--rerun", help="write a Rerun .rrd file of measured/nominal/fitted shapes")

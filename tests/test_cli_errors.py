@@ -15,7 +15,10 @@ import numpy as np
 import pytest
 
 from clients.cli import main
+from clients.diagnose import starting_robot
 from service.recording import REQUIRED, marker_columns
+from solver.effects import Effects
+from solver.model_file import model_toml
 from solver.params import RobotParams
 from tests.conftest import ROOT
 
@@ -97,6 +100,7 @@ CASES = [
     (["diagnose", "{text.csv}"], "{text.csv}", "column tip_z: 'x' is not a number"),
     (["diagnose", "{good.csv}", "--robot", "{huge.toml}"], "{huge.toml} line 2", "rolling_radius"),
     (["diagnose", "{good.csv}", "--report", "{dir}/no/r.json"], "--report", "/no does not exist"),
+    (["diagnose", "{good.csv}", "--model-out", "{dir}"], "--model-out {dir}", "is a directory"),
     (["health", "--zenoh-config", "{missing.toml}"], "{missing.toml}", "no such file"),
     (["health", "--connect", "nonsense"], "--connect nonsense", "Endpoints must be of the form"),
     (["health", "--capture", "5x"], "--capture", "not a duration"),
@@ -173,3 +177,16 @@ def test_as_a_user_runs_them(bad_files) -> None:
         for res, name, words in pool.map(run, picked):
             assert res.returncode == 2, res.stderr
             assert name in res.stderr and words in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+def test_diagnose_starts_from_the_robot_of_a_fitted_model_file(bad_files, capsys) -> None:
+    """`--robot fitted.toml` (an earlier diagnosis' --model-out) is taken: its robot part is
+    the starting point, and its effects are said to be set aside (they were refused as
+    unknown robot parameters)."""
+    fitted = Path(bad_files["{dir}"]) / "fitted.toml"
+    fitted.write_text(model_toml(RobotParams().replace(pretension=6.0), Effects(cable_friction=0.1),
+                                 "fitted"))
+    p = starting_robot(str(fitted))
+    assert p.pretension == 6.0
+    err = capsys.readouterr().err
+    assert "is a model file" in err and "cable_friction" in err and "set aside" in err
