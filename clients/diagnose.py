@@ -57,11 +57,14 @@ def registration_alternative(name: str) -> dict[str, object]:
 
 
 def effect_parameters(fit: Fit, name: str) -> dict[str, object]:
-    """SPEC §7 parameters of effect `name` in `fit`, with `<name>_std` uncertainties; for a
-    discovered term, the `terms` of every discovered term in `fit` (one finding)."""
-    if CANDIDATES[name].effect != "discovered":
-        return report_parameters(fit.names, fit.values, fit.std, name)
-    return {"terms": [t for n in fit.names if CANDIDATES[n].effect == "discovered"
+    """SPEC §7 parameters of effect `name` in `fit`, with `<name>_std` uncertainties; for an
+    effect reported as a list of `terms` (a discovered term), the terms of every candidate
+    of that effect in `fit`, as one finding."""
+    own = report_parameters(fit.names, fit.values, fit.std, name)
+    if "terms" not in own:
+        return own
+    effect = CANDIDATES[name].effect
+    return {"terms": [t for n in fit.names if CANDIDATES[n].effect == effect
                       for t in report_parameters(fit.names, fit.values, fit.std, n)["terms"]]}
 
 
