@@ -227,7 +227,8 @@ class Service:
             from .ros2 import RosBridge
 
             self.ros = RosBridge(s, self.config.ros2, self.slot.params, k, self.slot.model_name,
-                                 self.config.seq_timeout, self.inputs.reject).start()
+                                 self.config.seq_timeout, self.inputs.reject,
+                                 self.config.max_payload).start()
         self._election = Election(s, self.config.robot, self._instance, self._set_role,
                                   self._candidate_ignored)
         return self

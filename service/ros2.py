@@ -42,6 +42,7 @@ from solver.params import RobotParams
 
 from . import ros_types as rt
 from . import schema
+from .conflation import oversized_error
 from .schema import Keys, SchemaError
 
 ADMIN_SPACE = "@ros2_lv"
@@ -55,6 +56,10 @@ AUTOMATIC = 1
 INFINITE = (9223372036, 854775807)
 GID_SIZE = 16
 ATTACHMENT = struct.Struct("<qqB16s")  # sequence number, source timestamp (ns), GID length, GID
+
+#: default size limit (bytes) of a ROS 2 input payload: a JointState of 4 cables or a
+#: WrenchStamped is a few hundred bytes; names and frame ids leave room up to this
+ROS_INPUT_LIMIT = 65536
 
 
 @dataclass(frozen=True)
@@ -220,8 +225,11 @@ class RosBridge:
 
     def __init__(self, session: zenoh.Session, options: Ros2Options, params: RobotParams,
                  keys: Keys, model_name: str, seq_timeout: float,
-                 reject: Callable[[str, str, SchemaError], None]) -> None:
+                 reject: Callable[[str, str, SchemaError], None],
+                 max_bytes: int | None = None) -> None:
         self.options = options
+        #: an input payload over this many bytes is rejected undecoded (`--max-payload`)
+        self.max_bytes = ROS_INPUT_LIMIT if max_bytes is None else max_bytes
         #: the robot (the messages' geometry) and model name of the estimates, swapped whole on a reload
         self.robot_and_model_name: tuple[RobotParams, str] = (params, model_name)
         self.topics = rt.RosTopics(options.namespace)
@@ -368,6 +376,8 @@ class RosBridge:
         try:
             seq, t_ns, source = (parse_attachment(sample.attachment.to_bytes())
                                  if sample.attachment is not None else (0, 0, b""))
+            if len(sample.payload) > self.max_bytes:  # before it is copied out or decoded
+                raise oversized_error(len(sample.payload), self.max_bytes)
             if sample.attachment is not None:
                 self._check_seq(inp, source, seq)
             msg = rt.deserialize(sample.payload.to_bytes(), inp.msgtype)

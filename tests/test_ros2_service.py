@@ -180,7 +180,7 @@ def test_ros_inputs_give_estimates(ros_service):
     assert eventually(lambda: client.status()["counters"]["estimated"] == 2)
 
 
-@pytest.mark.parametrize("bad", ["missing name", "nan", "garbage", "frame", "repeated seq"])
+@pytest.mark.parametrize("bad", ["missing name", "nan", "garbage", "huge", "frame", "repeated seq"])
 def test_bad_ros_input_is_an_error_and_changes_nothing(ros_service, bad):
     _, client, peer, _ = ros_service
     topics = rt.RosTopics(NS)
@@ -195,6 +195,9 @@ def test_bad_ros_input_is_an_error_and_changes_nothing(ros_service, bad):
         peer.publish(topics.cable_lengths, rt.cable_command_message(time.time(), [np.nan, *L[1:]]), 11)
     elif bad == "garbage":
         client.session.put(peer.key(topics.cable_lengths, rt.JOINT_STATE), b"\x00\x01\x00\x00garbage")
+    elif bad == "huge":  # over the ROS input limit: rejected before it is decoded
+        client.session.put(peer.key(topics.cable_lengths, rt.JOINT_STATE),
+                           b"\x00\x01\x00\x00" + bytes(ros2.ROS_INPUT_LIMIT))
     elif bad == "frame":
         msg = rt.tip_force_message(time.time(), [0.0, 0.5, 0.0])
         msg.header.frame_id = "world"
@@ -203,6 +206,7 @@ def test_bad_ros_input_is_an_error_and_changes_nothing(ros_service, bad):
         peer.publish(topics.cable_lengths, rt.cable_command_message(time.time(), command(1.4)), 10)
     err = client.next_error()
     assert err["key"].startswith(f"{DOMAIN}/lab/snake/")
+    assert ("over the limit" in err["error"]) == (bad == "huge"), err
     assert client.status()["ros2"]["inputs"][
         "tip_force" if bad == "frame" else "cable_lengths"]["rejected"] == 1
     # no change of state: the same command as before gives the same shape
