@@ -56,9 +56,12 @@ def test_fleet_through_a_router(tmp_path, service_factory) -> None:
                 c.wait_ready()
             time.sleep(0.5)
             second_a = service_factory(*via, robot="fleetA", listen=False)  # a duplicate
-            wait_for(lambda: len(fleet_status(router)) == 3)
+            # three answer, and the duplicate has verified the first's token and stood by (a
+            # status query of its own, slow on a loaded machine)
+            expected = [("fleetA", "active"), ("fleetA", "standby"), ("fleetB", "active")]
+            wait_for(lambda: roles(fleet_status(router)) == expected, timeout=30.0)
             sts = fleet_status(robots["fleetB"].session)
-            assert roles(sts) == [("fleetA", "active"), ("fleetA", "standby"), ("fleetB", "active")]
+            assert roles(sts) == expected
             assert len({st["pid"] for st in sts}) == 3
 
             # each robot gets exactly one estimate per command, from its own estimator

@@ -117,8 +117,11 @@ def test_only_authenticated_clients_reach_the_estimator(secure, service_factory)
         assert shape["input_seq"] == {"cable_lengths": seq, "tip_force": -1}
         # nothing else reached the estimator: 2 robot commands, no force, nothing rejected
         assert_received_only(robot, cable_lengths=2, tip_force=0)
-        # the viewer saw exactly the two real estimates (spoofs are covered below)
-        assert [x["input_seq"]["cable_lengths"] for x in drain(viewer.shapes)] == [seq]
+        # the viewer saw exactly the two real estimates (spoofs are covered below); the
+        # second may reach it after it reached the robot
+        assert viewer.next_shape()["input_seq"]["cable_lengths"] == seq
+        time.sleep(0.2)
+        assert drain(viewer.shapes) == []
         assert robot.errors.empty() and viewer.errors.empty()
     finally:
         sub.undeclare()
@@ -388,7 +391,8 @@ def test_mtls_unlisted_common_name_cannot_command_the_estimator(mtls, service_fa
         robot.wait_ready()
         viewer.wait_ready()  # its subscription is declared before the first estimate goes out
         seq = robot.send_lengths(command(30.0))
-        assert robot.next_shape()["input_seq"] == {"cable_lengths": seq, "tip_force": -1}
+        # a loaded machine (CI, load average ~6) once took over 5 s to estimate the first command
+        assert robot.next_shape(timeout=30.0)["input_seq"] == {"cable_lengths": seq, "tip_force": -1}
         assert intruder.status(timeout=0.5) is None  # no status for an unlisted CN
         for i, c in enumerate((intruder, viewer)):
             c.send_lengths(command(80.0), seq=1000 + i)
@@ -397,7 +401,11 @@ def test_mtls_unlisted_common_name_cannot_command_the_estimator(mtls, service_fa
         seq = robot.send_lengths(command(40.0))
         assert robot.next_shape()["input_seq"] == {"cable_lengths": seq, "tip_force": -1}
         assert_received_only(robot, cable_lengths=2, tip_force=0)
-        assert [s["input_seq"]["cable_lengths"] for s in drain(viewer.shapes)] == [0, 1]
+        # the viewer sees both estimates (the second may reach it after the robot), no other
+        assert viewer.next_shape()["input_seq"]["cable_lengths"] == 0
+        assert viewer.next_shape()["input_seq"]["cable_lengths"] == seq
+        time.sleep(0.2)
+        assert drain(viewer.shapes) == []
         assert drain(intruder.shapes) == [] and intruder.errors.empty()
     finally:
         for c in (robot, viewer, intruder):
