@@ -211,6 +211,23 @@ def test_a_kinked_joint_becomes_a_discovered_constant_moment(kinked):
     assert_explained_to_noise(rep)
 
 
+@pytest.mark.integration  # a whole recording diagnosed end to end
+def test_a_kinked_joint_among_joint_springs_is_a_stiffness_and_a_moment():
+    """Joint springs on every joint and a constant moment at joint 5: the uniform stiffness
+    and the dictionary's moment, not a per-joint stiffness soft at joint 5 plus a gravity
+    the robot lacks (the library look-alike that explains the data to the noise too)."""
+    rep = diagnose({"joint_stiffness": 0.02, "kinked_joint": [5, 4e-3]}, dt=0.3)
+    assert rep["verdict"] in ("discovered", "joint_stiffness")
+    assert {f["effect"] for f in rep["findings"]} == {"joint_stiffness", "discovered"}
+    kappa = np.atleast_1d(next(f for f in rep["findings"]
+                               if f["effect"] == "joint_stiffness")["parameters"]["joint_stiffness"])
+    assert all(within(k, 0.02) for k in kappa)
+    terms = terms_of(rep)
+    assert set(terms) == {"joint_5_moment"}
+    assert within(terms["joint_5_moment"]["coefficient"], 4e-3)
+    assert_explained_to_noise(rep)
+
+
 @pytest.mark.slow
 def test_the_fitted_kinked_model_is_served(kinked, service_factory, client_factory, tmp_path):
     """`hrm diagnose --model-out` of the kinked robot, run by `hrm serve --model`: the shapes

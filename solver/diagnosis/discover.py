@@ -14,7 +14,15 @@ the training samples, held-out SSE `HELD_GAIN` lower):
   data better than the best library effect alone (lower BIC by more than `BIC_TIE`, lower
   held-out SSE), the library effects must then earn their place again on top of the terms,
   one round at a time.  So a constant moment at one joint is not reproduced by a fitted
-  gravity and pretension that the robot lacks.
+  gravity and pretension that the robot lacks;
+- *inside* it, on top of each shorter library model of the search (its first steps), with
+  the terms that model's residual asks for, and that model's effects made as simple as
+  the data allow once the terms are in (`_Discovery.simplest`: a uniform joint stiffness
+  rather than one per joint, unless that one is materially better); the library effects
+  the model leaves out must then earn their place again on top.  Kept when it beats the library
+  model by the rule of every effect: a library effect that absorbed part of a term
+  outside the library (a per-joint stiffness soft at a kinked joint) and the effect that
+  mimicked the rest (a gravity the robot lacks) give way to the term.
 
 A term is kept only when its coefficient differs from zero by `SIGNIFICANT` of its own
 standard deviations (the model is refitted without the others).  The discovered terms of
@@ -36,7 +44,7 @@ from .fit import Fit, fit_all
 from .inverse_statics import explain_residual
 from .parameters import values_of
 from .problem import FitProblem
-from .select import BIC_TIE, HELD_GAIN, Rejected, Selection, refit_job
+from .select import BIC_TIE, HELD_GAIN, Rejected, Selection, excluded, refit_job
 
 #: at most this many library effects tried back on top of the discovered terms
 MAX_LIBRARY = 3
@@ -88,6 +96,17 @@ def _terms_text(names: Sequence[str]) -> str:
     return ", ".join(n.removeprefix(PREFIX) for n in names if is_discovered(n))
 
 
+def simpler_of(name: str, n_joints: int) -> tuple[str, ...]:
+    """The candidates of `name`'s unit that are searched, not one of its laws and have fewer
+    parameters (for `n_joints` joints): the uniform joint stiffness for the per-joint one."""
+    c = CANDIDATES[name]
+    if c.law is not None:
+        return ()
+    return tuple(o.name for o in CANDIDATES.values()
+                 if o.effect == c.effect and o.searched and o.law is None
+                 and o.size_for(n_joints) < c.size_for(n_joints))
+
+
 def _ordered(f: Fit, names: Sequence[str]) -> Fit:
     """Fit `f` with its effects in the order `names` (a permutation of `f.names`)."""
     return replace(f, names=tuple(names),
@@ -124,6 +143,26 @@ class _Discovery:
                     f"the term {n.removeprefix(PREFIX)} is {z[n]:.1f} standard deviations from "
                     f"zero (at least {SIGNIFICANT:.0f} needed)")))
         return smaller if keep else None
+
+    def simplest(self, f: Fit) -> Fit:
+        """Fit `f` with each library effect replaced by a simpler candidate of its unit
+        (`simpler_of`) unless `f` is materially better (`better`) than the simpler model;
+        a replaced candidate is listed as rejected."""
+        n_joints = self.problem.robot.n_joints
+        for name in [n for n in f.names if not is_discovered(n)]:
+            options = simpler_of(name, n_joints)
+            if not options:
+                continue
+            trials = self.fits([tuple(o if n == name else n for n in f.names) for o in options],
+                               [f] * len(options))
+            best = min(trials, key=lambda t: t.bic)
+            if not better(f, best):
+                self.rejected.append(_rejected(name, f, best, self.k, (
+                    f"with the discovered terms {_terms_text(f.names)} in the model, it does "
+                    f"not explain the data materially better than the simpler "
+                    f"{best.names[f.names.index(name)]}")))
+                f = best
+        return f
 
 
 def discover(problem: FitProblem, sel: Selection,
@@ -163,22 +202,58 @@ def discover(problem: FitProblem, sel: Selection,
             run.rejected.append(_rejected(DISCOVERED.name, top, final, run.k, (
                 f"the terms {_terms_text(top.names)} do not lower the BIC by more than "
                 f"{BIC_TIE:.0f} and the held-out error by more than {100 * HELD_GAIN:.0f} %")))
+    for inside in _inside(run, sel):
+        if better(inside[-1], final) and (chosen is None or inside[-1].bic < chosen[-1].bic - BIC_TIE):
+            chosen = inside
     if chosen is None:
         return replace(sel, rejected=[*sel.rejected, *run.rejected])
     # a library effect tried earlier and now in the model is no longer rejected
-    in_model = {CANDIDATES[n].effect for n in chosen[-1].names if not is_discovered(n)}
+    library = [n for n in chosen[-1].names if not is_discovered(n)]
+    in_model = {*library, *(CANDIDATES[n].effect for n in library)}
     rejected = [r for r in [*sel.rejected, *run.rejected] if r.effect not in in_model]
     alt_of = {s.names[-1]: a for s, a in zip(sel.steps, sel.alternatives, strict=True)}
     return replace(sel, steps=chosen, rejected=rejected,
                    alternatives=[list(alt_of.get(s.names[-1], [])) for s in chosen])
 
 
-def _library_on_top(run: _Discovery, alone: Fit, library: Fit) -> list[Fit]:
-    """The steps from the discovered terms `alone`, with the library model's effects added
-    back one round at a time while one of them passes the rule (`better`); those that do not
-    are listed as rejected, since the terms explain what they were fitted to."""
+def _inside(run: _Discovery, sel: Selection) -> list[list[Fit]]:
+    """For each shorter library model of the search (its steps but the last), the steps of
+    that model with the terms its residual proposes, made as simple as the data allow
+    (`_Discovery.simplest`), and the final model's other library effects added back while
+    they pass the rule (`_library_on_top`)."""
+    final = sel.final
+    bases = [(s, terms) for s in sel.steps[:-1] if (terms := proposed_terms(run.problem, s))]
+    if not bases:
+        return []
+    out = []
+    fits = run.fits([(*s.names, *terms) for s, terms in bases], [s for s, _ in bases])
+    for (base, _), f in zip(bases, fits, strict=True):
+        kept = run.significant(f, base)
+        if kept is None:
+            continue
+        kept = run.simplest(kept)
+        n_lib = len([n for n in kept.names if not is_discovered(n)])
+        head = _steps_of(run, kept, n_lib)
+        rest = [n for n in final.names if n not in base.names]
+        out.append([*head[:-1], *_library_on_top(run, kept, final, rest)])
+    return out
+
+
+def _steps_of(run: _Discovery, f: Fit, n_lib: int) -> list[Fit]:
+    """The nested fits of `f`'s first 1 .. `n_lib` library candidates, then `f` (its
+    discovered terms one step)."""
+    return [*run.fits([f.names[:i] for i in range(1, n_lib + 1)], [f] * n_lib), f]
+
+
+def _library_on_top(run: _Discovery, alone: Fit, library: Fit,
+                    pool: Sequence[str] | None = None) -> list[Fit]:
+    """The steps from the discovered terms `alone`, with the library model's effects (or the
+    candidates `pool`) added back one round at a time while one of them passes the rule
+    (`better`); those that do not are listed as rejected, since the terms explain what they
+    were fitted to."""
     steps = [alone]
-    pool = [n for n in library.names if not is_discovered(n)][:MAX_LIBRARY]
+    pool = [n for n in (library.names if pool is None else pool) if not is_discovered(n)
+            and not excluded(n, alone.names)][:MAX_LIBRARY]
     while pool:
         current = steps[-1]
         trials = run.fits([(*current.names, n) for n in pool], [current] * len(pool))

@@ -6,8 +6,9 @@
    s-th sample (at most `max_fit_samples`);
 4. the search over the effect library, every model with the tracker registration;
 5. the dictionary's terms outside the library fitted like effects where the data ask
-   for them (`discover`): on top of the library model, or instead of it; then the final
-   model's effects re-tested one by one (`findings`): only real findings stay;
+   for them (`discover`): on top of the library model, instead of it, or on top of its
+   first steps; then the final model's effects re-tested one by one (`findings`): only
+   real findings stay;
 6. every accepted model replayed on every sample: held-out figures, improvements;
 7. when the final model stays above twice the noise floor: where the rest lives, and the
    dictionary terms that would explain it.

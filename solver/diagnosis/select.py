@@ -206,7 +206,7 @@ def located(problem: FitProblem, f: Fit) -> set[str]:
     return out
 
 
-def _excluded(name: str, names: Sequence[str]) -> bool:
+def excluded(name: str, names: Sequence[str]) -> bool:
     """True when a model with `names` cannot take candidate `name`: it is in, another
     candidate of its unit is (unless the unit's candidates combine, `Candidate.combinable`),
     or one of its unit that sets a key it sets (`_clash`)."""
@@ -263,7 +263,7 @@ def select_effects(
         trials = fit_all(problem, [
             refit_job(problem, (*current.names, name), current)
             for name in pool
-            if not _excluded(name, current.names) and CANDIDATES[name].located in (None, *where)],
+            if not excluded(name, current.names) and CANDIDATES[name].located in (None, *where)],
             progress)
         if not trials:
             break
