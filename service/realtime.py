@@ -2,14 +2,16 @@
 
 `hrm serve --realtime[=PRIORITY]` puts the estimator thread on the kernel's SCHED_FIFO
 policy: no ordinary (SCHED_OTHER) task can preempt it, so a busy computer no longer
-costs estimates or a multi-millisecond tail.  The Zenoh threads that carry its input and
-output (`rx-N`, `tx-N`) go to the same priority, so that a command is read off the
-socket, and an estimate written to it, without waiting behind ordinary tasks either;
+costs estimates or a multi-millisecond tail.  Zenoh's runtime threads, which carry its
+input and output (`rx-N` reads the links, `tx-N` writes them, `net-N`, `app-N` and
+`acc-N` run the session's routing, its callbacks and the links' set-up), go to the same
+priority, so that a command is read off the socket and routed to the ring, and an
+estimate written to it, without waiting behind ordinary tasks either (rx/tx alone kept
+98.2-99.4 % of 1 kHz beside two CPU hogs, all of them 99.2-100 %: docs/benchmarks.md);
 the service's other Python threads (the health monitor, the watchdog, the election, the
 main thread) run one priority below it (`raise_threads`: the GIL has no priority
-inheritance); the Rerun logger's process and Zenoh's other runtimes stay at the normal
-policy.  The process's
-memory is locked (`mlockall`), so a page-out never stalls a tick, and `--cpu N` pins
+inheritance); the Rerun logger's process and native library workers stay at the normal
+policy.  The process's memory is locked (`mlockall`), so a page-out never stalls a tick, and `--cpu N` pins
 the estimator thread to one core (an isolated one, ideally; docs/service.md).
 
 SCHED_FIFO needs CAP_SYS_NICE or an RLIMIT_RTPRIO (`ulimit -r`) at least the priority;
@@ -33,11 +35,12 @@ from typing import Any
 #: SCHED_FIFO priority of `--realtime` without a value: below the threaded interrupt
 #: handlers of a PREEMPT_RT kernel (50), which deliver the packets the estimator waits for
 DEFAULT_PRIORITY = 40
-#: names of the Zenoh runtime threads that read and write the links (tokio workers)
-IO_THREAD = re.compile(r"(rx|tx)-\d+")
+#: names of Zenoh's runtime threads (tokio workers): the links' reading and writing, the
+#: routing, the callbacks and the acceptor
+IO_THREAD = re.compile(r"(rx|tx|app|net|acc)-\d+")
 #: under SCHED_FIFO there is no hot poll after an estimate (s): its `sched_yield` yields to
 #: threads of its priority only, so a poll would keep ordinary tasks (a normal-priority
-#: client, Zenoh's other runtimes) off the core; a FIFO thread wakes fast from `recv`.
+#: client, library workers) off the core; a FIFO thread wakes fast from `recv`.
 #: Measured: a 200 µs poll cost 1-8 % of the estimates at 1 kHz beside two CPU hogs
 #: (docs/benchmarks.md)
 FIFO_SPIN = 0.0
@@ -58,7 +61,7 @@ class RealtimeOptions:
 
     priority: int = DEFAULT_PRIORITY
     cpu: int | None = None  # pin the estimator thread to this CPU
-    io: bool = True  # the Zenoh rx/tx threads at the same priority too
+    io: bool = True  # Zenoh's runtime threads at the same priority too
 
     def __post_init__(self) -> None:
         lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
@@ -165,7 +168,7 @@ def enter(options: RealtimeOptions) -> RealtimeState:
 
 
 def raise_threads(state: RealtimeState) -> list[int]:
-    """Raise this process's threads not yet raised: the Zenoh rx/tx threads to the
+    """Raise this process's threads not yet raised: Zenoh's runtime threads to the
     estimator's FIFO priority, every other thread that runs Python (the health monitor,
     watchdog, election, main thread) to FIFO one below it.  The GIL has no priority
     inheritance: an ordinary thread preempted by a busy machine while it holds the GIL
@@ -191,7 +194,7 @@ def raise_threads(state: RealtimeState) -> list[int]:
             priority, group = state.options.priority, state.io_threads
         elif tid in python:
             priority, group = below, state.python_threads
-        else:  # Zenoh's other runtimes, a library's workers: left alone, once it has a name
+        else:  # a native library's workers: left alone, once it has a name
             if comm != unnamed:
                 state._seen.add(tid)
             continue

@@ -133,7 +133,7 @@ def test_granted_the_estimator_thread_runs_fifo_pinned_and_the_rest_below(
     assert policy(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority == 21
     assert os.sched_getaffinity(tid) == {cpu}
     assert Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip() == "hrm-estimator"
-    assert rt["io_threads"], "no Zenoh rx/tx thread was raised"
+    assert rt["io_threads"], "no Zenoh runtime thread was raised"
     for io in rt["io_threads"]:
         assert realtime.IO_THREAD.fullmatch(Path(f"/proc/{pid}/task/{io}/comm").read_text().strip())
         assert policy(io) == os.SCHED_FIFO and os.sched_getparam(io).sched_priority == 21
@@ -144,7 +144,7 @@ def test_granted_the_estimator_thread_runs_fifo_pinned_and_the_rest_below(
         assert policy(t) == os.SCHED_FIFO and os.sched_getparam(t).sched_priority == 20
     raised = {tid, *rt["io_threads"], *rt["python_threads"]}
     others = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) not in raised]
-    assert len(others) >= 2  # Zenoh's other runtimes, native workers
+    assert len(others) >= 2  # native library workers (numba, OpenBLAS)
     assert all(policy(t) == os.SCHED_OTHER for t in others)
     if rt["memory_locked"]:
         vmlck = next(ln for ln in Path(f"/proc/{pid}/status").read_text().splitlines()
