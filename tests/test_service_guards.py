@@ -262,12 +262,16 @@ def test_a_2_mb_bad_payload_gives_a_short_error(service_factory, client_factory)
 def test_seq_far_ahead_beside_a_good_publisher_locks_nothing_out(
         service_factory, client_factory) -> None:
     """A peer sending seq = 2**64-1 once every five commands (20/s beside 100/s) costs the
-    real publisher nothing: at least 95 % of its commands are estimated (in fact all)."""
-    service_factory()
+    real publisher nothing: at least 95 % of its commands are estimated (in fact all).  The
+    seq timeout is long: a key quiet for it takes any seq (a restarted publisher), and on a
+    loaded machine the publisher, which waits for each estimate, once paused past 1 s."""
+    service_factory("--seq-timeout", "60")
     c = client_factory()
     bad = client_factory()
     c.wait_ready(START)
+    bad.wait_ready(START)  # its session knows the service's subscriber: its first put arrives
     L = command(15.0)
+    estimates_of(c, L, 1)  # the real stream runs before the first stray seq (else it starts one)
     good = estimated = 0
     for k in range(200):
         if k % 5 == 0:
@@ -283,8 +287,4 @@ def test_seq_far_ahead_beside_a_good_publisher_locks_nothing_out(
     print(f"\n{estimated} of {good} good commands estimated beside 40 with seq 2**64-1")
     assert estimated >= 0.95 * good
     st = status_once(c, lambda st: st["counters"]["rejected_by_key"]["cable_lengths"] >= 40)
-    counters = st["counters"]
-    # every bad one that reached the service is rejected; Zenoh's input ring may drop the
-    # oldest samples on a loaded machine (latest wins) before the service sees them
-    unseen = good + 40 - counters["received_by_key"]["cable_lengths"]
-    assert 40 - unseen <= counters["rejected_by_key"]["cable_lengths"] <= 40, counters
+    assert st["counters"]["rejected_by_key"]["cable_lengths"] == 40, st["counters"]
