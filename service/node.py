@@ -342,7 +342,8 @@ class Service:
         fifo = self._enter_realtime()
         spin = realtime.spin_limit(self.config.spin, fifo)
         if spin > 0 or fifo:
-            # Zenoh's Python callbacks (queries, pings) and the other threads get the GIL within 50 µs
+            # the GIL changes hands within 50 µs (5 ms by default): Zenoh's Python callbacks
+            # get it from the spinning estimator, a FIFO estimator from any other thread
             sys.setswitchinterval(5e-5)
         hot_until = 0.0
         awake_since = time.perf_counter()  # when the thread last blocked

@@ -6,13 +6,13 @@ costs estimates or a multi-millisecond tail.  Zenoh's runtime threads, which car
 input and output (`rx-N` reads the links, `tx-N` writes them, `net-N`, `app-N` and
 `acc-N` run the session's routing, its callbacks and the links' set-up), go to the same
 priority, so that a command is read off the socket and routed to the ring, and an
-estimate written to it, without waiting behind ordinary tasks either (rx/tx alone kept
-98.2-99.4 % of 1 kHz beside two CPU hogs, all of them 99.2-100 %: docs/benchmarks.md);
-the service's other Python threads (the health monitor, the watchdog, the election, the
-main thread) run one priority below it (`raise_threads`: the GIL has no priority
-inheritance); the Rerun logger's process and native library workers stay at the normal
-policy.  The process's memory is locked (`mlockall`), so a page-out never stalls a tick, and `--cpu N` pins
-the estimator thread to one core (an isolated one, ideally; docs/service.md).
+estimate written to it, without waiting behind ordinary tasks either (rx/tx alone were
+not enough: docs/benchmarks.md); the service's other Python threads (the health monitor,
+the watchdog, the election, the main thread) run one priority below it (`raise_threads`:
+the GIL has no priority inheritance); the Rerun logger's process and native library
+workers stay at the normal policy.  The process's memory is locked (`mlockall`), so a
+page-out never stalls a tick, and `--cpu N` pins the estimator thread to one core (an
+isolated one, ideally; docs/service.md).
 
 SCHED_FIFO needs CAP_SYS_NICE or an RLIMIT_RTPRIO (`ulimit -r`) at least the priority;
 `mlockall` needs CAP_IPC_LOCK or an RLIMIT_MEMLOCK (`ulimit -l`) above the process's
