@@ -57,8 +57,12 @@ TIMESTEP = 1e-3
 ARMATURE = 1e-5
 #: N·m·s/rad, damping of every hinge (overdamped settling)
 DAMPING = 1e-2
-#: steps over which a sample's command and load move from the previous sample's
-RAMP_STEPS = 20
+#: steps over which a sample's command and load move from the previous sample's: slow against
+#: the robot's settling, so that it follows its command quasi-statically as a real robot does.
+#: Over 20 steps a heavy tip overshot and rebounded, and the rebound, not the command, set
+#: the direction of the tendon friction (measured on the lumped+gravity case: the friction's
+#: tension shift had the opposite sign of the command's in most sweep samples)
+RAMP_STEPS = 300
 #: rad: a sample is at rest when |q̇|·TIMESTEP and the change of q over 1 and 2 steps are below it
 REST_TOLERANCE = 1e-10
 #: steps between two checks of the rest (the last two steps of each are compared)

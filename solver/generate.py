@@ -122,7 +122,8 @@ class Truth:
     """Hidden physics of the simulated robot; defaults are the nominal robot.
 
     mu: capstan coefficient; friction_force f (N): constant (Coulomb) friction per cable;
-    lumped_friction (N): a dry-friction force on each cable's whole path length; slip_length
+    lumped_friction (N): a dry-friction force on each cable's whole path length, which also
+    holds a slack cable when lumped_held (a tendon that can push); slip_length
     δ (m) of the per-hole stick-slip state and of the lumped friction's stick band; gravity
     (3,) m/s², segment_mass, tip_mass (kg), mass_points per segment; stiffness_factor (-);
     pretension (N) and hole_radius (m), None = robot file's; joint_stiffness κ (N·m/rad) for every joint;
@@ -137,6 +138,7 @@ class Truth:
     mu: float = 0.0
     friction_force: float = 0.0
     lumped_friction: float = 0.0
+    lumped_held: bool = False
     slip_length: float = 2e-5
     gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     segment_mass: float = 0.0
@@ -322,14 +324,16 @@ class TrueRobot:
     def _lumped(self, lengths: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tension the lumped friction adds to the whole of every cable (4,) N, its slope
         in the path length (4,) N/m, and the raw element force (4,) N: k_s·(l_j - a_j) for
-        path lengths l (4,) m from the anchors a, k_s = f/δ, capped at ±min(f, T_j)."""
+        path lengths l (4,) m from the anchors a, k_s = f/δ, capped at ±min(f, T_j) (±f when
+        `lumped_held`)."""
         tr = self.truth
         f = tr.lumped_friction
-        band = np.minimum(f, T)
+        band = np.full(4, f) if tr.lumped_held else np.minimum(f, T)
         ks = f / tr.slip_length
         raw = ks * (lengths - self.anchor)
         stuck = np.abs(raw) < band
-        slope = np.where(stuck, ks, np.sign(raw) * self.p.k * ((T < f) & (T > 0)))
+        capped = (T < f) & (T > 0) & (not tr.lumped_held)
+        slope = np.where(stuck, ks, np.sign(raw) * self.p.k * capped)
         return np.clip(raw, -band, band), slope, raw
 
     def _gravity(self, fk: Frames) -> np.ndarray:
@@ -532,8 +536,12 @@ OPTIONS: dict[str, Option] = {
     "friction_force": Option("constant (Coulomb) friction force per cable, N, shared by its holes, "
                              "stick-slip per hole (friction_force=0.5)", _scalar("friction_force")),
     "lumped_friction": Option("friction force per cable on its whole length, N, against its path's "
-                              "rate (a sheath entry, a pulley, MuJoCo's tendon frictionloss), "
-                              "stick-slip per cable (lumped_friction=0.3)", _scalar("lumped_friction")),
+                              "rate (a sheath entry, a pulley), stick-slip per cable, none on a "
+                              "slack cable (lumped_friction=0.3)", _scalar("lumped_friction")),
+    "lumped_friction_held": Option("the same, but also holding a slack cable, which may then push "
+                                   "(MuJoCo's tendon frictionloss) (lumped_friction_held=1.0)",
+                                   lambda name, v: {"lumped_friction": _number(name, v),
+                                                    "lumped_held": True}),
     "slip_length": Option("stick-slip length of the friction at a hole or of a cable's path, m "
                           "(slip_length=2e-5)", _scalar("slip_length")),
     "gravity": Option("gravity in the base frame, m/s² (gravity=0,-9.81,0; masses default 5 g tip, "

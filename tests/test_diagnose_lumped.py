@@ -7,10 +7,16 @@ from __future__ import annotations
 import pytest
 from test_diagnose import assert_modelled_to_noise, diagnose, params_of, within
 
-from solver.generate import paper_protocol
+from clients.diagnose import build_report
+from clients.generate import simulate_engine
+from solver.diagnosis.pipeline import diagnose as run_diagnose
+from solver.generate import paper_protocol, truth_from_effects
+from solver.params import RobotParams
+from solver.recording import Recording
 
 LAYER = "unit"  # tests/conftest.py: unit, integration (Zenoh, processes) or system
 
+P = RobotParams()
 SLOW = paper_protocol(sweep_time=3.0, step_time=0.4)
 FAST = paper_protocol(sweep_time=1.0, step_time=0.4)
 GRAVITY = {"gravity": [0.0, -9.81, 0.0]}  # on its side: 5 g at the tip, 0.5 g per segment
@@ -30,12 +36,46 @@ def test_lumped_friction_is_found_lumped(force, schedule, extra):
     assert rep["verdict"] == "cable_friction" or (extra and rep["verdict"] == "gravity")
     par = params_of(rep, "cable_friction")
     assert par["law"] == "lumped" and within(par["friction_force"], force)
+    assert par["slack"] == "free"  # a slack cable carries none, as in the recording
     assert par["friction_force_std"] < 0.1 * force
     assert rep["unexplained"] is False
     assert_modelled_to_noise(rep)
     diag = rep["_diag"]
     assert diag.effects.cable_friction_law == "lumped"
     assert diag.effects.cable_friction_force == pytest.approx(par["friction_force"])
+
+
+def assert_held_lumped_friction_alone(rep: dict, force: float) -> None:
+    """The verdict and only finding is lumped friction of `force` that also holds a slack
+    cable, its rival rule listed as rejected, and the final model at the noise."""
+    assert rep["verdict"] == "cable_friction" and [f["effect"] for f in rep["findings"]] == ["cable_friction"]
+    par = params_of(rep, "cable_friction")
+    assert (par["law"], par["slack"]) == ("lumped", "held") and within(par["friction_force"], force)
+    free = [r for r in rep["rejected"] if r["effect"] == "cable_friction_lumped"]
+    assert free and free[0]["delta_bic"] > 10
+    assert rep["_diag"].effects.cable_friction_slack == "held"
+    assert rep["unexplained"] is False
+    assert_modelled_to_noise(rep)
+
+
+@pytest.mark.slow
+def test_friction_that_holds_slack_cables_is_found_held():
+    """Lumped friction that also holds a slack cable (a tendon that can push), 1 N on the
+    fast sweep, where the far cable's spring nearly goes slack: found with `slack: held`."""
+    assert_held_lumped_friction_alone(diagnose({"lumped_friction_held": 1.0}, schedule=FAST), 1.0)
+
+
+@pytest.mark.slow
+def test_mujoco_tendon_friction_is_lumped_and_held_not_a_gravity():
+    """MuJoCo's tendon frictionloss (the other engine), 1 N on a fast sweep: lumped friction
+    that holds a slack cable, as frictionloss does; the free rule's misfit near the slack
+    cable is not passed off as a gravity (the first version found an axial one)."""
+    sim = simulate_engine("mujoco", P, truth_from_effects({"friction_force": 1.0}),
+                          paper_protocol(sweep_time=1.5, step_time=0.3), dt=0.3, seed=1)
+    data = Recording.of(sim)
+    diag = run_diagnose(P, data, max_fit_samples=120)
+    rep = build_report(data, diag) | {"_diag": diag}
+    assert_held_lumped_friction_alone(rep, 1.0)
 
 
 @pytest.mark.slow

@@ -116,8 +116,11 @@ FRICTION = [
     (Effects(cable_friction_force=0.8, cable_friction_law="lumped"), np.array([1.0, -1.0, 0.3, 1.0])),
     (Effects(cable_friction_force=6.0, cable_friction_law="lumped"), PER_HOLE),
     (Effects(cable_friction=0.12, cable_friction_force=0.5, cable_friction_law="lumped"), PER_HOLE),
+    (Effects(cable_friction_force=0.8, cable_friction_law="lumped", cable_friction_slack="held"),
+     np.array([1.0, -1.0, 0.3, 1.0])),
 ]
-FRICTION_IDS = ["constant", "constant-holes", "both", "all", "lumped", "lumped-above-T", "capstan+lumped"]
+FRICTION_IDS = ["constant", "constant-holes", "both", "all", "lumped", "lumped-above-T", "capstan+lumped",
+                "lumped-held"]
 
 
 @pytest.mark.parametrize(("effects", "slide"), FRICTION, ids=FRICTION_IDS)
@@ -199,6 +202,17 @@ def test_lumped_friction_offsets_the_whole_cable_against_its_slide():
     shift, gain = lumped_friction_shift(np.array([2.0, 0.3, 0.0, 1.0]), np.array([1.0, -1.0, 1.0, 0.0]),
                                         np.array([0.5, 0.5, 0.5, 2.0]))
     assert np.allclose(shift, [0.5, -0.3, 0.0, 0.0]) and np.allclose(gain, [0.0, -1.0, 1.0, 0.0])
+    # held (a tendon that can push): the band is ±f whatever the tension, so a slack cable
+    # hauled in pushes with f and a nearly slack one drawn out pulls f more than its spring
+    shift, gain = lumped_friction_shift(np.array([2.0, 0.3, 0.0, 1.0]), np.array([1.0, -1.0, 1.0, 0.0]),
+                                        np.array([0.5, 0.5, 0.5, 2.0]), held=True)
+    assert np.allclose(shift, [0.5, -0.5, 0.5, 0.0]) and np.allclose(gain, 0.0)
+    held = Model(P, Effects(cable_friction_force=f, cable_friction_law="lumped", cable_friction_slack="held"))
+    slack = np.array([3.0, 0.0, 0.2, 4.0])
+    law = held.span_law(configuration_terms(P, theta), State(held, slide=slide), slack, False)
+    assert np.allclose(span_tensions(slack, law), slack - slide[0] * f)
+    with pytest.raises(ValueError, match="cable_friction_slack"):
+        Effects(cable_friction_slack="stuck")
     assert [friction_law(0.1, 0.0), friction_law(0.0, f), friction_law(0.0, f, "lumped"),
             friction_law(0.1, f), friction_law(0.1, f, "lumped")] == [
                 "capstan", "constant", "lumped", "both", "capstan+lumped"]
@@ -326,7 +340,13 @@ def test_candidate_reports_and_degrees_of_freedom():
     const = specs["cable_friction_constant"].parameters(np.array([0.3]), np.array([0.01]))
     assert const["law"] == "constant" and const["friction_force"] == 0.3
     lumped = specs["cable_friction_lumped"].parameters(np.array([0.3]), np.array([0.01]))
-    assert lumped == {"friction_force": 0.3, "friction_force_std": 0.01, "law": "lumped"}
+    assert lumped == {"friction_force": 0.3, "friction_force_std": 0.01, "law": "lumped", "slack": "free"}
+    held = specs["cable_friction_lumped_held"]
+    assert held.parameters(np.array([0.3]), np.array([0.01]))["slack"] == "held" and not held.searched
+    assert held.name in specs["cable_friction_lumped"].variants
+    eff = physical_model(P, ("cable_friction_lumped_held",), np.array([0.3]))[1]
+    assert (eff.cable_friction_force, eff.cable_friction_law,
+            eff.cable_friction_slack) == (0.3, "lumped", "held")
     eff = physical_model(P, ("cable_friction", "cable_friction_lumped"), np.array([0.1, 0.3]))[1]
     assert (eff.cable_friction, eff.cable_friction_force, eff.cable_friction_law) == (0.1, 0.3, "lumped")
     assert sizes_of(("gravity", "joint_stiffness_per_joint", "pretension"), 6 + N + 1) == [6, N, 1]

@@ -14,7 +14,7 @@ pytest.importorskip("mujoco")
 from clients import engine_mujoco as em
 from clients.recording import read_recording
 from solver.cables import cable_lengths
-from solver.generate import TrueRobot, truth_from_effects
+from solver.generate import TrueRobot, generator_rest, truth_from_effects
 from solver.kinematics import kinematic_angles
 from solver.params import RobotParams
 from solver.sqp import Estimator
@@ -107,6 +107,28 @@ def test_lumped_friction_holds_the_robot_back_and_reverses_with_the_motion():
     L = command((0.0, 0.0))
     held = robot.rest(L, np.zeros(3))[2]
     assert np.linalg.norm(robot.rest(L, np.zeros(3))[2] - held) < 1e-7
+
+
+def test_friction_under_gravity_follows_the_command_not_a_rebound():
+    """On its side with a heavy tip (8 g, 1 g per segment) and 0.5 N of tendon friction, a
+    pan sweep 0 -> 1.2 -> 0 rad: the friction shifts every sample's tensions the way our
+    lumped law does for the same moves (the robot follows its command quasi-statically).
+    A fast ramp between samples let the tip overshoot and rebound, and the rebound set the
+    friction's direction: the shifts of cables 1 and 3 came out of the opposite sign."""
+    grav = {"gravity": [0.0, -9.81, 0.0], "tip_mass": 8e-3, "segment_mass": 1e-3}
+    f = 0.5
+    robot = em.MujocoRobot(P, truth_from_effects({"friction_force": f, **grav}))
+    free = em.MujocoRobot(P, truth_from_effects(grav))
+    ours = generator_rest(P, truth_from_effects({"lumped_friction_held": f, **grav}))
+    ours_free = generator_rest(P, truth_from_effects(grav))
+    path = list(np.linspace(0.0, 1.2, 5)) + list(np.linspace(1.2, 0.0, 5))[1:]
+    for k, bx in enumerate(path):
+        L, F = command((bx, 0.0)), np.zeros(3)
+        got = robot.rest(L, F)[1] - free.rest(L, F)[1]
+        want = ours(L, F)[0] - ours_free(L, F)[0]
+        for j in (1, 3) if k else ():  # the first sample starts the friction state
+            assert np.sign(got[j]) == np.sign(want[j]), (bx, got, want)
+            assert abs(got[j] - want[j]) < 0.4 * abs(want[j]), (bx, got, want)
 
 
 def test_what_the_engine_cannot_realise_is_a_clear_error():

@@ -345,15 +345,19 @@ def _swap(
     problem: FitProblem, steps: list[Fit], alternatives: list[list[str]], rivals: list[str],
     progress: Callable[[int], None] | None,
 ) -> tuple[list[Fit], list[list[str]]]:
-    """Replace an accepted effect by a simpler rival (one of the first round's best) when
-    the model with the rival has the lower BIC (the greedy order may have taken the effect
-    first); it is then the rival's alternative when the two are `tied`."""
+    """Replace an accepted effect by a rival no larger (one of the first round's best) when
+    the model with the rival has the lower BIC, by more than `BIC_TIE` for a rival of as
+    many parameters (the greedy order may have taken the effect first, alone the better
+    fit, where the rival explains the data better beside the effects found after it, and
+    the effect refitted from the rival's fit must lose to it as well: a better optimum of
+    the effects beside them is kept, not credited to the rival); it is then the rival's
+    alternative when the two are `tied`."""
     final = steps[-1]
     n_joints = problem.robot.n_joints
     for k, name in enumerate(final.names):
         for rival in rivals:
-            if rival in final.names or (CANDIDATES[rival].size_for(n_joints)
-                                        >= CANDIDATES[name].size_for(n_joints)):
+            size, own = CANDIDATES[rival].size_for(n_joints), CANDIDATES[name].size_for(n_joints)
+            if rival in final.names or size > own:
                 continue
             names = tuple(rival if n == name else n for n in final.names)
             other = refit(problem, names, final, progress)
@@ -361,7 +365,15 @@ def _swap(
             if c.contradiction is not None and c.contradiction(
                     values_of(other.names, other.values, rival), other, problem):
                 continue
-            if other.bic < final.bic:
+            if size == own and other.bic < final.bic - BIC_TIE:
+                # the rival's fit may only have moved the effects beside it to a better
+                # optimum: the effect refitted from there must lose to the rival too
+                back = refit(problem, final.names, other, progress)
+                if back.bic < other.bic + BIC_TIE:
+                    if back.bic < final.bic:  # the same model at a better optimum
+                        return chain(problem, back, progress), alternatives
+                    continue
+            if other.bic < final.bic - (BIC_TIE if size == own else 0.0):
                 alts = [list(a) for a in alternatives]
                 alts[k] = [a for a in alts[k] if a.name != rival]
                 if tied(final, other, problem):
@@ -377,6 +389,33 @@ def laws_of(effect: str) -> dict[str, str]:
     candidates), each with the candidate that fits it."""
     return {c.law: c.name for c in CANDIDATES.values()
             if c.effect == effect and c.law is not None and c.searched}
+
+
+def with_variants(
+    problem: FitProblem, chosen: Fit, rejected: list[Rejected], round_: int,
+    progress: Callable[[int], None] | None,
+) -> tuple[Fit, list[Rejected]]:
+    """`chosen` with each candidate's `variants` (same parameters, another rule of its unit:
+    lumped friction that also holds a slack cable) tried in its place, kept when that
+    lowers the BIC by more than `BIC_TIE` (the SSE, as for a slide rule); the one not kept
+    is listed as rejected."""
+    rejected = list(rejected)
+    for name in [n for n in chosen.names if CANDIDATES[n].variants]:
+        for twin in CANDIDATES[name].variants:
+            names = tuple(twin if n == name else n for n in chosen.names)
+            other = fit(problem, names, chosen.values.copy(), chosen.registration, progress=progress,
+                        theta_start=chosen.channels.theta)
+            keep = other.bic < chosen.bic - BIC_TIE
+            loser, winner = (chosen, other) if keep else (other, chosen)
+            lost = name if keep else twin
+            rejected.append(Rejected(
+                lost, round_, float(loser.bic - winner.bic),
+                float(loser.sse_held / max(winner.sse_held, 1e-300) - 1.0),
+                f"explains the data worse than {twin if keep else name} (its other rule)"))
+            if keep:
+                chosen = other
+                break
+    return chosen, rejected
 
 
 def choose_law(
@@ -452,6 +491,8 @@ def choose_law(
             reject(f"{laws[other]} (with {laws[law]})", both,
                    f"the {law} and {other} laws of {effect} together do not explain the data "
                    "better than one")
+    chosen, rejected = with_variants(problem.with_slide(slides[rule]), chosen, rejected, len(sel.rounds) + 1,
+                                     progress)
     steps = sel.steps if chosen is final else chain(problem.with_slide(slides[rule]), chosen, progress)
     alt_of = {s.names[-1]: a for s, a in zip(sel.steps, sel.alternatives, strict=True)}
     law_alt = [a for a in alt_of.get(family[0], []) if a.name not in laws.values()] + [

@@ -21,6 +21,7 @@ from .friction import (
     FORCE_LAWS,
     FRICTION,
     LAWS,
+    SLACK_RULES,
     SLIDE_RULES,
     SLIP_LENGTH,
     WRAP_SMOOTHING,
@@ -53,8 +54,8 @@ NOMINAL = Effects()
 
 
 __all__ = [
-    "FORCE_LAWS", "G0", "LAWS", "NOMINAL", "SLIDE_RULES", "SLIP_LENGTH", "UNITS", "WRAP_SMOOTHING",
-    "ZERO_MEAN_OFFSETS",
+    "FORCE_LAWS", "G0", "LAWS", "NOMINAL", "SLACK_RULES", "SLIDE_RULES", "SLIP_LENGTH", "UNITS",
+    "WRAP_SMOOTHING", "ZERO_MEAN_OFFSETS",
     "CableFriction", "CompiledForm", "Effect", "Effects", "FrictionState", "SpanLaw",
     "advance_slide", "combined_law", "coulomb_shares", "entry_slide", "friction_factors", "friction_law",
     "gravity_from_weights",

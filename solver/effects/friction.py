@@ -24,7 +24,12 @@ Span i lies beyond the holes q <= 2i and carries
   cable's direction at its entry hole (q = 0): hauled in (s = +1) the robot sees less than
   the spring pulls, paid out or drawn out by the robot (s = -1) more.  This is what a
   rigid-body engine's tendon friction does (MuJoCo's `frictionloss`: a force of at most f
-  on the tendon's length, against its rate; docs/decisions.md);
+  on the tendon's length, against its rate; docs/decisions.md).  Key
+  `cable_friction_slack` (`SLACK_RULES`) says what a slack cable does: "free" (the
+  default) carries no friction, as a real cable; "held" keeps the band ±f below f of
+  spring tension, T_ij = T_j - s_j·f, so a nearly slack cable is held by its friction and
+  may even push: a tendon that can carry compression, as a rigid-body engine's tendon
+  does (MuJoCo's `frictionloss` acts whatever the spring's tension) or a push-pull wire;
 - `both`: capstan and constant; `capstan+lumped`: capstan and lumped.
 
 How the slide is known is part of the model (key `cable_friction_slide`, `SLIDE_RULES`):
@@ -68,6 +73,8 @@ SLIP_LENGTH = 2e-5
 STILL = 1e-9
 #: |θ| is smoothed as √(θ² + ε²) so the friction term has a continuous Jacobian (rad).
 WRAP_SMOOTHING = 1e-4
+#: what lumped friction does on a slack cable (key `cable_friction_slack`): nothing, or hold it
+SLACK_RULES = ("free", "held")
 #: where the friction force f (`cable_friction_force`) acts (key `cable_friction_law`):
 #: shared by the holes, or on the whole cable at its entry
 FORCE_LAWS = ("constant", "lumped")
@@ -164,7 +171,7 @@ def entry_slide(slide: np.ndarray) -> np.ndarray:
 
 
 def lumped_friction_shift(
-    T: np.ndarray, slide: np.ndarray, force: float | np.ndarray
+    T: np.ndarray, slide: np.ndarray, force: float | np.ndarray, held: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """What lumped friction takes off the tension of the whole cable (4,) N, s_j·min(f_j, T_j),
     and its derivative in the actuator tension T_j (4,): actuator-side tensions T (4,) N,
@@ -174,8 +181,11 @@ def lumped_friction_shift(
     The cable beyond the entry carries T_j - s_j·min(f_j, T_j): with s = -1 (the robot draws
     the cable out) it pulls harder than its spring, with s = +1 less, and a slack cable
     (T_j = 0) carries none; below f the friction is the tension (continuous at T_j = 0, and
-    a hauled cable never pushes)."""
+    a hauled cable never pushes).  `held` (slack rule "held"): s_j·f_j whatever the
+    tension, a tendon that its friction holds even when slack (and that may push)."""
     f = np.broadcast_to(np.asarray(force, dtype=float), T.shape)
+    if held:
+        return slide * f, np.zeros_like(T)
     return slide * np.minimum(f, T), slide * (T < f)
 
 
@@ -245,7 +255,8 @@ class CableFriction(Effect):
     name = "cable_friction"
     keys: ClassVar[dict[str, Any]] = {
         "cable_friction": 0.0, "cable_friction_force": 0.0, "cable_friction_law": FORCE_LAWS[0],
-        "cable_friction_slide": SLIDE_RULES[0], "cable_friction_slip": SLIP_LENGTH}
+        "cable_friction_slide": SLIDE_RULES[0], "cable_friction_slip": SLIP_LENGTH,
+        "cable_friction_slack": SLACK_RULES[0]}
     has_span_law = True
     stateful = True
     state_keys = ("slide",)
@@ -255,6 +266,11 @@ class CableFriction(Effect):
         if key == "cable_friction_slide":
             if value not in SLIDE_RULES:
                 raise ValueError(f"cable_friction_slide must be one of {SLIDE_RULES}, got {value!r}")
+            return value
+        if key == "cable_friction_slack":
+            if value not in SLACK_RULES:
+                raise ValueError(f"cable_friction_slack says what lumped friction does on a slack "
+                                 f"cable, one of {SLACK_RULES}, got {value!r}")
             return value
         if key == "cable_friction_law":
             if value not in FORCE_LAWS:
@@ -286,7 +302,8 @@ class CableFriction(Effect):
         if force and values.cable_friction_law == "lumped":
             shape = (geo.theta.shape[0], 4)
             shift, dshift = (np.broadcast_to(v, shape)
-                             for v in lumped_friction_shift(T, entry_slide(slide), force))
+                             for v in lumped_friction_shift(T, entry_slide(slide), force,
+                                                            values.cable_friction_slack == "held"))
         elif force:
             C = coulomb_shares(slide, geo.theta.shape[0])
             shift = C * np.minimum(force, T)
