@@ -173,7 +173,10 @@ def mujoco_cases() -> list[Case]:
     """The cases of the MuJoCo engine (`clients.engine_mujoco`): lumped tendon friction
     (its `frictionloss`) at two sizes and two sweep speeds, gravity on distributed segment
     masses, their combinations, joint springs and a kinked joint (a spring's rest angle
-    offset).  Sampled every 0.3 s: MuJoCo settles each sample by its own dynamics."""
+    offset), the robot's own values (pretension, cable stiffness, hole radius, one stiff
+    joint), friction beside a joint spring, with a force bias behind a messy tracker, and
+    from the tip alone.  Sampled every 0.3 s: MuJoCo settles each sample by its own
+    dynamics."""
     gravity = {"gravity": HORIZONTAL}
     mj = {"engine": "mujoco", "dt": 0.3}
     fast = {**mj, "sweep_time": 1.5, "step_time": 0.3}
@@ -194,6 +197,21 @@ def mujoco_cases() -> list[Case]:
              ("gravity", "cable_friction", "pretension"), **mj),
         Case("joint_stiffness", {"joint_stiffness": 0.02}, {"joint_stiffness": {"joint_stiffness": 0.02}},
              ("joint_stiffness",), **mj),
+        Case("pretension", {"pretension": 6.5}, {"pretension": {"pretension": 6.5}}, ("pretension",), **mj),
+        Case("cable_stiffness", {"cable_stiffness": 0.8}, {"cable_stiffness": {"stiffness_factor": 0.8}},
+             ("cable_stiffness",), **mj),
+        Case("hole_radius", {"hole_radius": 1.76e-3}, {"hole_radius": {"hole_radius": 1.76e-3}},
+             ("hole_radius",), **mj),
+        Case("stiff_joint", {"stiff_joint": [4, 0.05]},
+             {"joint_stiffness": {"joint_stiffness": _stiff(4, 0.05)}}, ("joint_stiffness",), **mj),
+        Case("lumped+joint_stiffness", {"friction_force": 0.3, "joint_stiffness": 0.02},
+             {**friction(0.3), "joint_stiffness": {"joint_stiffness": 0.02}},
+             ("cable_friction", "joint_stiffness"), **mj),
+        Case("messy_lumped+force_bias", {"friction_force": 0.3, "force_bias": [0.0, 0.05, 0.0]},
+             {**friction(0.3), "force_bias": {"force_bias": [0.0, 0.05, 0.0]}},
+             ("cable_friction", "force_bias"), registration=REGISTRATION, dropout=0.02, outliers=0.01, **mj),
+        Case("lumped_tip_only", {"friction_force": 0.5}, friction(0.5), ("cable_friction",),
+             tip_only=True, **mj),
         Case("kinked_joint", {"joint_stiffness": 0.02, "kinked_joint": [5, 4e-3]},
              {"joint_stiffness": {"joint_stiffness": 0.02},
               "discovered": {"terms": [{"term": "moment", "joint": 5, "unit": "N·m",

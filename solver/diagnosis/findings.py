@@ -11,7 +11,11 @@ An effect of the final model is a finding when the data show it:
    (`select.HELD_GAIN`, the model with it lower by 5 %), and the BIC by more than
    `select.BIC_TIE`.
 
-The test runs on the final model (after the law is chosen) until every effect passes:
+First an effect that reduces to a smaller one here is replaced by it (`reduced_model`,
+`Candidate.contains`: gravity whose segments carry no mass is a tip weight, a constant tip
+force like a force bias) when the BIC prefers the smaller; the two are alternatives when
+the data cannot tell them apart.  The test runs on the final model (after the law is
+chosen) until every effect passes:
 the failing effect whose removal costs least is dropped, the model is its removal fit,
 and the rest are tested again.  Every dropped effect goes to `rejected` with its
 reason.  The findings are ordered by what removing each costs (the rise of the held-out
@@ -31,7 +35,17 @@ from .candidates import CANDIDATES
 from .fit import Fit, fit_all
 from .parameters import nominal_values, slice_of, values_of
 from .problem import FitProblem
-from .select import BIC_TIE, HELD_GAIN, Rejected, Selection, refit_job
+from .select import (
+    BIC_TIE,
+    HELD_GAIN,
+    Alternative,
+    Rejected,
+    Selection,
+    channel_rms,
+    refit_job,
+    separated_by,
+    tied,
+)
 
 #: a finding's parameters lie at least this many of their standard deviations from nominal
 SIGNIFICANCE = 3.0
@@ -119,6 +133,37 @@ def removals(problem: FitProblem, model: Fit, baseline: Fit,
     return out
 
 
+def reduced_model(
+    problem: FitProblem, model: Fit, round_: int, progress: Callable[[int], None] | None = None,
+) -> tuple[Fit, list[Rejected], dict[str, list[Alternative]]]:
+    """`model` with every candidate that `contains` a smaller one (gravity: a force bias,
+    its tip weight without segment masses) replaced by it where that lowers the BIC (the
+    extra parameters do not pay for themselves); a replaced candidate is the smaller one's
+    alternative when the data cannot tell them apart (`tied`), else rejected."""
+    rejected: list[Rejected] = []
+    alternatives: dict[str, list[Alternative]] = {}
+    for name in [n for n in model.names if CANDIDATES[n].contains]:
+        for small in CANDIDATES[name].contains:
+            if small in model.names:
+                continue
+            names = tuple(small if n == name else n for n in model.names)
+            other = fit_all(problem, [refit_job(problem, names, model)], progress)[0]
+            if other.bic >= model.bic:
+                continue
+            dbic = float(model.bic - other.bic)
+            if tied(model, other, problem):
+                alternatives[small] = [Alternative(name, dbic, channel_rms(model, problem),
+                                                   separated_by(small, name, problem))]
+            else:
+                rejected.append(Rejected(
+                    name, round_, dbic, float(model.sse_held / max(other.sse_held, 1e-300) - 1.0),
+                    f"the {CANDIDATES[small].effect} it reduces to here explains the data better "
+                    "with fewer parameters"))
+            model = other
+            break
+    return model, rejected, alternatives
+
+
 def confirm_findings(problem: FitProblem, sel: Selection,
                      progress: Callable[[int], None] | None = None) -> Selection:
     """`sel` with its final model re-tested until every effect is a finding (`removals`),
@@ -127,6 +172,8 @@ def confirm_findings(problem: FitProblem, sel: Selection,
     model = sel.final
     rejected = list(sel.rejected)
     final_round = len(sel.rounds) + 1
+    model, dropped, alternatives = reduced_model(problem, model, final_round, progress)
+    rejected = [r for r in rejected if r.effect not in model.names] + dropped  # tried early, found now
     while model.names:
         tests = removals(problem, model, sel.baseline, progress)
         failing = [t for t in tests if t.reason is not None]
@@ -141,6 +188,9 @@ def confirm_findings(problem: FitProblem, sel: Selection,
         return replace(sel, steps=[], alternatives=[], rejected=rejected, confirmed={})
     order = [n for t in sorted(tests, key=lambda t: -t.heldout_cost) for n in t.names]
     alt_of = {s.names[-1]: a for s, a in zip(sel.steps, sel.alternatives, strict=True)}
+    for small, alts in alternatives.items():
+        if small in model.names:
+            alt_of[small] = [*alt_of.get(small, []), *alts]
     if tuple(order) != model.names:
         model = replace(model, names=tuple(order),
                         values=np.concatenate([values_of(model.names, model.values, n) for n in order]),

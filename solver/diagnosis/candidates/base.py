@@ -12,6 +12,9 @@ what they do to the robot file and the `[effects]` table (`realise`, `physical`)
   constant) are chosen among after the search, and fitted together when `combinable`;
 - `slide_key`: the `[effects]` key of the slide rule the fitted model runs, for
   candidates whose physics follows the cables' sliding directions;
+- `contains`: smaller candidates that are this one with some of its parameters at nominal
+  (a tip weight without segment masses is a constant tip force, a force bias), tried in
+  its place at the end of the search as its first-round rivals are;
 - `variants`: unsearched twins with the same parameters and another rule of the unit
   (lumped friction that also holds a slack cable), each tried in its place once the law
   is chosen and kept when the data prefer it;
@@ -58,8 +61,8 @@ class Candidate:
     `located`: tried only where the current model's residual points at one part, "cable"
     (one cable's tension off, the common mode removed) or "joint" (the markers diverging
     after one joint), see `solver.diagnosis.select.located`.  The search's hooks
-    (`contradiction`, `law`, `combinable`, `slide_key`, `variants`, `separated_by`) are
-    described in the module."""
+    (`contradiction`, `law`, `combinable`, `slide_key`, `contains`, `variants`,
+    `separated_by`) are described in the module."""
 
     name: str
     effect: str
@@ -79,6 +82,7 @@ class Candidate:
     law: str | None = None
     combinable: bool = False
     slide_key: str | None = None
+    contains: tuple[str, ...] = ()
     variants: tuple[str, ...] = ()
     separated_by: Mapping[str, str] = field(default_factory=dict)
 

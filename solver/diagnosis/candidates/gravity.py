@@ -29,7 +29,7 @@ def _report(v: np.ndarray, s: np.ndarray) -> dict[str, object]:
 CANDIDATES = (Candidate(
     "gravity", GRAVITY.name, ("w_tip_x", "w_tip_y", "w_tip_z", "w_seg_x", "w_seg_y", "w_seg_z"),
     (1e-4,) * 6, (-np.inf,) * 6, "segment and tip masses under gravity", _realise,
-    report=_report, physical=_physical, dof=4,
+    report=_report, physical=_physical, dof=4, contains=("force_bias",),
     separated_by={"force_bias": "markers, or a load test at a 90° bend, where the segments carry "
                                 "mass (a weight spread along the body bends the robot unlike one "
                                 "force at its tip); a mass at the tip alone is a constant tip force "
