@@ -85,6 +85,28 @@ def test_an_effect_the_final_model_does_not_need_is_dropped_with_its_reason():
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize(("effects", "kept"), [
+    ({"force_bias": [0.0, 0.05, 0.0]}, "force_bias"),
+    ({"gravity": [0.0, -9.81, 0.0], "tip_mass": 5e-3, "segment_mass": 2e-3}, "gravity")],
+    ids=["a-force-bias", "a-weight-along-the-body"])
+def test_a_gravity_without_segment_masses_is_a_force_bias(effects, kept):
+    """A final model holding gravity: where the segments carry no mass its tip weight is a
+    constant tip force, and the re-test reports the force bias (within 20 %) with gravity as
+    its alternative, saying how to separate them (weigh the tip); where they do, the
+    markers see the weight along the body and gravity stays."""
+    problem, baseline = _problem(effects, paper_protocol(sweep_time=3.0, step_time=0.4))
+    g = fit(problem, ("gravity",), theta_start=baseline.channels.theta)
+    sel = confirm_findings(problem, Selection(baseline, [g], [[g]], [[]]))
+    assert sel.final.names == (kept,)
+    if kept == "force_bias":
+        assert np.allclose(sel.final.values, [0.0, 0.05, 0.0], atol=0.2 * 0.05)
+        assert [a.name for a in sel.alternatives[0]] == ["gravity"]
+        assert "weigh the tip" in sel.alternatives[0][0].separated_by
+    else:
+        assert not sel.alternatives[0] and not [r for r in sel.rejected if r.effect == "gravity"]
+
+
+@pytest.mark.slow
 def test_friction_alone_has_no_other_finding():
     """Capstan friction μ 0.12, every channel: one finding, friction, μ within 20 %; every
     other effect rejected with a reason; the held-out error at the noise."""
