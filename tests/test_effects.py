@@ -17,9 +17,11 @@ from solver.effects import (
     UNITS,
     ZERO_MEAN_OFFSETS,
     coulomb_shares,
+    advance_slide,
     friction_law,
     hole_count,
     lumped_friction_shift,
+    new_slide_state,
     unit_of_key,
 )
 from solver.kinematics import kinematic_angles
@@ -216,6 +218,24 @@ def test_lumped_friction_offsets_the_whole_cable_against_its_slide():
     assert [friction_law(0.1, 0.0), friction_law(0.0, f), friction_law(0.0, f, "lumped"),
             friction_law(0.1, f), friction_law(0.1, f, "lumped")] == [
                 "capstan", "constant", "lumped", "both", "capstan+lumped"]
+
+
+def test_a_slack_cable_slides_with_its_path_not_its_command():
+    """The "holes" rule: a taut cable's material at the entry moves with the command (and
+    its stretch); a cable slack before and after is not pulled by its command (the slack
+    takes it up) and moves with its own path from the tip anchor, -Δl_j at the entry."""
+    theta0, theta1 = np.full(N, 0.05), np.full(N, 0.08)  # the robot bends on: paths change
+    T = np.array([5.0, 0.0, 5.0, 0.0])  # cables 1 and 3 slack in both
+    state = new_slide_state(N, "holes")
+    L0 = cable_lengths(P, theta0)
+    advance_slide(P, state, L0, "holes", 0.0, (theta0, T))
+    dL = np.array([-1e-4, -3e-4, -1e-4, 3e-4])  # the slack cables' commands move against their paths
+    advance_slide(P, state, L0 + dL, "holes", 0.0, (theta1, T))
+    dl = cable_lengths(P, theta1) - L0
+    entry = state.slide[0]
+    assert np.all(np.sign(dl[[1, 3]]) != np.sign(dL[[1, 3]]))
+    assert np.allclose(entry[[1, 3]], -np.sign(dl[[1, 3]]))  # slack: against the path's change
+    assert np.allclose(entry[[0, 2]], -np.sign(dL[[0, 2]]))  # taut: the command hauls
 
 
 def test_common_cable_offset_is_a_pretension_change():

@@ -93,20 +93,27 @@ def hole_paths(span_lengths: np.ndarray) -> np.ndarray:
 
 
 def hole_hauls(
-    p: RobotParams, dL: np.ndarray, x: np.ndarray, x_last: np.ndarray, dT: np.ndarray
+    p: RobotParams, dL: np.ndarray, x: np.ndarray, x_last: np.ndarray, dT: np.ndarray,
+    dl: np.ndarray | None = None, slack: np.ndarray | None = None,
 ) -> np.ndarray:
     """How far the cable material moves towards the actuator at every hole (2n-1, 4), m,
     when the command changes by dL (4,), the path to the holes from x_last to x (2n-1, 4)
-    and the tensions by dT (4,).
+    and the tensions by dT (4,); the cables `slack` (4,) before and after follow their
+    whole path's change dl (4,) m instead.
 
     The material at hole q sits at ρ_q = C - L + (l_free + x_q)/(1 + ε) along the cable
     (l_free = l_ini - robot length outside the robot, ε = T/(k·l_ini) its strain), so a
     step moves it by Δρ_q ≈ -ΔL + Δx_q - (l_free + x_q)·ΔT/(k·l_ini): the command hauls
     the cable in, a longer path to the hole pulls material through it, stretch lets less
     through.  Near the anchor at the tip the first two cancel and the cable hardly slides.
+    A slack cable is not pulled by its command (the slack takes it up): it lies along the
+    path from its tip anchor, so hole q sees it move by Δx_q - Δl_j, at the entry by -Δl_j.
     """
     free = p.cable_length - p.straight_tip_z
-    return -dL[None, :] + (x - x_last) - (free + x) * (dT / (p.k * p.cable_length))[None, :]
+    haul = -dL[None, :] + (x - x_last) - (free + x) * (dT / (p.k * p.cable_length))[None, :]
+    if slack is not None and dl is not None and slack.any():
+        haul[:, slack] = (x - x_last)[:, slack] - dl[slack]
+    return haul
 
 
 def slide_after(last: np.ndarray, haul: np.ndarray, slip: float) -> np.ndarray:
@@ -207,12 +214,12 @@ def combined_law(a: str, b: str) -> str:
 @dataclass
 class FrictionState:
     """Friction's slide history: the directions s (4,) or (2n-1, 4), the last command L
-    (m) and, for the "holes" rule, the hole paths x_q (2n-1, 4) m and tensions (4,) N of
-    its friction-free equilibrium."""
+    (m) and, for the "holes" rule, the hole paths x_q (2n-1, 4) m, tensions (4,) N and
+    whole path lengths l_j (4,) m of its friction-free equilibrium."""
 
     slide: np.ndarray
     last_L: np.ndarray | None = None
-    path: tuple[np.ndarray, np.ndarray] | None = None
+    path: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def copy(self) -> FrictionState:
         """An independent copy."""
@@ -238,11 +245,13 @@ def advance_slide(
     if rule == "holes":
         if free is None:
             raise ValueError('the "holes" slide rule needs the friction-free equilibrium')
-        path = (hole_paths(span_lengths(p, free[0])), np.array(free[1], dtype=float))
+        spans = span_lengths(p, free[0])
+        path = (hole_paths(spans), np.array(free[1], dtype=float), spans.sum(axis=0))
     if state.last_L is not None:
         dL = L - state.last_L
-        haul = -dL if path is None else hole_hauls(p, dL, path[0], state.path[0],
-                                                   path[1] - state.path[1])
+        haul = -dL if path is None else hole_hauls(
+            p, dL, path[0], state.path[0], path[1] - state.path[1], path[2] - state.path[2],
+            (path[1] <= 0.0) & (state.path[1] <= 0.0))
         state.slide = slide_after(state.slide, haul, slip)
     state.last_L = np.array(L, dtype=float)
     state.path = path
