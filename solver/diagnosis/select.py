@@ -434,8 +434,9 @@ def choose_law(
     does not `_clash` with (capstan with either force law) are kept together, when the laws
     are `combinable`, by the rule of every effect added to a model (ΔBIC < -`BIC_TIE`,
     held-out SSE 5 % lower);
-    the partner is then not listed as rejected.  Returns the selection ending in the chosen
-    model and its slide rule."""
+    the partner is then not listed as rejected.  Last, each chosen law's `variants` are
+    tried in its place (`with_variants`: lumped friction that also holds a slack cable).
+    Returns the selection ending in the chosen model and its slide rule."""
     rules = list(slides)
     final = sel.final
     family = [n for n in final.names if CANDIDATES[n].law is not None]
