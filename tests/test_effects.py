@@ -16,8 +16,8 @@ from solver.diagnosis.replay import replay, slide_directions
 from solver.effects import (
     UNITS,
     ZERO_MEAN_OFFSETS,
-    coulomb_shares,
     advance_slide,
+    coulomb_shares,
     friction_law,
     hole_count,
     lumped_friction_shift,
