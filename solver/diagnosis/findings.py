@@ -13,8 +13,8 @@ An effect of the final model is a finding when the data show it:
 
 First an effect that reduces to a smaller one here is replaced by it (`reduced_model`,
 `Candidate.contains`: gravity whose segments carry no mass is a tip weight, a constant tip
-force like a force bias) when the BIC prefers the smaller; the two are alternatives when
-the data cannot tell them apart.  The test runs on the final model (after the law is
+force like a force bias) unless what it adds passes the removal test below; the two are
+alternatives when the data cannot tell them apart.  The test runs on the final model (after the law is
 chosen) until every effect passes:
 the failing effect whose removal costs least is dropped, the model is its removal fit,
 and the rest are tested again.  Every dropped effect goes to `rejected` with its
@@ -137,9 +137,11 @@ def reduced_model(
     problem: FitProblem, model: Fit, round_: int, progress: Callable[[int], None] | None = None,
 ) -> tuple[Fit, list[Rejected], dict[str, list[Alternative]]]:
     """`model` with every candidate that `contains` a smaller one (gravity: a force bias,
-    its tip weight without segment masses) replaced by it where that lowers the BIC (the
-    extra parameters do not pay for themselves); a replaced candidate is the smaller one's
-    alternative when the data cannot tell them apart (`tied`), else rejected."""
+    its tip weight without segment masses) replaced by it unless what the larger adds is
+    itself a finding: the smaller model fits the held-out samples materially worse (held-out
+    SSE up by more than `HELD_GAIN`'s margin) and its BIC is higher by more than `BIC_TIE`,
+    the removal test of every finding; a replaced candidate is the smaller one's alternative
+    when the data cannot tell them apart (`tied`), else rejected."""
     rejected: list[Rejected] = []
     alternatives: dict[str, list[Alternative]] = {}
     for name in [n for n in model.names if CANDIDATES[n].contains]:
@@ -148,7 +150,7 @@ def reduced_model(
                 continue
             names = tuple(small if n == name else n for n in model.names)
             other = fit_all(problem, [refit_job(problem, names, model)], progress)[0]
-            if other.bic >= model.bic:
+            if model.sse_held < (1 - HELD_GAIN) * other.sse_held and other.bic - model.bic > BIC_TIE:
                 continue
             dbic = float(model.bic - other.bic)
             if tied(model, other, problem):
@@ -157,8 +159,8 @@ def reduced_model(
             else:
                 rejected.append(Rejected(
                     name, round_, dbic, float(model.sse_held / max(other.sse_held, 1e-300) - 1.0),
-                    f"the {CANDIDATES[small].effect} it reduces to here explains the data better "
-                    "with fewer parameters"))
+                    f"the {CANDIDATES[small].effect} it reduces to here explains the data as well "
+                    "with fewer parameters (what it adds is not a finding)"))
             model = other
             break
     return model, rejected, alternatives
