@@ -82,6 +82,9 @@ def test_effects_values_check_and_round_trip(tmp_path):
     lumped = Effects(cable_friction_force=0.3, cable_friction_law="lumped")
     path.write_text(model_toml(P, lumped))
     assert 'cable_friction_law = "lumped"' in path.read_text() and load_model(path) == (P, lumped)
+    held = lumped.replace(cable_friction_slack="held")
+    path.write_text(model_toml(P, held))
+    assert 'cable_friction_slack = "held"' in path.read_text() and load_model(path) == (P, held)
     assert eff.units and Effects().is_nominal and Effects(joint_stiffness=[0.0] * N).is_nominal
     for bad, message in [({"cable_offset": (1.0, 2.0)}, "4 finite"),
                          ({"cable_friction_force": -1.0}, "non-negative"),
