@@ -14,8 +14,8 @@ An effect of the final model is a finding when the data show it:
 First an effect that reduces to a smaller one here is replaced by it (`reduced_model`,
 `Candidate.contains`: gravity whose segments carry no mass is a tip weight, a constant tip
 force like a force bias) unless what it adds passes the removal test below; the two are
-alternatives when the data cannot tell them apart.  The test runs on the final model (after the law is
-chosen) until every effect passes:
+alternatives when the data cannot tell them apart.  The test runs on the final model
+(after the law is chosen) until every effect passes:
 the failing effect whose removal costs least is dropped, the model is its removal fit,
 and the rest are tested again.  Every dropped effect goes to `rejected` with its
 reason.  The findings are ordered by what removing each costs (the rise of the held-out

@@ -13,8 +13,9 @@ what they do to the robot file and the `[effects]` table (`realise`, `physical`)
 - `slide_key`: the `[effects]` key of the slide rule the fitted model runs, for
   candidates whose physics follows the cables' sliding directions;
 - `contains`: smaller candidates that are this one with some of its parameters at nominal
-  (a tip weight without segment masses is a constant tip force, a force bias), tried in
-  its place at the end of the search as its first-round rivals are;
+  (a tip weight without segment masses is a constant tip force, a force bias), put in its
+  place when the findings are re-tested unless what it adds is itself a finding
+  (`findings.reduced_model`);
 - `variants`: unsearched twins with the same parameters and another rule of the unit
   (lumped friction that also holds a slack cable), each tried in its place once the law
   is chosen and kept when the data prefer it;
