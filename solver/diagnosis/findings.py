@@ -13,8 +13,9 @@ An effect of the final model is a finding when the data show it:
 
 First an effect that reduces to a smaller one here is replaced by it (`reduced_model`,
 `Candidate.contains`: gravity whose segments carry no mass is a tip weight, a constant tip
-force like a force bias) unless what it adds passes the removal test below; the two are
-alternatives when the data cannot tell them apart.  The test runs on the final model
+force like a force bias) unless what it adds lowers the held-out SSE by more than
+`NESTED_GAIN` (2.5 %) and the BIC by more than `select.BIC_TIE`; the two are alternatives
+when the data cannot tell them apart.  The test runs on the final model
 (after the law is chosen) until every effect passes:
 the failing effect whose removal costs least is dropped, the model is its removal fit,
 and the rest are tested again.  Every dropped effect goes to `rejected` with its
@@ -49,6 +50,10 @@ from .select import (
 
 #: a finding's parameters lie at least this many of their standard deviations from nominal
 SIGNIFICANCE = 3.0
+#: what a candidate adds to a smaller one it `contains` (gravity's segment masses to its tip
+#: weight) is kept when it lowers the held-out SSE by more than this fraction (half an added
+#: effect's margin: the two models share the rest) and the BIC by more than `BIC_TIE`
+NESTED_GAIN = HELD_GAIN / 2
 
 
 def significance(f: Fit, names: Sequence[str], p_nominal: np.ndarray) -> float:
@@ -138,10 +143,10 @@ def reduced_model(
 ) -> tuple[Fit, list[Rejected], dict[str, list[Alternative]]]:
     """`model` with every candidate that `contains` a smaller one (gravity: a force bias,
     its tip weight without segment masses) replaced by it unless what the larger adds is
-    itself a finding: the smaller model fits the held-out samples materially worse (held-out
-    SSE up by more than `HELD_GAIN`'s margin) and its BIC is higher by more than `BIC_TIE`,
-    the removal test of every finding; a replaced candidate is the smaller one's alternative
-    when the data cannot tell them apart (`tied`), else rejected."""
+    real: the smaller model fits the held-out samples worse (held-out SSE up by more than
+    `NESTED_GAIN`'s margin) and its BIC is higher by more than `BIC_TIE`; a replaced
+    candidate is the smaller one's alternative when the data cannot tell them apart
+    (`tied`), else rejected."""
     rejected: list[Rejected] = []
     alternatives: dict[str, list[Alternative]] = {}
     for name in [n for n in model.names if CANDIDATES[n].contains]:
@@ -150,7 +155,7 @@ def reduced_model(
                 continue
             names = tuple(small if n == name else n for n in model.names)
             other = fit_all(problem, [refit_job(problem, names, model)], progress)[0]
-            if model.sse_held < (1 - HELD_GAIN) * other.sse_held and other.bic - model.bic > BIC_TIE:
+            if model.sse_held < (1 - NESTED_GAIN) * other.sse_held and other.bic - model.bic > BIC_TIE:
                 continue
             dbic = float(model.bic - other.bic)
             if tied(model, other, problem):
