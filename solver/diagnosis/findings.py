@@ -43,6 +43,7 @@ from .select import (
     Rejected,
     Selection,
     channel_rms,
+    refit,
     refit_job,
     separated_by,
     tied,
@@ -154,7 +155,7 @@ def reduced_model(
             if small in model.names:
                 continue
             names = tuple(small if n == name else n for n in model.names)
-            other = fit_all(problem, [refit_job(problem, names, model)], progress)[0]
+            other = refit(problem, names, model, progress)
             if model.sse_held < (1 - NESTED_GAIN) * other.sse_held and other.bic - model.bic > BIC_TIE:
                 continue
             dbic = float(model.bic - other.bic)

@@ -477,13 +477,14 @@ def choose_law(
         if other not in ties:
             reject(laws[other], by_law[other], f"the {other} law of {effect} explains the data worse "
                    f"than the {law} law")
+    ruled = problem.with_slide(slides[rule])
     other = next((o for o in others if not _clash(laws[law], laws[o])), None)
     if other is not None and CANDIDATES[laws[law]].combinable:
         names = names_of(*(o for o in laws if o in (law, other)))
         start = np.concatenate([
             values_of(by_law[law].names, by_law[law].values, n) if n in by_law[law].names
             else values_of(by_law[other].names, by_law[other].values, n) for n in names])
-        both = fit(problem.with_slide(slides[rule]), names, start, chosen.registration,
+        both = fit(ruled, names, start, chosen.registration,
                    progress=progress, theta_start=chosen.channels.theta)
         if both.bic < chosen.bic - BIC_TIE and both.sse_held < (1 - HELD_GAIN) * chosen.sse_held:
             chosen, ties = both, []
@@ -492,9 +493,8 @@ def choose_law(
             reject(f"{laws[other]} (with {laws[law]})", both,
                    f"the {law} and {other} laws of {effect} together do not explain the data "
                    "better than one")
-    chosen, rejected = with_variants(problem.with_slide(slides[rule]), chosen, rejected, len(sel.rounds) + 1,
-                                     progress)
-    steps = sel.steps if chosen is final else chain(problem.with_slide(slides[rule]), chosen, progress)
+    chosen, rejected = with_variants(ruled, chosen, rejected, len(sel.rounds) + 1, progress)
+    steps = sel.steps if chosen is final else chain(ruled, chosen, progress)
     alt_of = {s.names[-1]: a for s, a in zip(sel.steps, sel.alternatives, strict=True)}
     law_alt = [a for a in alt_of.get(family[0], []) if a.name not in laws.values()] + [
         Alternative(laws[o], float(by_law[o].bic - chosen.bic), channel_rms(by_law[o], problem),
